@@ -1,0 +1,206 @@
+//! The agent's boundary on the bus: an [`Agent`] turns its rows of a step's phase-1 output
+//! into an [`Intent`] and publishes it; the [`Inbox`] gathers the intents of one step from the
+//! bus, under a deadline, into the message table and the "heard" matrix the Coordinator uses.
+//!
+//! Nothing here knows where a peer runs: today the agents of one environment live in one actor
+//! process, but their intents still travel over Zenoh, so placing agents in different
+//! processes only changes which agents a process hosts.
+
+use std::time::{Duration, Instant};
+
+use proto::{Intent, RunId, keys};
+use tracing::warn;
+use zenoh::Wait;
+use zenoh::handlers::{FifoChannel, FifoChannelHandler};
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::Sample;
+
+use crate::Error;
+
+/// Where a step of an actor stands: intents are matched on all three.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StepId {
+    pub actor: u32,
+    pub epoch: u64,
+    pub step: u64,
+}
+
+/// One decentralised agent of an actor: agent index `i` of every env row the actor hosts.
+pub struct Agent {
+    index: u16,
+    publisher: Publisher<'static>,
+    sent: u64,
+}
+
+impl Agent {
+    pub fn new(session: &zenoh::Session, run: &RunId, actor: u32, index: u16) -> Result<Self, Error> {
+        let publisher = session
+            .declare_publisher(keys::a2a(run, actor, index))
+            .congestion_control(CongestionControl::Block)
+            .priority(Priority::InteractiveHigh)
+            .express(true)
+            .wait()
+            .map_err(|e| Error::Bus { what: "declaring an intent publisher", message: e.to_string() })?;
+        Ok(Self { index, publisher, sent: 0 })
+    }
+
+    pub fn index(&self) -> usize {
+        usize::from(self.index)
+    }
+
+    /// Publish m_i for every env row: `messages [E, n, P]`, `greedy [E, n]`, `alive [E, n]`
+    /// are the whole step's tables; this agent sends its own rows (nothing where it is done).
+    pub fn publish_intent(
+        &mut self,
+        at: StepId,
+        policy_version: u64,
+        n_agents: usize,
+        messages: &[f32],
+        greedy: &[usize],
+        alive: &[bool],
+    ) -> Result<(), Error> {
+        let i = self.index();
+        let n_envs = alive.len() / n_agents;
+        let p = messages.len() / (n_envs * n_agents);
+        let mut rows = Vec::with_capacity(n_envs * p);
+        let mut present = Vec::with_capacity(n_envs);
+        let mut actions = Vec::with_capacity(n_envs);
+        for e in 0..n_envs {
+            let row = e * n_agents + i;
+            let is_alive = alive[row];
+            present.push(is_alive);
+            actions.push(greedy[row] as u8);
+            if is_alive {
+                rows.extend_from_slice(&messages[row * p..(row + 1) * p]);
+            } else {
+                rows.extend(std::iter::repeat_n(0.0, p));
+            }
+        }
+        let intent = Intent {
+            actor: at.actor,
+            agent: self.index,
+            epoch: at.epoch,
+            step: at.step,
+            policy_version,
+            n_envs: n_envs as u16,
+            msg_dim: p as u16,
+            present,
+            rows,
+            greedy_actions: actions,
+        };
+        let bytes = proto::encode(&intent)?;
+        self.publisher
+            .put(bytes)
+            .wait()
+            .map_err(|e| Error::Bus { what: "publishing an intent", message: e.to_string() })?;
+        self.sent += 1;
+        Ok(())
+    }
+}
+
+/// Counters of the A2A exchange.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct InboxCounters {
+    /// Intents received for a step already finished (arrived after the deadline).
+    pub late: u64,
+    /// (step, sender) intents that had not arrived by the deadline.
+    pub missing: u64,
+    /// Payloads that failed to decode or validate.
+    pub decode_errors: u64,
+    /// Intents whose shapes did not fit this actor (wrong n_envs / msg_dim / agent index).
+    pub rejected: u64,
+}
+
+/// The intents of one step that arrived in time.
+pub struct Received {
+    /// `[n]`: sender j's intent arrived.
+    pub arrived: Vec<bool>,
+    /// Time spent waiting.
+    pub waited: Duration,
+}
+
+/// Subscribes to `comix/<run>/a2a/<actor>/*` and gathers each step's intents.
+pub struct Inbox {
+    subscriber: Subscriber<FifoChannelHandler<Sample>>,
+    pub counters: InboxCounters,
+}
+
+impl Inbox {
+    pub fn new(session: &zenoh::Session, run: &RunId, actor: u32) -> Result<Self, Error> {
+        let subscriber = session
+            .declare_subscriber(keys::a2a_actor(run, actor))
+            .with(FifoChannel::new(4096))
+            .wait()
+            .map_err(|e| Error::Bus { what: "declaring the intent subscriber", message: e.to_string() })?;
+        Ok(Self { subscriber, counters: InboxCounters::default() })
+    }
+
+    /// Wait until every sender in `expect` (`[n]`) has delivered its intent for `at`, or the
+    /// deadline passes. Fills `messages [E, n, P]` with the senders' rows (zeros otherwise).
+    pub fn collect(
+        &mut self,
+        at: StepId,
+        expect: &[bool],
+        n_envs: usize,
+        msg_dim: usize,
+        deadline: Duration,
+        messages: &mut [f32],
+    ) -> Received {
+        let n = expect.len();
+        let start = Instant::now();
+        let mut arrived = vec![false; n];
+        messages.fill(0.0);
+        let mut outstanding = expect.iter().filter(|&&x| x).count();
+        while outstanding > 0 {
+            let left = deadline.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                break;
+            }
+            let sample = match self.subscriber.recv_timeout(left) {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    warn!(error = %e, "intent subscriber closed");
+                    break;
+                }
+            };
+            let intent = match proto::decode::<Intent>(&sample.payload().to_bytes()) {
+                Ok(i) => i,
+                Err(e) => {
+                    self.counters.decode_errors += 1;
+                    warn!(key = %sample.key_expr(), error = %e, "dropped a bad intent");
+                    continue;
+                }
+            };
+            if intent.actor != at.actor || intent.epoch != at.epoch || intent.step < at.step {
+                self.counters.late += 1;
+                continue;
+            }
+            let j = usize::from(intent.agent);
+            if intent.step > at.step
+                || j >= n
+                || usize::from(intent.n_envs) != n_envs
+                || usize::from(intent.msg_dim) != msg_dim
+            {
+                self.counters.rejected += 1;
+                continue;
+            }
+            if arrived[j] {
+                continue;
+            }
+            arrived[j] = true;
+            if expect[j] {
+                outstanding -= 1;
+            }
+            for e in 0..n_envs {
+                if intent.present[e] {
+                    let dst = (e * n + j) * msg_dim;
+                    messages[dst..dst + msg_dim].copy_from_slice(&intent.rows[e * msg_dim..(e + 1) * msg_dim]);
+                }
+            }
+        }
+        self.counters.missing += expect.iter().zip(&arrived).filter(|&(&x, &a)| x && !a).count() as u64;
+        Received { arrived, waited: start.elapsed() }
+    }
+}

@@ -1,0 +1,36 @@
+//! # comix-actor — the actor process
+//!
+//! Hosts E environment instances and their decentralised CoMix agents on the Zenoh bus
+//! (ARCHITECTURE.md). Every step each [`agent::Agent`] publishes its [`proto::Intent`] on
+//! `comix/<run>/a2a/<actor>/<agent>`; the [`agent::Inbox`] gathers the peers' intents of that
+//! step from the bus under the step deadline (a late or missing one counts as "not listened
+//! to"); then the agents coordinate and act, and the actor streams [`proto::TransitionChunk`]s
+//! and [`proto::EpisodeStats`] to the learner, hot-swapping newer [`proto::Weights`] between
+//! steps. If the learner vanishes the actor waits, rejoins with a new epoch id and the latest
+//! weights, and never splices a sequence across the restart.
+//!
+//! Start reading at [`node::run`] (the process loop), then [`agent`] (the agent's boundary:
+//! observation rows in, intent out, peers' intents in, action out).
+
+pub mod agent;
+mod error;
+pub mod node;
+
+pub use error::Error;
+
+/// The role name this process declares on the bus (`comix/<run>/alive/actor/<id>`).
+pub const ROLE: &str = "actor";
+
+/// Open a Zenoh session from bus settings (the one place this crate configures Zenoh).
+pub fn open_session(settings: &proto::bus::SessionSettings) -> Result<zenoh::Session, Error> {
+    use zenoh::Wait;
+    let mut config = zenoh::Config::default();
+    for (key, value) in settings.json5_pairs() {
+        config
+            .insert_json5(key, &value)
+            .map_err(|e| Error::Bus { what: "configuring the session", message: format!("{key} = {value}: {e}") })?;
+    }
+    zenoh::open(config)
+        .wait()
+        .map_err(|e| Error::Bus { what: "opening the session", message: e.to_string() })
+}

@@ -1,0 +1,241 @@
+//! Acting and learning cost: `cargo bench -p comix --bench learn`.
+//!
+//! * `act/switch_e8`: one batched acting step (`self_step` + `coordinate`, Gumbel noise) of
+//!   E = 8 Switch envs (n = 4, d = 5, h = hc = 128). Target ≤ ~100 µs.
+//! * `act/pp4_e8`: the same for Predator-Prey-4 sizes (d = 149, h = hc = 256, LayerNorm).
+//! * `update/switch_32x2`: one `Learner::update`, B = 32 chunks × C = 2 (Switch). Target ≤ ~40 ms.
+//! * `update/pp4_16x10`: B = 16 × C = 10 with Predator-Prey-4 sizes.
+//!
+//! Batches are acted by the initial policy on random observations (every agent alive), so the
+//! Coordinator's masks and the messages are realistic; the same batch is reused every update.
+
+use std::hint::black_box;
+
+use comix::config::{AgentConfig, Config};
+use comix::env::EnvInfo;
+use comix::learn::{Batch, Learner};
+use comix::model::{Policy, RecurrentState};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+struct Preset {
+    name: &'static str,
+    info: EnvInfo,
+    agent: AgentConfig,
+}
+
+fn switch() -> Preset {
+    Preset {
+        name: "switch",
+        info: EnvInfo {
+            n_agents: 4,
+            n_actions: 5,
+            obs_dim: 5,
+            state_dim: 20,
+            episode_limit: 250,
+        },
+        agent: AgentConfig {
+            hidden: 128,
+            coord_hidden: 128,
+            mixer_hidden: 16,
+            ..AgentConfig::default()
+        },
+    }
+}
+
+fn pp4() -> Preset {
+    Preset {
+        name: "pp4",
+        info: EnvInfo {
+            n_agents: 4,
+            n_actions: 5,
+            obs_dim: 149,
+            state_dim: 4 * 149,
+            episode_limit: 500,
+        },
+        agent: AgentConfig {
+            hidden: 256,
+            coord_hidden: 256,
+            mixer_hidden: 16,
+            layer_norm: true,
+            ..AgentConfig::default()
+        },
+    }
+}
+
+fn gumbel(rng: &mut Xoshiro256PlusPlus, len: usize) -> Vec<f32> {
+    (0..len)
+        .map(|_| {
+            let u: f32 = rng.random_range(f32::EPSILON..1.0);
+            -(-u.ln()).ln()
+        })
+        .collect()
+}
+
+fn present(rows: usize, n: usize) -> Vec<bool> {
+    (0..rows * n * n).map(|k| (k / n) % n != k % n).collect()
+}
+
+/// `b` chunks of `c` steps acted by `policy` on random observations.
+fn acted_batch(policy: &Policy, info: &EnvInfo, b: usize, c: usize) -> Batch {
+    let (n, d) = (info.n_agents, info.obs_dim);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+    let mut state = RecurrentState::zeros(b, n, policy.hidden_len());
+    let mut obs_steps = Vec::new();
+    let (mut actions, mut messages, mut listen) = (Vec::new(), Vec::new(), Vec::new());
+    let hidden_start = state.as_slice().to_vec();
+    for t in 0..=c {
+        let obs: Vec<f32> = (0..b * n * d).map(|_| rng.random_range(0.0..1.0)).collect();
+        obs_steps.push(obs.clone());
+        if t == c {
+            break;
+        }
+        let own = policy.self_step(&obs, &mut state);
+        let noise = gumbel(&mut rng, b * n * n * 2);
+        let acted = policy.coordinate(
+            &own,
+            own.messages(),
+            &present(b, n),
+            &mut state,
+            Some(&noise),
+        );
+        actions.push(acted.greedy().to_vec());
+        messages.push(own.messages().to_vec());
+        listen.push(acted.listen().to_vec());
+    }
+    let p = policy.msg_dim();
+    let mut batch = Batch {
+        b,
+        c,
+        obs: Vec::new(),
+        actions: Vec::new(),
+        rewards: (0..b * c * n).map(|_| rng.random_range(0.0..1.0)).collect(),
+        alive: vec![1.0; b * (c + 1) * n],
+        terminated: vec![0.0; b * c],
+        valid: vec![1.0; b * c],
+        messages: Vec::new(),
+        listen: Vec::new(),
+        hidden0: hidden_start,
+    };
+    // Acting is [t][row, …]; the batch is [row][t, …].
+    for row in 0..b {
+        for obs in &obs_steps {
+            batch
+                .obs
+                .extend_from_slice(&obs[row * n * d..(row + 1) * n * d]);
+        }
+        for t in 0..c {
+            batch
+                .actions
+                .extend(actions[t][row * n..(row + 1) * n].iter().map(|&a| a as i64));
+            batch
+                .messages
+                .extend_from_slice(&messages[t][row * n * p..(row + 1) * n * p]);
+            batch.listen.extend(
+                listen[t][row * n * n..(row + 1) * n * n]
+                    .iter()
+                    .map(|&l| f32::from(u8::from(l))),
+            );
+        }
+    }
+    batch
+}
+
+fn bench_act(c: &mut Criterion, preset: &Preset, rows: usize) {
+    let (n, d) = (preset.info.n_agents, preset.info.obs_dim);
+    let policy = Policy::new(&preset.agent, &preset.info, 1);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+    let obs: Vec<f32> = (0..rows * n * d)
+        .map(|_| rng.random_range(0.0..1.0))
+        .collect();
+    let noise = gumbel(&mut rng, rows * n * n * 2);
+    let present = present(rows, n);
+    let mut state = RecurrentState::zeros(rows, n, policy.hidden_len());
+    let mut group = c.benchmark_group("act");
+    group.throughput(Throughput::Elements(rows as u64));
+    group.bench_function(format!("{}_e{rows}", preset.name), |b| {
+        b.iter(|| {
+            let own = policy.self_step(black_box(&obs), &mut state);
+            let acted = policy.coordinate(&own, own.messages(), &present, &mut state, Some(&noise));
+            black_box(acted.q()[0])
+        })
+    });
+    group.finish();
+}
+
+fn bench_update(c: &mut Criterion, preset: &Preset, b: usize, steps: usize) {
+    let mut cfg = Config {
+        agent: preset.agent.clone(),
+        ..Config::default()
+    };
+    cfg.train.batch_size = b;
+    cfg.train.chunk_len = steps;
+    let policy = Policy::new(&cfg.agent, &preset.info, cfg.seed);
+    let batch = acted_batch(&policy, &preset.info, b, steps);
+    let mut learner = Learner::new(&cfg, &preset.info);
+    learner.update(&batch).expect("warm-up update");
+    let mut group = c.benchmark_group("update");
+    group.sample_size(10);
+    group.bench_function(format!("{}_{b}x{steps}", preset.name), |bch| {
+        bch.iter(|| black_box(learner.update(&batch).expect("update").td_loss))
+    });
+    group.finish();
+}
+
+fn micro(c: &mut Criterion) {
+    use burn::tensor::{Tensor, TensorData};
+    let dev = comix::model::default_device();
+    let mk = |s: [usize; 3]| Tensor::<3>::from_data(TensorData::new(vec![0.1f32; s.iter().product()], s), &dev);
+    let mut g = c.benchmark_group("micro");
+    for (name, a, b) in [
+        ("ih_8x32x274x384", [8, 32, 274], [8, 274, 384]),
+        ("hh_8x8x128x384", [8, 8, 128], [8, 128, 384]),
+        ("gru_4x8x128x384", [4, 8, 128], [4, 128, 384]),
+        ("tiny_4x8x8x8", [4, 8, 8], [4, 8, 8]),
+    ] {
+        let (x, w) = (mk(a), mk(b));
+        g.bench_function(name, |bch| bch.iter(|| black_box(x.clone().matmul(w.clone()))));
+    }
+    let mk2 = |s: [usize; 2]| Tensor::<2>::from_data(TensorData::new(vec![0.1f32; s.iter().product()], s), &dev);
+    for (name, a, b) in [("peer2d_32x137x3072", [32, 137], [137, 3072]), ("big_256x256x256", [256, 256], [256, 256]), ("hh2d_8x128x384", [8, 128], [128, 384])] {
+        let (x, w) = (mk2(a), mk2(b));
+        g.bench_function(name, |bch| bch.iter(|| black_box(x.clone().matmul(w.clone()))));
+    }
+    let x = mk([8, 8, 384]);
+    g.bench_function("add_8x8x384", |bch| bch.iter(|| black_box(x.clone() + x.clone())));
+    g.bench_function("sigmoid_8x8x256", |bch| bch.iter(|| black_box(burn::tensor::activation::sigmoid(x.clone().narrow(2, 0, 256)))));
+    g.bench_function("download_8x8x384", |bch| bch.iter(|| black_box(x.clone().into_data())));
+    g.finish();
+    let p = switch();
+    let policy = Policy::new(&p.agent, &p.info, 1);
+    let obs = vec![0.5f32; 8 * 4 * 5];
+    let mut state = RecurrentState::zeros(8, 4, policy.hidden_len());
+    let present = present(8, 4);
+    let mut g = c.benchmark_group("phase");
+    g.bench_function("self_step", |bch| bch.iter(|| black_box(policy.self_step(&obs, &mut state).greedy()[0])));
+    let own = policy.self_step(&obs, &mut state);
+    g.bench_function("coordinate_argmax", |bch| bch.iter(|| black_box(policy.coordinate(&own, own.messages(), &present, &mut state, None).q()[0])));
+    let net = policy.net();
+    let coord = net.coord.as_ref().unwrap();
+    let own_t = mk([4, 8, 137]);
+    let table = mk([8, 4, 137]);
+    let pr = mk([4, 8, 4]);
+    let h0 = mk([4, 8, 256]);
+    g.bench_function("coordinator_forward", |bch| bch.iter(|| black_box(coord.forward(own_t.clone(), table.clone(), pr.clone(), h0.clone()).1.into_data())));
+    g.bench_function("intents", |bch| bch.iter(|| black_box(net.q.intents(table.clone()).unwrap().into_data())));
+    g.finish();
+}
+
+fn acting(c: &mut Criterion) {
+    bench_act(c, &switch(), 8);
+    bench_act(c, &pp4(), 8);
+}
+
+fn learning(c: &mut Criterion) {
+    bench_update(c, &switch(), 32, 2);
+    bench_update(c, &pp4(), 16, 10);
+}
+
+criterion_group!(benches, micro, acting, learning);
+criterion_main!(benches);

@@ -1,0 +1,582 @@
+//! Typed experiment configuration: TOML → serde structs with defaults (thesis values),
+//! `--set key=value` overrides, and one `validate()` that reports every problem at once.
+//!
+//! Layering: built-in defaults ← the file ← `--set` overrides, each later layer winning. Unknown
+//! keys and wrong types fail at load (`deny_unknown_fields`, enums for every choice), so a typo
+//! never silently becomes a default. [`Config::load`] is the entry point.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::Error;
+use crate::env::EnvConfig;
+
+/// The whole experiment: one file under `configs/` resolves to exactly this.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Run name: results go to `runs/<name>/`; also the Zenoh run id (`comix/<name>/…`).
+    pub name: String,
+    /// Master seed: env seeds, network initialisation, exploration and replay sampling derive from it.
+    pub seed: u64,
+    pub env: EnvConfig,
+    pub agent: AgentConfig,
+    pub train: TrainConfig,
+    pub eval: EvalConfig,
+    pub cluster: ClusterConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            name: "switch".into(),
+            seed: 0,
+            env: EnvConfig::default(),
+            agent: AgentConfig::default(),
+            train: TrainConfig::default(),
+            eval: EvalConfig::default(),
+            cluster: ClusterConfig::default(),
+        }
+    }
+}
+
+/// How an agent's self value and coordinated value are combined (SPEC §2.5).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Combine {
+    /// Thesis eq. 3.1: `Q_i = Q_self_i + head2_i(GRU2_i(mean intents, h'_i))`.
+    Additive,
+    /// Release §2.5: `Q_i = Q_self_i ⊙ (1 + σ(F_i([h'_i, mean intents])))`.
+    Gated,
+}
+
+/// How the Coordinator's two logits become a listen/ignore decision while training.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CoordSampling {
+    /// Thesis §3.2.2: hard Gumbel-softmax sample.
+    Gumbel,
+    /// Release: deterministic argmax (always used in evaluation).
+    Argmax,
+}
+
+/// Action exploration while training (SPEC §2.6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Exploration {
+    /// Thesis: ε-greedy, ε linear from `eps_start` to `eps_end` over `eps_anneal_frac` of the budget.
+    EpsilonGreedy,
+    /// Release: sample softmax(Q / τ), τ = `boltzmann_tau`.
+    Boltzmann,
+}
+
+/// The CoMix agent network and its acting behaviour (SPEC §2, REFERENCE §2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AgentConfig {
+    /// h: feature size = GRU size = intent size (Switch 128, Predator-Prey 256).
+    pub hidden: usize,
+    /// hc: Coordinator GRU size per direction.
+    pub coord_hidden: usize,
+    /// hm: QMIX mixer embedding size.
+    pub mixer_hidden: usize,
+    /// Feature-extractor depth: 2 = d→2h→h (release hs=1), 3 = d→4h→2h→h (hs=0).
+    pub fe_layers: usize,
+    /// LayerNorm in the Q networks and the Coordinator (Predator-Prey: on).
+    pub layer_norm: bool,
+    pub combine: Combine,
+    /// `false` = the "no comm" ablation: Q_i = Q_self_i, no Coordinator.
+    pub comm: bool,
+    pub coord_sampling: CoordSampling,
+    /// Gumbel-softmax temperature.
+    pub gumbel_tau: f32,
+    pub exploration: Exploration,
+    pub eps_start: f32,
+    pub eps_end: f32,
+    /// Fraction of the training budget (env steps) over which ε anneals.
+    pub eps_anneal_frac: f32,
+    /// Boltzmann temperature while training.
+    pub boltzmann_tau: f32,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        Self {
+            hidden: 128,
+            coord_hidden: 128,
+            mixer_hidden: 16,
+            fe_layers: 2,
+            layer_norm: false,
+            combine: Combine::Additive,
+            comm: true,
+            coord_sampling: CoordSampling::Gumbel,
+            gumbel_tau: 1.0,
+            exploration: Exploration::EpsilonGreedy,
+            eps_start: 0.9,
+            eps_end: 0.05,
+            eps_anneal_frac: 0.6,
+            boltzmann_tau: 1.0,
+        }
+    }
+}
+
+/// TD loss on `Q_tot − y` (SPEC §3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TdLoss {
+    /// Thesis eq. 3.7.
+    L1,
+    /// Release.
+    Mse,
+    Huber,
+}
+
+/// How target networks follow the online networks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetUpdate {
+    /// Thesis: θ' ← τθ + (1−τ)θ' after every update.
+    Soft,
+    /// Release: hard copy every `hard_target_every` updates.
+    Hard,
+}
+
+/// Optimiser of the Q networks and mixer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Optimizer {
+    /// Thesis: Adam (L2-style weight decay).
+    Adam,
+    /// Release: RMSprop, α = 0.97, ε = 1e-8.
+    RmsProp,
+}
+
+/// Coordinator loss variants (thesis eq. 3.8 and §3.6 of the reference).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CoordLoss {
+    /// Flip each decision (i,k) alone (the recommended opt-out refinement).
+    Optout,
+    /// One alternative: the whole mask inverted.
+    Inverse,
+    /// One alternative: listen to everybody.
+    True,
+}
+
+/// Training: losses, optimisers, replay and schedule (SPEC §3).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Training budget in environment steps (all env instances together).
+    pub env_steps: u64,
+    /// E: environment instances stepped together (batched inference).
+    pub n_envs: usize,
+    pub gamma: f32,
+    /// Double Q (thesis "as in standard DDQN"); `false` = target's own max (release).
+    pub double_q: bool,
+    pub loss: TdLoss,
+    pub huber_delta: f32,
+    /// Weight of the TD loss; per-step weight is `lambda_q / chunk_len` (release 10, thesis 1).
+    pub lambda_q: f32,
+    pub target_update: TargetUpdate,
+    pub target_tau: f32,
+    /// Hard copy interval in updates (only with `target_update = "hard"`).
+    pub hard_target_every: u64,
+    pub optimizer: Optimizer,
+    pub lr_q: f64,
+    pub weight_decay: f32,
+    /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
+    pub grad_clip: f32,
+    pub lr_coord: f64,
+    pub coord_loss: CoordLoss,
+    /// Weight each agent's gain by w̄_i from the target mixer (`false` = "no weights" ablation).
+    pub coord_weights: bool,
+    /// C: steps per replayed sequence chunk.
+    pub chunk_len: usize,
+    /// B: chunks per update.
+    pub batch_size: usize,
+    /// Replay capacity in environment steps.
+    pub buffer_capacity: usize,
+    /// No updates before the buffer holds this many environment steps.
+    pub warmup_steps: usize,
+    /// Updates per environment step (0.02 = one update per 50 env steps).
+    pub replay_ratio: f64,
+    /// Store the recurrent state at each chunk's start (R2D2); `false` = zeros (release).
+    pub stored_state: bool,
+    /// Burn-in steps at the start of a chunk (no loss on them).
+    pub burn_in: usize,
+    /// Log metrics every this many updates.
+    pub log_every: u64,
+    /// Write a checkpoint every this many updates (and at the end / on Ctrl-C).
+    pub checkpoint_every: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            env_steps: 1_000_000,
+            n_envs: 8,
+            gamma: 0.99,
+            double_q: true,
+            loss: TdLoss::L1,
+            huber_delta: 1.0,
+            lambda_q: 1.0,
+            target_update: TargetUpdate::Soft,
+            target_tau: 0.005,
+            hard_target_every: 200,
+            optimizer: Optimizer::Adam,
+            lr_q: 7e-4,
+            weight_decay: 1e-4,
+            grad_clip: 10.0,
+            lr_coord: 8e-5,
+            coord_loss: CoordLoss::Optout,
+            coord_weights: true,
+            chunk_len: 2,
+            batch_size: 32,
+            buffer_capacity: 20_000,
+            warmup_steps: 1_000,
+            replay_ratio: 0.02,
+            stored_state: true,
+            burn_in: 0,
+            log_every: 50,
+            checkpoint_every: 2_000,
+        }
+    }
+}
+
+/// Greedy evaluation during and after training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Evaluate every this many training episodes (0 = only at the end).
+    pub every_episodes: u64,
+    pub episodes: usize,
+    /// ε during evaluation (0 = greedy).
+    pub epsilon: f32,
+    /// Env seeds for evaluation are derived from `seed + seed_offset`, apart from training's.
+    pub seed_offset: u64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            every_episodes: 200,
+            episodes: 100,
+            epsilon: 0.0,
+            seed_offset: 1_000_003,
+        }
+    }
+}
+
+/// Distributed mode: the bus, deadlines and the learner's bookkeeping (ARCHITECTURE.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClusterConfig {
+    /// How long an agent waits for its peers' intents of a step, in milliseconds.
+    pub step_deadline_ms: u64,
+    /// The learner drops chunks produced by a policy older than this many versions.
+    pub max_policy_lag: u64,
+    /// Publish weights every this many updates.
+    pub weights_every: u64,
+    /// Learner listen endpoint for the local cluster.
+    pub learner_endpoint: String,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        Self {
+            step_deadline_ms: 50,
+            max_policy_lag: 50,
+            weights_every: 10,
+            learner_endpoint: "tcp/127.0.0.1:7447".into(),
+        }
+    }
+}
+
+impl Config {
+    /// Load `path`, apply `--set key=value` overrides, validate. Every problem is reported
+    /// together in one [`Error`], naming the file and the key.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, Error> {
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path, overrides)
+    }
+
+    /// Parse TOML text (as if read from `origin`), apply overrides, validate.
+    pub fn from_toml_str(text: &str, origin: &Path, overrides: &[String]) -> Result<Self, Error> {
+        let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| Error::Parse {
+            path: origin.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        let mut problems = Vec::new();
+        for ov in overrides {
+            if let Err(p) = apply_override(&mut table, ov) {
+                problems.push(p);
+            }
+        }
+        if !problems.is_empty() {
+            return Err(Error::Invalid {
+                path: origin.to_path_buf(),
+                problems,
+            });
+        }
+        let cfg: Config = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| Error::Parse {
+                path: origin.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        let problems = cfg.validate();
+        if problems.is_empty() {
+            Ok(cfg)
+        } else {
+            Err(Error::Invalid {
+                path: origin.to_path_buf(),
+                problems,
+            })
+        }
+    }
+
+    /// Every problem of the resolved config, each naming its key; empty = valid.
+    pub fn validate(&self) -> Vec<String> {
+        let mut p = self.env.validate();
+        let mut check = |ok: bool, msg: String| {
+            if !ok {
+                p.push(msg);
+            }
+        };
+        check(
+            !self.name.is_empty()
+                && self.name.len() <= 64
+                && self
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_'),
+            format!(
+                "name: must be 1..=64 characters of [A-Za-z0-9_-], got {:?}",
+                self.name
+            ),
+        );
+        let a = &self.agent;
+        check(
+            (1..=4096).contains(&a.hidden),
+            format!("agent.hidden: must be in 1..=4096, got {}", a.hidden),
+        );
+        check(
+            (1..=4096).contains(&a.coord_hidden),
+            format!(
+                "agent.coord_hidden: must be in 1..=4096, got {}",
+                a.coord_hidden
+            ),
+        );
+        check(
+            (1..=1024).contains(&a.mixer_hidden),
+            format!(
+                "agent.mixer_hidden: must be in 1..=1024, got {}",
+                a.mixer_hidden
+            ),
+        );
+        check(
+            matches!(a.fe_layers, 2 | 3),
+            format!("agent.fe_layers: must be 2 or 3, got {}", a.fe_layers),
+        );
+        check(
+            a.gumbel_tau > 0.0,
+            format!("agent.gumbel_tau: must be > 0, got {}", a.gumbel_tau),
+        );
+        check(
+            (0.0..=1.0).contains(&a.eps_start) && (0.0..=1.0).contains(&a.eps_end),
+            format!(
+                "agent.eps_start/eps_end: must be in [0, 1], got {} / {}",
+                a.eps_start, a.eps_end
+            ),
+        );
+        check(
+            (0.0..=1.0).contains(&a.eps_anneal_frac),
+            format!(
+                "agent.eps_anneal_frac: must be in [0, 1], got {}",
+                a.eps_anneal_frac
+            ),
+        );
+        check(
+            a.boltzmann_tau > 0.0,
+            format!("agent.boltzmann_tau: must be > 0, got {}", a.boltzmann_tau),
+        );
+        let t = &self.train;
+        check(t.env_steps >= 1, "train.env_steps: must be ≥ 1".into());
+        check(
+            (1..=4096).contains(&t.n_envs),
+            format!("train.n_envs: must be in 1..=4096, got {}", t.n_envs),
+        );
+        check(
+            (0.0..=1.0).contains(&t.gamma),
+            format!("train.gamma: must be in [0, 1], got {}", t.gamma),
+        );
+        check(
+            t.huber_delta > 0.0,
+            format!("train.huber_delta: must be > 0, got {}", t.huber_delta),
+        );
+        check(
+            t.lambda_q > 0.0,
+            format!("train.lambda_q: must be > 0, got {}", t.lambda_q),
+        );
+        check(
+            t.target_tau > 0.0 && t.target_tau <= 1.0,
+            format!("train.target_tau: must be in (0, 1], got {}", t.target_tau),
+        );
+        check(
+            t.hard_target_every >= 1,
+            "train.hard_target_every: must be ≥ 1".into(),
+        );
+        check(
+            t.lr_q > 0.0 && t.lr_q < 1.0,
+            format!("train.lr_q: must be in (0, 1), got {}", t.lr_q),
+        );
+        check(
+            t.lr_coord >= 0.0 && t.lr_coord < 1.0,
+            format!("train.lr_coord: must be in [0, 1), got {}", t.lr_coord),
+        );
+        check(
+            t.weight_decay >= 0.0,
+            format!("train.weight_decay: must be ≥ 0, got {}", t.weight_decay),
+        );
+        check(
+            t.grad_clip > 0.0,
+            format!("train.grad_clip: must be > 0, got {}", t.grad_clip),
+        );
+        check(
+            (1..=1000).contains(&t.chunk_len),
+            format!("train.chunk_len: must be in 1..=1000, got {}", t.chunk_len),
+        );
+        check(
+            t.burn_in < t.chunk_len,
+            format!(
+                "train.burn_in: must be < chunk_len ({}), got {}",
+                t.chunk_len, t.burn_in
+            ),
+        );
+        check(
+            (1..=4096).contains(&t.batch_size),
+            format!(
+                "train.batch_size: must be in 1..=4096, got {}",
+                t.batch_size
+            ),
+        );
+        check(
+            t.buffer_capacity >= t.chunk_len * t.batch_size,
+            format!(
+                "train.buffer_capacity: must hold at least batch_size × chunk_len = {} steps, got {}",
+                t.chunk_len * t.batch_size,
+                t.buffer_capacity
+            ),
+        );
+        check(
+            t.warmup_steps <= t.buffer_capacity,
+            format!(
+                "train.warmup_steps: must be ≤ buffer_capacity ({}), got {}",
+                t.buffer_capacity, t.warmup_steps
+            ),
+        );
+        check(
+            t.replay_ratio > 0.0 && t.replay_ratio <= 100.0,
+            format!(
+                "train.replay_ratio: must be in (0, 100], got {}",
+                t.replay_ratio
+            ),
+        );
+        check(t.log_every >= 1, "train.log_every: must be ≥ 1".into());
+        check(
+            t.checkpoint_every >= 1,
+            "train.checkpoint_every: must be ≥ 1".into(),
+        );
+        check(
+            (1..=100_000).contains(&self.eval.episodes),
+            format!(
+                "eval.episodes: must be in 1..=100000, got {}",
+                self.eval.episodes
+            ),
+        );
+        check(
+            (0.0..=1.0).contains(&self.eval.epsilon),
+            format!("eval.epsilon: must be in [0, 1], got {}", self.eval.epsilon),
+        );
+        let c = &self.cluster;
+        check(
+            (1..=60_000).contains(&c.step_deadline_ms),
+            format!(
+                "cluster.step_deadline_ms: must be in 1..=60000, got {}",
+                c.step_deadline_ms
+            ),
+        );
+        check(
+            c.weights_every >= 1,
+            "cluster.weights_every: must be ≥ 1".into(),
+        );
+        check(
+            c.max_policy_lag >= 1,
+            "cluster.max_policy_lag: must be ≥ 1".into(),
+        );
+        check(
+            c.learner_endpoint.starts_with("tcp/"),
+            format!(
+                "cluster.learner_endpoint: must be a Zenoh TCP endpoint like tcp/127.0.0.1:7447, got {:?}",
+                c.learner_endpoint
+            ),
+        );
+        p
+    }
+
+    /// The resolved config as TOML (what `comix config show` prints and runs save).
+    pub fn to_toml(&self) -> String {
+        // Serialising plain structs of numbers, strings and enums cannot fail.
+        toml::to_string_pretty(self)
+            .unwrap_or_else(|e| format!("# could not serialise config: {e}\n"))
+    }
+
+    /// Where this run writes its results.
+    pub fn run_dir(&self, root: &Path) -> PathBuf {
+        root.join(&self.name)
+    }
+}
+
+/// Apply one `key.path=value` override to the raw table. The value is parsed as a TOML value
+/// (`3`, `0.5`, `true`, `"gated"`, `[1, 2]`); a bare word that is not valid TOML is taken as a string.
+fn apply_override(table: &mut toml::Table, ov: &str) -> Result<(), String> {
+    let (key, raw) = ov
+        .split_once('=')
+        .ok_or_else(|| format!("--set {ov:?}: expected key=value"))?;
+    let key = key.trim();
+    let raw = raw.trim();
+    if key.is_empty() {
+        return Err(format!("--set {ov:?}: empty key"));
+    }
+    let value = parse_value(raw);
+    let parts: Vec<&str> = key.split('.').collect();
+    let (last, parents) = parts
+        .split_last()
+        .ok_or_else(|| format!("--set {ov:?}: empty key"))?;
+    let mut cur = table;
+    for part in parents {
+        let entry = cur
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = entry
+            .as_table_mut()
+            .ok_or_else(|| format!("--set {key}: `{part}` is not a table"))?;
+    }
+    cur.insert(last.to_string(), value);
+    Ok(())
+}
+
+fn parse_value(raw: &str) -> toml::Value {
+    let doc = format!("v = {raw}");
+    match doc.parse::<toml::Table>() {
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(raw.to_string())),
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}

@@ -1,0 +1,136 @@
+//! Exploration (SPEC §2.6): ε-greedy with a linear schedule (thesis) or Boltzmann sampling
+//! (release), applied to the final Q values of every alive agent. Done agents always stay.
+
+use rand::Rng;
+
+use crate::config::{AgentConfig, Exploration};
+
+/// The "stay" action, executed (and stored) for agents that are done.
+pub const STAY: usize = 4;
+
+/// ε after `env_steps` of a `budget`: linear from `eps_start` to `eps_end` over
+/// `eps_anneal_frac · budget` steps, then constant.
+pub fn epsilon(agent: &AgentConfig, env_steps: u64, budget: u64) -> f32 {
+    let anneal = (agent.eps_anneal_frac as f64 * budget as f64).max(1.0);
+    let frac = (env_steps as f64 / anneal).min(1.0) as f32;
+    agent.eps_start + (agent.eps_end - agent.eps_start) * frac
+}
+
+/// How actions are drawn from Q for one call.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ActionSelection {
+    /// Argmax (first index on ties).
+    Greedy,
+    /// Uniform random action with probability ε, else greedy.
+    EpsilonGreedy(f32),
+    /// Sample softmax(Q / τ).
+    Boltzmann(f32),
+}
+
+impl ActionSelection {
+    /// The training-time selection for the current schedule position.
+    pub fn training(agent: &AgentConfig, env_steps: u64, budget: u64) -> Self {
+        match agent.exploration {
+            Exploration::EpsilonGreedy => Self::EpsilonGreedy(epsilon(agent, env_steps, budget)),
+            Exploration::Boltzmann => Self::Boltzmann(agent.boltzmann_tau),
+        }
+    }
+}
+
+/// Index of the largest value, first on ties.
+pub fn argmax(q: &[f32]) -> usize {
+    let mut best = 0;
+    for (a, &v) in q.iter().enumerate() {
+        if v > q[best] {
+            best = a;
+        }
+    }
+    best
+}
+
+/// Choose actions for every (row, agent): `q` is [rows, A], `alive` [rows]; writes `out` [rows].
+pub fn select_actions<R: Rng>(
+    q: &[f32],
+    n_actions: usize,
+    alive: &[bool],
+    how: ActionSelection,
+    rng: &mut R,
+    out: &mut [usize],
+) {
+    for (row, (slot, &is_alive)) in out.iter_mut().zip(alive).enumerate() {
+        let qa = &q[row * n_actions..(row + 1) * n_actions];
+        *slot = if !is_alive {
+            STAY
+        } else {
+            match how {
+                ActionSelection::Greedy => argmax(qa),
+                ActionSelection::EpsilonGreedy(eps) => {
+                    if rng.random::<f32>() < eps {
+                        rng.random_range(0..n_actions)
+                    } else {
+                        argmax(qa)
+                    }
+                }
+                ActionSelection::Boltzmann(tau) => boltzmann(qa, tau, rng),
+            }
+        };
+    }
+}
+
+fn boltzmann<R: Rng>(q: &[f32], tau: f32, rng: &mut R) -> usize {
+    let max = q.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let total: f32 = q.iter().map(|&v| ((v - max) / tau).exp()).sum();
+    let mut u = rng.random::<f32>() * total;
+    for (a, &v) in q.iter().enumerate() {
+        u -= ((v - max) / tau).exp();
+        if u <= 0.0 {
+            return a;
+        }
+    }
+    q.len() - 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    #[test]
+    fn epsilon_anneals_linearly_over_sixty_percent() {
+        let a = AgentConfig::default();
+        assert_eq!(epsilon(&a, 0, 1000), 0.9);
+        assert!((epsilon(&a, 300, 1000) - 0.475).abs() < 1e-6);
+        assert!((epsilon(&a, 600, 1000) - 0.05).abs() < 1e-6);
+        assert!((epsilon(&a, 900, 1000) - 0.05).abs() < 1e-6);
+    }
+
+    #[test]
+    fn done_agents_stay_and_greedy_takes_first_max() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(0);
+        let q = [0.0, 3.0, 3.0, 1.0, 0.0, 9.0, 0.0, 0.0, 0.0, 0.0];
+        let mut out = [0; 2];
+        select_actions(&q, 5, &[true, false], ActionSelection::Greedy, &mut rng, &mut out);
+        assert_eq!(out, [1, STAY]);
+    }
+
+    #[test]
+    fn epsilon_one_is_uniform_and_boltzmann_prefers_high_q() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+        let q = [0.0, 0.0, 0.0, 0.0, 5.0];
+        let mut counts = [0usize; 5];
+        let mut out = [0];
+        for _ in 0..5000 {
+            select_actions(&q, 5, &[true], ActionSelection::EpsilonGreedy(1.0), &mut rng, &mut out);
+            counts[out[0]] += 1;
+        }
+        assert!(counts.iter().all(|&c| (800..1200).contains(&c)), "{counts:?}");
+        let mut high = 0;
+        for _ in 0..2000 {
+            select_actions(&q, 5, &[true], ActionSelection::Boltzmann(1.0), &mut rng, &mut out);
+            high += usize::from(out[0] == 4);
+        }
+        // softmax([0,0,0,0,5]) puts e^5/(4+e^5) ≈ 0.974 on action 4.
+        assert!((1900..2000).contains(&high), "{high}");
+    }
+}

@@ -1,0 +1,250 @@
+//! The replay batch the learner consumes, its shape checks, and its layout on the device.
+
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use crate::Error;
+use crate::model::NetDims;
+
+/// B chunks of C steps each, all agents, laid out row-major. A chunk never spans two episodes;
+/// steps after its episode's end are padding with `valid = 0`.
+///
+/// Bootstrapping on truncation: the step whose `obs[t+1]` is the final observation of a
+/// time-limit end is not `terminated`, so it bootstraps from `obs[t+1]`. If the chunk marks
+/// every agent dead after such a step (the env reports everyone done at the horizon), the
+/// learner bootstraps with the agents that were alive before it (the horizon ends the episode,
+/// it does not kill the agents).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Batch {
+    pub b: usize,
+    pub c: usize,
+    /// `[B, C+1, n, d]`: index t+1 = the observation after step t (for the episode's last step
+    /// the final observation, used only to bootstrap a truncation).
+    pub obs: Vec<f32>,
+    /// `[B, C, n]` executed actions.
+    pub actions: Vec<i64>,
+    /// `[B, C, n]` per-agent rewards (summed into the team reward).
+    pub rewards: Vec<f32>,
+    /// `[B, C+1, n]` 1 = agent alive before step t (index C = after the last step).
+    pub alive: Vec<f32>,
+    /// `[B, C]` 1 = true terminal at step t (no bootstrap); truncation is not terminal.
+    pub terminated: Vec<f32>,
+    /// `[B, C]` 1 = real step, 0 = padding after the episode's end.
+    pub valid: Vec<f32>,
+    /// `[B, C, n, P]` messages as sent when acting (zeros for absent).
+    pub messages: Vec<f32>,
+    /// `[B, C, n, n]` the mask c_ij used when acting (0 for peers that did not arrive).
+    pub listen: Vec<f32>,
+    /// `[B, n, hidden_len]` recurrent state at each chunk's start (zeros without stored state).
+    pub hidden0: Vec<f32>,
+}
+
+impl Batch {
+    /// Every array's length against `[B, C, …]` and the network sizes; actions in range.
+    pub fn check(&self, dims: &NetDims) -> Result<(), Error> {
+        let (b, c, n) = (self.b, self.c, dims.n_agents);
+        let want = [
+            ("obs", self.obs.len(), b * (c + 1) * n * dims.obs_dim),
+            ("actions", self.actions.len(), b * c * n),
+            ("rewards", self.rewards.len(), b * c * n),
+            ("alive", self.alive.len(), b * (c + 1) * n),
+            ("terminated", self.terminated.len(), b * c),
+            ("valid", self.valid.len(), b * c),
+            ("messages", self.messages.len(), b * c * n * dims.msg_dim()),
+            ("listen", self.listen.len(), b * c * n * n),
+            ("hidden0", self.hidden0.len(), b * n * dims.hidden_len()),
+        ];
+        if b == 0 || c == 0 {
+            return Err(Error::Shape {
+                what: "batch".into(),
+                message: format!("B = {b}, C = {c}: both must be ≥ 1"),
+            });
+        }
+        for (what, got, expected) in want {
+            if got != expected {
+                return Err(Error::Shape {
+                    what: format!("batch.{what}"),
+                    message: format!(
+                        "{got} values, expected {expected} (B = {b}, C = {c}, n = {n})"
+                    ),
+                });
+            }
+        }
+        if let Some(a) = self
+            .actions
+            .iter()
+            .find(|&&a| a < 0 || a >= dims.n_actions as i64)
+        {
+            return Err(Error::Shape {
+                what: "batch.actions".into(),
+                message: format!("action {a} outside 0..{}", dims.n_actions),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The batch on the (plain) device, in the learner's layout: agent-major `[n, rows, …]` with
+/// rows time-major, `row = t·B + b`; `R = C·B` rows for steps 0..C−1 and `(C+1)·B` where the
+/// step after the last is included.
+pub(crate) struct Inputs {
+    pub b: usize,
+    pub c: usize,
+    /// `[(C+1)·B, n, d]`
+    pub obs: Tensor<3>,
+    /// `[(C+1)·B, S]`: mixer states s_t (concatenated observations)
+    pub states: Tensor<2>,
+    /// `[n, R, 1]`
+    pub actions: Tensor<3, Int>,
+    /// `[R]` Σ_i r_{t,i}
+    pub team_reward: Tensor<1>,
+    /// `[R]` 1 − terminated
+    pub not_terminal: Tensor<1>,
+    /// `[R]` valid and past burn-in: the steps that carry loss
+    pub step_mask: Tensor<1>,
+    /// Σ step_mask (> 0)
+    pub mask_sum: f32,
+    /// `[n, (C+1)·B, 1]` alive (with the truncation rule of [`Batch`])
+    pub alive: Tensor<3>,
+    /// `[n, (C+1)·B, n]` 1 = i ≠ j and both alive: the peers in i's Coordinator sequence
+    pub present: Tensor<3>,
+    /// `[R, n, P]` stored message tables
+    pub table: Tensor<3>,
+    /// `[n, R, P]` each receiver's own stored plan
+    pub own: Tensor<3>,
+    /// `[n, R, n]` stored masks
+    pub listen: Tensor<3>,
+    /// `[n, B, h]` GRU state at chunk start
+    pub h0: Tensor<3>,
+    /// `[n, B, 2hc]` Coordinator state at chunk start (`None` without comm)
+    pub hc0: Option<Tensor<3>>,
+}
+
+impl Inputs {
+    pub(crate) fn new(
+        batch: &Batch,
+        dims: &NetDims,
+        burn_in: usize,
+        device: &Device,
+    ) -> Result<Self, Error> {
+        batch.check(dims)?;
+        let (b, c, n, d) = (batch.b, batch.c, dims.n_agents, dims.obs_dim);
+        let (p, h, hc, len) = (
+            dims.msg_dim(),
+            dims.hidden,
+            dims.coord_hidden,
+            dims.hidden_len(),
+        );
+        let rows = c * b;
+        let rows1 = (c + 1) * b;
+
+        // Time-major observations [(C+1)·B, n, d] (also the mixer states [(C+1)·B, n·d]).
+        let mut obs = Vec::with_capacity(batch.obs.len());
+        for t in 0..=c {
+            for bi in 0..b {
+                let at = (bi * (c + 1) + t) * n * d;
+                obs.extend_from_slice(&batch.obs[at..at + n * d]);
+            }
+        }
+
+        // Alive with the truncation rule, then agent-major [n, (C+1)·B].
+        let mut alive = batch.alive.clone(); // [B, C+1, n]
+        for bi in 0..b {
+            for t in 0..c {
+                let s = bi * c + t;
+                let next = (bi * (c + 1) + t + 1) * n;
+                let none_left = alive[next..next + n].iter().all(|&v| v == 0.0);
+                if batch.valid[s] > 0.0 && batch.terminated[s] == 0.0 && none_left {
+                    let now = (bi * (c + 1) + t) * n;
+                    let before: Vec<f32> = alive[now..now + n].to_vec();
+                    alive[next..next + n].copy_from_slice(&before);
+                }
+            }
+        }
+        let mut alive_am = vec![0.0f32; n * rows1];
+        let mut present = vec![0.0f32; n * rows1 * n];
+        for t in 0..=c {
+            for bi in 0..b {
+                let r = t * b + bi;
+                let a = &alive[(bi * (c + 1) + t) * n..(bi * (c + 1) + t + 1) * n];
+                for i in 0..n {
+                    alive_am[i * rows1 + r] = a[i];
+                    for j in 0..n {
+                        if i != j && a[i] > 0.0 && a[j] > 0.0 {
+                            present[(i * rows1 + r) * n + j] = 1.0;
+                        }
+                    }
+                }
+            }
+        }
+
+        // Per step t < C: actions, team reward, flags, messages, masks.
+        let mut actions = vec![0i64; n * rows];
+        let mut team_reward = vec![0.0f32; rows];
+        let mut not_terminal = vec![0.0f32; rows];
+        let mut step_mask = vec![0.0f32; rows];
+        let mut table = Vec::with_capacity(rows * n * p);
+        let mut own = vec![0.0f32; n * rows * p];
+        let mut listen = vec![0.0f32; n * rows * n];
+        for t in 0..c {
+            for bi in 0..b {
+                let (r, s) = (t * b + bi, bi * c + t);
+                team_reward[r] = batch.rewards[s * n..(s + 1) * n].iter().sum();
+                not_terminal[r] = 1.0 - batch.terminated[s];
+                step_mask[r] = if t >= burn_in { batch.valid[s] } else { 0.0 };
+                let msgs = &batch.messages[s * n * p..(s + 1) * n * p];
+                table.extend_from_slice(msgs);
+                for i in 0..n {
+                    actions[i * rows + r] = batch.actions[s * n + i];
+                    own[(i * rows + r) * p..(i * rows + r + 1) * p]
+                        .copy_from_slice(&msgs[i * p..(i + 1) * p]);
+                    listen[(i * rows + r) * n..(i * rows + r + 1) * n]
+                        .copy_from_slice(&batch.listen[(s * n + i) * n..(s * n + i + 1) * n]);
+                }
+            }
+        }
+        let mask_sum: f32 = step_mask.iter().sum();
+        if mask_sum <= 0.0 {
+            return Err(Error::Shape {
+                what: "batch.valid".into(),
+                message: format!("no valid step after burn-in ({burn_in})"),
+            });
+        }
+
+        // Chunk-start states, agent-major.
+        let mut h0 = Vec::with_capacity(n * b * h);
+        let mut hc0 = Vec::with_capacity(n * b * 2 * hc);
+        for i in 0..n {
+            for bi in 0..b {
+                let at = (bi * n + i) * len;
+                h0.extend_from_slice(&batch.hidden0[at..at + h]);
+                if dims.comm {
+                    hc0.extend_from_slice(&batch.hidden0[at + h..at + h + 2 * hc]);
+                }
+            }
+        }
+
+        let f3 = |v: Vec<f32>, s: [usize; 3]| Tensor::<3>::from_data(TensorData::new(v, s), device);
+        let f1 = |v: Vec<f32>| {
+            let len = v.len();
+            Tensor::<1>::from_data(TensorData::new(v, [len]), device)
+        };
+        Ok(Self {
+            b,
+            c,
+            states: Tensor::from_data(TensorData::new(obs.clone(), [rows1, n * d]), device),
+            obs: f3(obs, [rows1, n, d]),
+            actions: Tensor::from_data(TensorData::new(actions, [n, rows, 1]), device),
+            team_reward: f1(team_reward),
+            not_terminal: f1(not_terminal),
+            step_mask: f1(step_mask),
+            mask_sum,
+            alive: f3(alive_am, [n, rows1, 1]),
+            present: f3(present, [n, rows1, n]),
+            table: f3(table, [rows, n, p]),
+            own: f3(own, [n, rows, p]),
+            listen: f3(listen, [n, rows, n]),
+            h0: f3(h0, [n, b, h]),
+            hc0: dims.comm.then(|| f3(hc0, [n, b, 2 * hc])),
+        })
+    }
+}

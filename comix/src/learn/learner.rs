@@ -1,0 +1,584 @@
+//! [`Learner::update`]: one QMIX + Coordinator update on a replayed batch (SPEC §3).
+
+use burn::module::Module;
+use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
+use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::{Bytes, Device, Int, Tensor};
+
+use super::batch::{Batch, Inputs};
+use super::optim::{clip_global_norm, coord_optimizer, q_optimizer, soft_update};
+use crate::Error;
+use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
+use crate::env::EnvInfo;
+use crate::model::{
+    self, CoMixNet, Coordinator, Mixer, NetDims, QNet, default_device, mean_intent,
+    mean_intent_alternatives, plans,
+};
+
+/// Salt that separates the mixer's init stream from the agent network's.
+const MIXER_SEED_SALT: u64 = 0x6d69_7865_725f_7365;
+const STATE_MAGIC: &[u8; 4] = b"CMXL";
+const STATE_VERSION: u32 = 1;
+
+/// What one update measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct UpdateStats {
+    /// λ_q · mean over loss-carrying steps of ℓ(Q_tot − y).
+    pub td_loss: f32,
+    /// Coordinator loss L_C (0 without comm).
+    pub coord_loss: f32,
+    /// Mean Q_tot over loss-carrying steps.
+    pub q_tot_mean: f32,
+    /// Mean TD target y.
+    pub target_mean: f32,
+    /// Global L2 norm of the Q-network and mixer gradients together, before clipping.
+    pub grad_norm: f32,
+    /// Listened pairs / alive pairs (stored masks).
+    pub coord_rate: f32,
+    /// Pairs whose flip would not raise the weighted value / alive pairs (thesis Fig. 4.6).
+    pub good_ratio: f32,
+    /// Mean ‖Q_self_i‖₂ over alive agents of loss-carrying steps.
+    pub q_self_norm: f32,
+    /// Mean ‖Q_i − Q_self_i‖₂ (the coordinated part).
+    pub q_coord_norm: f32,
+}
+
+/// The learner: online CoMix network and mixer (autodiff), their targets (plain device),
+/// two optimisers over disjoint parameter sets, and the update counter.
+pub struct Learner {
+    dims: NetDims,
+    train: TrainConfig,
+    /// Plain device of the targets and every no-gradient computation.
+    plain: Device,
+    online: CoMixNet,
+    mixer: Mixer,
+    target_q: QNet,
+    target_mixer: Mixer,
+    /// Adam (or RMSprop) over the Q networks and the mixer.
+    opt_q: ModuleOptimizer,
+    /// Adam over the Coordinator.
+    opt_c: ModuleOptimizer,
+    updates: u64,
+}
+
+impl Learner {
+    /// Networks initialised from `cfg.seed` (the online agent network equals
+    /// `Policy::new(&cfg.agent, info, cfg.seed)`).
+    pub fn new(cfg: &Config, info: &EnvInfo) -> Self {
+        let dims = NetDims::new(&cfg.agent, info);
+        let plain = default_device();
+        let device = plain.clone().autodiff();
+        let online = CoMixNet::new(dims, cfg.seed, &device);
+        let mixer = Mixer::new(&dims, cfg.seed ^ MIXER_SEED_SALT, &device);
+        Self {
+            dims,
+            train: cfg.train.clone(),
+            target_q: online.q.valid(),
+            target_mixer: mixer.valid(),
+            plain,
+            online,
+            mixer,
+            opt_q: q_optimizer(&cfg.train),
+            opt_c: coord_optimizer(),
+            updates: 0,
+        }
+    }
+
+    pub fn dims(&self) -> NetDims {
+        self.dims
+    }
+
+    /// Updates done so far.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The online agent network's weights, loadable by `Policy::from_bytes`.
+    pub fn policy_bytes(&self) -> Result<Vec<u8>, Error> {
+        model::encode_net(&self.online)
+    }
+
+    /// One update on `batch` (SPEC §3). Steps:
+    /// 1. online unroll over the stored chunk from `hidden0`, with the stored messages and masks;
+    /// 2. the Coordinator over the stored messages (with gradient), for L_C;
+    /// 3. TD targets from the target network's own unroll (fresh messages, argmax Coordinator);
+    /// 4. losses, one backward, clipped steps of both optimisers, target update.
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
+        let inp = Inputs::new(batch, &self.dims, self.train.burn_in, &self.plain)?;
+        let d = self.dims;
+        let (n, b, c) = (d.n_agents, inp.b, inp.c);
+        let rows = c * b;
+        let online_plain = self.online.valid(); // the same weights, no gradient
+
+        // ---- 1. Online unroll (gradient) -------------------------------------------------
+        // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
+        let x_all = self.online.q.features(inp.obs.clone());
+        // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
+        let mut h_t = inp.h0.clone();
+        let mut hs = Vec::with_capacity(c);
+        for t in 0..c {
+            h_t = self.online.q.recur(x_all.clone().narrow(1, t * b, b), h_t);
+            hs.push(h_t.clone());
+        }
+        let h_seq = Tensor::cat(hs, 1); // [n, R, h]
+        let q_self = self.online.q.q_self(h_seq.clone()); // [n, R, A]
+        // Stored messages and masks: intents of the peers listened to when acting.
+        let intents = self.online.q.intents(inp.table.clone()); // [n, R, n, h]
+        let (q, q_coord) = match &intents {
+            Some(u) => {
+                let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
+                let comb = self
+                    .online
+                    .q
+                    .combine(q_self.clone(), h_seq.clone(), mean, any);
+                (comb.q, comb.q_coord)
+            }
+            None => (q_self.clone(), q_self.zeros_like()),
+        };
+        // chosen_q = Q_i(a_i), 0 where agent i is not alive. // [n, R]
+        let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
+        let chosen_q =
+            q.clone().gather(2, inp.actions.clone()).reshape([n, rows]) * alive_now.clone();
+        let states_now = inp.states.clone().narrow(0, 0, rows); // [R, S]
+        let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
+        let q_tot = self
+            .mixer
+            .forward(chosen_q.swap_dims(0, 1), states_now.clone()); // [R]
+
+        // ---- 2. Coordinator over the stored messages (gradient) --------------------------
+        let present_now = inp.present.clone().narrow(1, 0, rows); // [n, R, n]
+        let coord_pass = match (&self.online.coord, &inp.hc0) {
+            (Some(coord), Some(hc0)) => {
+                // [n, R, n, 2] logits with gradient; the state after step C−1 (no gradient).
+                let (logits, hc_end) =
+                    coord.forward_seq(inp.own.clone(), inp.table.clone(), present_now.clone(), hc0.clone(), b);
+                Some((logits, hc_end.without_autodiff()))
+            }
+            _ => None,
+        };
+
+        // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) ----------------
+        let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
+        let present_next = inp.present.clone().narrow(1, b, rows);
+        let coord_plain = online_plain.coord.as_ref();
+        // Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the unroll
+        // (stored masks); step C needs one more online step with a fresh argmax Coordinator.
+        let online_next_action: Option<Tensor<3, Int>> = self.train.double_q.then(|| {
+            let x_c = x_all.clone().narrow(1, c * b, b).without_autodiff();
+            let hc_c = coord_pass.as_ref().map(|(_, hc)| hc.clone());
+            let q_c = greedy_unroll(
+                &online_plain.q,
+                coord_plain,
+                x_c,
+                h_t.clone().without_autodiff(),
+                hc_c,
+                alive_next.clone().narrow(1, (c - 1) * b, b),
+                present_next.clone().narrow(1, (c - 1) * b, b),
+                b,
+                0,
+            ); // [n, B, A]
+            let q_online_next = if c > 1 {
+                Tensor::cat(
+                    vec![q.clone().without_autodiff().narrow(1, b, (c - 1) * b), q_c],
+                    1,
+                )
+            } else {
+                q_c
+            }; // [n, R, A]
+            q_online_next.argmax(2) // [n, R, 1]
+        });
+        // The target network's own unroll over obs[0..=C] from hidden0, with its own messages
+        // and the shared (target-less) Coordinator in argmax mode. // [n, R, A] for steps 1..=C
+        let target_q_next = greedy_unroll(
+            &self.target_q,
+            coord_plain,
+            self.target_q.features(inp.obs.clone()),
+            inp.h0.clone(),
+            inp.hc0.clone(),
+            inp.alive.clone(),
+            inp.present.clone(),
+            b,
+            1,
+        );
+        let target_chosen = match online_next_action {
+            Some(a_star) => target_q_next.gather(2, a_star),
+            None => target_q_next.max_dim(2),
+        }
+        .reshape([n, rows])
+            * alive_next.clone().reshape([n, rows]); // [n, R]
+        let target_q_tot = self
+            .target_mixer
+            .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
+        let y = inp.team_reward.clone()
+            + inp.not_terminal.clone() * target_q_tot.mul_scalar(self.train.gamma); // [R]
+
+        // ---- 4a. TD loss (thesis eq. 3.7), masked to loss-carrying steps ------------------
+        let td = q_tot.clone() - y.clone();
+        let err = match self.train.loss {
+            TdLoss::L1 => td.abs(),
+            TdLoss::Mse => td.square(),
+            TdLoss::Huber => {
+                let delta = self.train.huber_delta;
+                let abs = td.abs();
+                let quad = abs.clone().clamp_max(delta);
+                quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
+            }
+        };
+        let mask_sum = inp.mask_sum;
+        let td_loss = (err * inp.step_mask.clone())
+            .sum()
+            .mul_scalar(self.train.lambda_q / mask_sum);
+
+        // ---- 4b. Coordinator loss (thesis eq. 3.8, opt-out refinement) --------------------
+        // pair_mask: i ≠ k, both alive, at loss-carrying steps. // [n, R, n]
+        let pair_mask = present_now.clone() * inp.step_mask.clone().reshape([1, rows, 1]);
+        let pair_count = pair_mask.clone().sum();
+        let coord_terms = match (&coord_pass, &intents) {
+            (Some((logits, _)), Some(u)) => {
+                let chosen = inp.listen.clone(); // [n, R, n] the option taken when acting
+                let gain = self.coordination_gain(
+                    &online_plain.q,
+                    u.clone().without_autodiff(),
+                    q_self.clone().without_autodiff(),
+                    h_seq.clone().without_autodiff(),
+                    q.clone().without_autodiff(),
+                    chosen.clone(),
+                    present_now.clone(),
+                    states_now.clone(),
+                ); // [n, R, n], no gradient
+                // π_ik = softmax probability of the option chosen for pair (i, k).
+                let p_listen =
+                    sigmoid(logits.clone().narrow(3, 1, 1) - logits.clone().narrow(3, 0, 1))
+                        .reshape([n, rows, n]);
+                let pi = chosen.clone() * p_listen.clone()
+                    + (chosen.clone().neg() + 1.0) * (p_listen.neg() + 1.0);
+                let weight = match self.train.coord_loss {
+                    CoordLoss::Optout => pair_mask.clone(),
+                    // One alternative per receiver: its gain spread over its pairs (mean over k).
+                    CoordLoss::Inverse | CoordLoss::True => {
+                        pair_mask.clone() / pair_mask.clone().sum_dim(2).clamp_min(1.0)
+                    }
+                };
+                let loss = (pi * (gain.clone() * weight)).sum().div_scalar(mask_sum);
+                let listened = (chosen * pair_mask.clone()).sum();
+                let good = (gain.lower_equal_elem(0.0).float() * pair_mask.clone()).sum();
+                Some((loss, listened, good))
+            }
+            _ => None,
+        };
+
+        // ---- Statistics (one download) -----------------------------------------------------
+        let valid_agent =
+            alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
+        let agent_count = valid_agent.clone().sum().clamp_min(1.0);
+        let norm_of = |t: Tensor<3>| {
+            (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
+        };
+        let masked_mean = |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(mask_sum);
+        let zero = || Tensor::<1>::zeros([1], &self.plain);
+        let (coord_loss, listened, good) = match &coord_terms {
+            Some((l, li, g)) => (l.clone().without_autodiff(), li.clone(), g.clone()),
+            None => (zero(), zero(), zero()),
+        };
+        let stats_t = Tensor::cat(
+            vec![
+                td_loss.clone().without_autodiff(),
+                coord_loss,
+                masked_mean(q_tot.clone().without_autodiff()),
+                masked_mean(y),
+                listened,
+                good,
+                pair_count,
+                norm_of(q_self.without_autodiff()),
+                norm_of(q_coord.without_autodiff()),
+            ],
+            0,
+        );
+        let s = model::to_vec(stats_t);
+
+        // ---- 4c. One backward, two optimisers over disjoint parameters --------------------
+        let total = match coord_terms {
+            Some((lc, _, _)) => td_loss + lc,
+            None => td_loss,
+        };
+        let mut grads = total.backward();
+        let g_q = GradientsParams::from_module(&mut grads, &self.online.q);
+        let g_m = GradientsParams::from_module(&mut grads, &self.mixer);
+        let g_c = self
+            .online
+            .coord
+            .as_ref()
+            .map(|coord| GradientsParams::from_module(&mut grads, coord));
+        // Global-norm clip, agent network and mixer separately (release §3.4; `grad_clip` each).
+        let (g_q, norm_q) = clip_global_norm(&self.online.q, g_q, self.train.grad_clip);
+        let (g_m, norm_m) = clip_global_norm(&self.mixer, g_m, self.train.grad_clip);
+        self.online.q = self.opt_q.step(self.train.lr_q, self.online.q.clone(), g_q);
+        self.mixer = self.opt_q.step(self.train.lr_q, self.mixer.clone(), g_m);
+        if let (Some(coord), Some(g)) = (self.online.coord.clone(), g_c) {
+            self.online.coord = Some(self.opt_c.step(self.train.lr_coord, coord, g));
+        }
+
+        // ---- Targets -----------------------------------------------------------------------
+        self.updates += 1;
+        match self.train.target_update {
+            TargetUpdate::Soft => {
+                let tau = self.train.target_tau;
+                self.target_q = soft_update(self.target_q.clone(), &self.online.q.valid(), tau);
+                self.target_mixer =
+                    soft_update(self.target_mixer.clone(), &self.mixer.valid(), tau);
+            }
+            TargetUpdate::Hard => {
+                if self.updates.is_multiple_of(self.train.hard_target_every) {
+                    self.target_q = self.online.q.valid();
+                    self.target_mixer = self.mixer.valid();
+                }
+            }
+        }
+
+        let pairs = s[6].max(1.0);
+        Ok(UpdateStats {
+            td_loss: s[0],
+            coord_loss: s[1],
+            q_tot_mean: s[2],
+            target_mean: s[3],
+            grad_norm: (norm_q * norm_q + norm_m * norm_m).sqrt(),
+            coord_rate: s[4] / pairs,
+            good_ratio: if s[6] > 0.0 { s[5] / pairs } else { 1.0 },
+            q_self_norm: s[7],
+            q_coord_norm: s[8],
+        })
+    }
+
+    /// gain_ik = max(0, w̄_i · (maxQ_i(mask with (i, k) flipped) − maxQ_i(mask as chosen))),
+    /// re-running only the combination step with the alternative masks; no gradient.
+    /// `coord_loss = inverse / true`: one alternative per receiver (full inversion / listen to
+    /// all), its gain repeated over k. All inputs plain; returns `[n, R, n]`.
+    #[allow(clippy::too_many_arguments)]
+    fn coordination_gain(
+        &self,
+        qnet: &QNet,
+        u: Tensor<4>,
+        q_self: Tensor<3>,
+        h: Tensor<3>,
+        q: Tensor<3>,
+        chosen: Tensor<3>,
+        present: Tensor<3>,
+        states: Tensor<2>,
+    ) -> Tensor<3> {
+        let [n, rows, a] = q.dims();
+        let hd = h.dims()[2];
+        let max_q = q.max_dim(2); // [n, R, 1]
+        let w_bar = if self.train.coord_weights {
+            // w̄_i = mean over hm of |A1_target(s)| for agent i.
+            self.target_mixer
+                .w_bar(states)
+                .swap_dims(0, 1)
+                .reshape([n, rows, 1])
+        } else {
+            max_q.ones_like()
+        };
+        match self.train.coord_loss {
+            CoordLoss::Optout => {
+                // Alternative k flips every receiver's decision about sender k (only row i of
+                // the mask matters for Q_i, so this is "(i, k) flipped" for every i at once).
+                let eye = Tensor::<2>::eye(n, &self.plain).reshape([1, 1, n, n]); // [·, ·, k, j]
+                let c4 = chosen.reshape([n, rows, 1, n]);
+                let flipped = c4.clone() + eye.clone() - c4 * eye.mul_scalar(2.0); // XOR at j = k
+                let alt = flipped * present.reshape([n, rows, 1, n]); // [n, R, K = n, n]
+                let (mean, any) = mean_intent_alternatives(u, alt); // [n, R·K, h]
+                let repeat = |t: Tensor<3>, w: usize| {
+                    t.reshape([n, rows, 1, w])
+                        .expand([n, rows, n, w])
+                        .reshape([n, rows * n, w])
+                };
+                let alt_q = qnet.combine(repeat(q_self, a), repeat(h, hd), mean, any).q;
+                let alt_max = alt_q.max_dim(2).reshape([n, rows, n]); // [n, R, K]
+                relu((alt_max - max_q) * w_bar)
+            }
+            CoordLoss::Inverse | CoordLoss::True => {
+                let alt = match self.train.coord_loss {
+                    CoordLoss::Inverse => (chosen.neg() + 1.0) * present.clone(),
+                    _ => present.clone(),
+                };
+                let (mean, any) = mean_intent(u, alt);
+                let alt_max = qnet.combine(q_self, h, mean, any).q.max_dim(2); // [n, R, 1]
+                relu((alt_max - max_q) * w_bar).expand([n, rows, n])
+            }
+        }
+    }
+
+    /// Everything for an exact resume: online network, mixer, both targets, both optimiser
+    /// states and the update counter, in one checked container.
+    pub fn state_bytes(&self) -> Result<Vec<u8>, Error> {
+        let err = |e: burn::store::RecordError| Error::Checkpoint {
+            message: e.to_string(),
+        };
+        let online = self
+            .online
+            .valid()
+            .into_record()
+            .into_bytes()
+            .map_err(err)?;
+        let mixer = self.mixer.valid().into_record().into_bytes().map_err(err)?;
+        let target_q = self
+            .target_q
+            .clone()
+            .into_record()
+            .into_bytes()
+            .map_err(err)?;
+        let target_mixer = self
+            .target_mixer
+            .clone()
+            .into_record()
+            .into_bytes()
+            .map_err(err)?;
+        let opt_q = self.opt_q.into_bytes().map_err(err)?;
+        let opt_c = self.opt_c.into_bytes().map_err(err)?;
+        let dims = model::words_to_bytes(&self.dims.to_words());
+        let meta = model::words_to_bytes(&[self.updates]);
+        Ok(model::encode_sections(
+            STATE_MAGIC,
+            STATE_VERSION,
+            &[
+                ("dims", &dims),
+                ("meta", &meta),
+                ("online", &online),
+                ("mixer", &mixer),
+                ("target_q", &target_q),
+                ("target_mixer", &target_mixer),
+                ("opt_q", &opt_q),
+                ("opt_c", &opt_c),
+            ],
+        ))
+    }
+
+    /// Restore [`Self::state_bytes`]. Nothing changes unless every part decodes and fits.
+    pub fn load_state(&mut self, bytes: &[u8]) -> Result<(), Error> {
+        let err = |message: String| Error::Checkpoint { message };
+        let sections = model::decode_sections(bytes, STATE_MAGIC, STATE_VERSION).map_err(err)?;
+        let part = |name: &str| model::section(&sections, name).map_err(err);
+        let dims = model::bytes_to_words(part("dims")?).map_err(err)?;
+        if dims != self.dims.to_words() {
+            return Err(err(format!(
+                "network sizes differ: state has {dims:?}, this learner {:?}",
+                self.dims.to_words()
+            )));
+        }
+        let meta = model::bytes_to_words(part("meta")?).map_err(err)?;
+        let &[updates] = meta.as_slice() else {
+            return Err(err(format!("meta: {} words, expected 1", meta.len())));
+        };
+        fn load<M: Module>(m: M, bytes: &[u8], name: &str) -> Result<M, Error> {
+            let record =
+                ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec())).map_err(|e| {
+                    Error::Checkpoint {
+                        message: format!("{name}: {e}"),
+                    }
+                })?;
+            m.try_load_record(record).map_err(|e| Error::Checkpoint {
+                message: format!("{name}: {e}"),
+            })
+        }
+        let online = load(self.online.clone(), part("online")?, "online")?;
+        let mixer = load(self.mixer.clone(), part("mixer")?, "mixer")?;
+        let target_q = load(self.target_q.clone(), part("target_q")?, "target_q")?;
+        let target_mixer = load(
+            self.target_mixer.clone(),
+            part("target_mixer")?,
+            "target_mixer",
+        )?;
+        let opt = |fresh: ModuleOptimizer, name: &str| {
+            fresh
+                .from_bytes(Bytes::from_bytes_vec(part(name)?.to_vec()))
+                .map_err(|e| Error::Checkpoint {
+                    message: format!("{name}: {e}"),
+                })
+        };
+        let opt_q = opt(q_optimizer(&self.train), "opt_q")?;
+        let opt_c = opt(coord_optimizer(), "opt_c")?;
+        self.online = online;
+        self.mixer = mixer;
+        self.target_q = target_q;
+        self.target_mixer = target_mixer;
+        self.opt_q = opt_q;
+        self.opt_c = opt_c;
+        self.updates = updates;
+        Ok(())
+    }
+
+    #[cfg(test)]
+    pub(crate) fn online(&self) -> &CoMixNet {
+        &self.online
+    }
+
+    #[cfg(test)]
+    pub(crate) fn online_mut(&mut self) -> &mut CoMixNet {
+        &mut self.online
+    }
+
+    #[cfg(test)]
+    pub(crate) fn mixers_mut(&mut self) -> (&mut Mixer, &mut Mixer) {
+        (&mut self.mixer, &mut self.target_mixer)
+    }
+
+    #[cfg(test)]
+    pub(crate) fn device(&self) -> Device {
+        self.plain.clone().autodiff()
+    }
+}
+
+/// Unroll `qnet` over `T` steps with fresh messages and argmax Coordinator decisions (how the
+/// target network — and the online net's one extra step — act), no gradient.
+///
+/// * `x [n, T·B, h]` features, `h0 [n, B, h]`, `hc0 [n, B, 2hc]` (with comm)
+/// * `alive [n, T·B, 1]`, `present [n, T·B, n]`
+///
+/// Returns `Q [n, (T − keep_from)·B, A]` for steps `keep_from..T` (earlier steps only warm the
+/// recurrent states).
+#[allow(clippy::too_many_arguments)]
+fn greedy_unroll(
+    qnet: &QNet,
+    coord: Option<&Coordinator>,
+    x: Tensor<3>,
+    h0: Tensor<3>,
+    hc0: Option<Tensor<3>>,
+    alive: Tensor<3>,
+    present: Tensor<3>,
+    b: usize,
+    keep_from: usize,
+) -> Tensor<3> {
+    let [n, tb, _] = x.dims();
+    let steps = tb / b;
+    let kept = (steps - keep_from) * b;
+    let mut h = h0;
+    let mut hs = Vec::with_capacity(steps);
+    for t in 0..steps {
+        h = qnet.recur(x.clone().narrow(1, t * b, b), h);
+        hs.push(h.clone());
+    }
+    let h_seq = Tensor::cat(hs, 1); // [n, T·B, h]
+    let q_self = qnet.q_self(h_seq.clone()); // [n, T·B, A]
+    let (Some(coord), Some(hc)) = (coord, hc0) else {
+        return q_self.narrow(1, keep_from * b, kept);
+    };
+    // m_i = [onehot(i), x_i, onehot(argmax Q_self_i)], zero for the dead. // [n, T·B, P]
+    let own = plans(x, q_self.clone(), alive);
+    let table = own.clone().swap_dims(0, 1); // [T·B, n, P]
+    let (logits, _) = coord.forward_seq(own, table.clone(), present.clone(), hc, b); // [n, T·B, n, 2]
+    let logits = logits.narrow(1, keep_from * b, kept);
+    // Argmax: listen iff ℓ_1 > ℓ_0 (ties → not listening), present peers only. // [n, kept, n]
+    let listen = logits.clone().narrow(3, 1, 1).greater(logits.narrow(3, 0, 1)).float().reshape([n, kept, n])
+        * present.narrow(1, keep_from * b, kept);
+    let Some(u) = qnet.intents(table.narrow(0, keep_from * b, kept)) else {
+        return q_self.narrow(1, keep_from * b, kept);
+    };
+    let (mean, any) = mean_intent(u, listen);
+    qnet.combine(
+        q_self.narrow(1, keep_from * b, kept),
+        h_seq.narrow(1, keep_from * b, kept),
+        mean,
+        any,
+    )
+    .q
+}

@@ -1,0 +1,29 @@
+//! The CoMix learner, pure: takes a replay [`Batch`], updates the networks, returns
+//! [`UpdateStats`] (SPEC §3; thesis §3.2, eq. 3.7–3.8).
+//!
+//! Start reading at [`Learner::update`]; it is one paragraph per step:
+//!
+//! 1. **Online unroll** (autodiff) over the chunk from the stored state `hidden0`, with the
+//!    messages and masks stored at acting time (own features, GRU, Q_self and intents are
+//!    recomputed with current weights); `chosen_q = Q_i(a_i)` masked by alive; `q_tot = Mixer`.
+//! 2. **Coordinator replay** (autodiff) over the stored messages with its carried state: the
+//!    logits whose probabilities π the Coordinator loss moves.
+//! 3. **TD target** from the target network (plain device, never on the autodiff graph)
+//!    unrolled over `obs[0..=C]` with its own messages and the shared Coordinator in argmax
+//!    mode; double Q takes the online net's preferred action.
+//! 4. **Losses and steps**: `l1`/`mse`/`huber` TD loss; Coordinator loss L_C = Σ gain · π with
+//!    gains from re-running only the combination with flipped masks (no gradient), weighted by
+//!    the target mixer's w̄_i; one backward; Adam (or RMSprop) with global-norm clipping for the
+//!    Q networks and mixer, a separate Adam for the Coordinator; soft or hard target update.
+//!
+//! [`Learner::state_bytes`] / [`Learner::load_state`] hold everything for an exact resume.
+
+mod batch;
+mod learner;
+mod optim;
+
+pub use batch::Batch;
+pub use learner::{Learner, UpdateStats};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,430 @@
+//! Learner tests on tiny networks: TD targets on hand-made batches, the Coordinator loss on a
+//! planted situation, byte round trips, and a learning sanity check.
+
+use burn::module::{Module, ModuleMapper, Param};
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use super::batch::Inputs;
+use super::*;
+use crate::Error;
+use crate::config::{AgentConfig, Combine, Config, CoordLoss, TargetUpdate, TdLoss};
+use crate::env::EnvInfo;
+use crate::model::{Mixer, Policy, RecurrentState, default_device};
+
+fn info(n: usize) -> EnvInfo {
+    EnvInfo {
+        n_agents: n,
+        n_actions: 5,
+        obs_dim: 4,
+        state_dim: 4 * n,
+        episode_limit: 50,
+    }
+}
+
+fn config(comm: bool, combine: Combine) -> Config {
+    Config {
+        seed: 17,
+        agent: AgentConfig {
+            hidden: 16,
+            coord_hidden: 8,
+            mixer_hidden: 4,
+            comm,
+            combine,
+            ..AgentConfig::default()
+        },
+        ..Config::default()
+    }
+}
+
+/// `b` chunks of `c` steps acted by the initial policy on random observations (Gumbel noise
+/// on, every agent alive, no episode end), as the runner would store them.
+fn acted_batch(cfg: &Config, info: &EnvInfo, b: usize, c: usize, seed: u64) -> Batch {
+    let policy = Policy::new(&cfg.agent, info, cfg.seed);
+    let (n, d, p, len) = (
+        info.n_agents,
+        info.obs_dim,
+        policy.msg_dim(),
+        policy.hidden_len(),
+    );
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    let mut batch = Batch {
+        b,
+        c,
+        obs: Vec::new(),
+        actions: Vec::new(),
+        rewards: Vec::new(),
+        alive: vec![1.0; b * (c + 1) * n],
+        terminated: vec![0.0; b * c],
+        valid: vec![1.0; b * c],
+        messages: Vec::new(),
+        listen: Vec::new(),
+        hidden0: Vec::new(),
+    };
+    let present: Vec<bool> = (0..n * n).map(|k| k / n != k % n).collect();
+    for _ in 0..b {
+        let mut state = RecurrentState::zeros(1, n, len);
+        // Warm the state a little so hidden0 is not all zeros.
+        for t in 0..=c + 2 {
+            let obs: Vec<f32> = (0..n * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+            if t >= 2 {
+                batch.obs.extend_from_slice(&obs);
+            }
+            if t == 2 {
+                batch.hidden0.extend_from_slice(state.row(0));
+            }
+            let own = policy.self_step(&obs, &mut state);
+            let gumbel: Vec<f32> = (0..n * n * 2)
+                .map(|_| {
+                    let u: f32 = rng.random_range(f32::EPSILON..1.0);
+                    -(-u.ln()).ln()
+                })
+                .collect();
+            let acted =
+                policy.coordinate(&own, own.messages(), &present, &mut state, Some(&gumbel));
+            if (2..c + 2).contains(&t) {
+                batch
+                    .actions
+                    .extend(acted.greedy().iter().map(|&a| a as i64));
+                batch
+                    .rewards
+                    .extend((0..n).map(|_| rng.random_range(0.0..1.0f32)));
+                batch.messages.extend_from_slice(own.messages());
+                batch
+                    .listen
+                    .extend(acted.listen().iter().map(|&l| f32::from(u8::from(l))));
+            }
+        }
+    }
+    assert_eq!(batch.messages.len(), b * c * n * p);
+    batch
+}
+
+/// A mixer whose output is the constant `k` (all weights zero, V's output bias k).
+fn constant_mixer(m: &Mixer, k: f32) -> Mixer {
+    struct Zero;
+    impl ModuleMapper for Zero {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            p.map(|t| t.zeros_like())
+        }
+    }
+    let mut z = m.clone().map(&mut Zero);
+    let dev = z.v_out.bias.val().device();
+    z.v_out.bias = Param::from_data(TensorData::new(vec![k], [1, 1]), &dev);
+    z
+}
+
+/// Three chunks of two steps with hand-set flags (n = 3): terminal, truncation + padding,
+/// and plain bootstrapping.
+fn flagged_batch(cfg: &Config) -> Batch {
+    let mut b = acted_batch(cfg, &info(3), 3, 2, 5);
+    let n = 3;
+    b.rewards = vec![
+        1.0, 0.0, 0.0, /* c0 t1 */ 0.0, 2.0, 0.0, // chunk 0: step 1 terminal
+        0.0, 0.0, 3.0, /* c1 t1 */ 100.0, 100.0,
+        100.0, // chunk 1: truncation, then padding
+        0.5, 0.0, 0.0, /* c2 t1 */ 0.0, 0.0, 0.0, // chunk 2: both steps bootstrap
+    ];
+    b.terminated = vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+    b.valid = vec![1.0, 1.0, 1.0, 0.0, 1.0, 1.0];
+    // alive [B, C+1, n]: chunk 0 dead after its terminal; chunk 1 everyone "done" at the horizon.
+    b.alive = vec![1.0; 3 * 3 * n];
+    for i in 0..n {
+        b.alive[2 * n + i] = 0.0; // chunk 0, index 2
+        b.alive[(3 + 1) * n + i] = 0.0; // chunk 1, index 1
+        b.alive[(3 + 2) * n + i] = 0.0; // chunk 1, index 2 (padding)
+    }
+    b
+}
+
+#[test]
+fn td_targets_terminal_truncation_padding_and_burn_in() {
+    for (loss, want_td) in [(TdLoss::L1, 1.9), (TdLoss::Mse, 4.85), (TdLoss::Huber, 1.4)] {
+        let mut cfg = config(true, Combine::Additive);
+        cfg.train.gamma = 0.5;
+        cfg.train.loss = loss;
+        cfg.train.huber_delta = 1.0;
+        cfg.train.lambda_q = 1.0;
+        let batch = flagged_batch(&cfg);
+        let mut learner = Learner::new(&cfg, &info(3));
+        // Q'_tot ≡ 4 (bootstrap γ·4 = 2), Q_tot ≡ 1.
+        let (online, target) = learner.mixers_mut();
+        *target = constant_mixer(target, 4.0);
+        *online = constant_mixer(online, 1.0);
+        let stats = learner.update(&batch).unwrap();
+        // y: c0t0 = 1 + 2, c0t1 = 2 (terminal), c1t0 = 3 + 2 (truncation bootstraps),
+        // c1t1 padding (ignored), c2t0 = 0.5 + 2, c2t1 = 0 + 2.
+        assert!(
+            (stats.target_mean - 14.5 / 5.0).abs() < 1e-5,
+            "{loss:?}: target mean {}",
+            stats.target_mean
+        );
+        assert!((stats.q_tot_mean - 1.0).abs() < 1e-6);
+        // |Q_tot − y| = 2, 1, 4, 1.5, 1.
+        assert!(
+            (stats.td_loss - want_td).abs() < 1e-5,
+            "{loss:?}: td loss {} vs {want_td}",
+            stats.td_loss
+        );
+    }
+    // Burn-in 1: only the second steps carry loss (c0t1 = 2, c2t1 = 2; c1t1 is padding).
+    let mut cfg = config(false, Combine::Additive);
+    cfg.train.gamma = 0.5;
+    cfg.train.burn_in = 1;
+    let batch = flagged_batch(&config(false, Combine::Additive));
+    let mut learner = Learner::new(&cfg, &info(3));
+    let (_, target) = learner.mixers_mut();
+    *target = constant_mixer(target, 4.0);
+    let stats = learner.update(&batch).unwrap();
+    assert!(
+        (stats.target_mean - 2.0).abs() < 1e-5,
+        "{}",
+        stats.target_mean
+    );
+}
+
+#[test]
+fn truncation_keeps_the_agents_alive_for_the_bootstrap() {
+    let cfg = config(true, Combine::Additive);
+    let learner = Learner::new(&cfg, &info(3));
+    let batch = flagged_batch(&cfg);
+    let inp = Inputs::new(&batch, &learner.dims(), 0, &default_device()).unwrap();
+    // alive [n, (C+1)·B, 1], row t·B + b with B = 3.
+    let alive: Vec<f32> = inp.alive.into_data().try_into_vec().unwrap();
+    let at = |i: usize, t: usize, b: usize| alive[i * 9 + t * 3 + b];
+    for i in 0..3 {
+        assert_eq!(
+            at(i, 1, 1),
+            1.0,
+            "truncated chunk: alive before the step carries over"
+        );
+        assert_eq!(at(i, 2, 0), 0.0, "terminal chunk: dead stays dead");
+        assert_eq!(at(i, 2, 1), 0.0, "padding untouched");
+    }
+    // Wrong shapes are an error, not a panic.
+    let mut bad = batch.clone();
+    bad.obs.pop();
+    assert!(Inputs::new(&bad, &learner.dims(), 0, &default_device()).is_err());
+    let mut bad = batch;
+    bad.actions[0] = 7;
+    assert!(matches!(
+        Inputs::new(&bad, &learner.dims(), 0, &default_device()),
+        Err(Error::Shape { .. })
+    ));
+}
+
+/// p(listen) of every (receiver, sender) pair at the batch's first step, per row.
+fn listen_probability(learner: &Learner, batch: &Batch) -> Vec<f32> {
+    let inp = Inputs::new(batch, &learner.dims(), 0, &default_device()).unwrap();
+    let b = batch.b;
+    let coord = learner.online().coord.as_ref().unwrap().valid();
+    let (logits, _) = coord.forward(
+        inp.own.narrow(1, 0, b),
+        inp.table.narrow(0, 0, b),
+        inp.present.narrow(1, 0, b),
+        inp.hc0.unwrap(),
+    );
+    let p = sigmoid(logits.clone().narrow(3, 1, 1) - logits.narrow(3, 0, 1));
+    p.into_data().try_into_vec().unwrap() // [n, B, n, 1]
+}
+
+#[test]
+fn coordinator_loss_moves_a_planted_better_choice_up() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.lr_coord = 1e-2;
+    let n = 2;
+    let mut batch = acted_batch(&cfg, &info(n), 4, 2, 9);
+    // Nobody listened when acting.
+    batch.listen.iter_mut().for_each(|l| *l = 0.0);
+    let mut learner = Learner::new(&cfg, &info(n));
+    // Plant: listening adds +20 to every action of receiver 0 and −20 for receiver 1, so
+    // flipping (0, 1) to "listen" clearly raises agent 0's value and (1, 0) would not.
+    {
+        let dev = learner.device();
+        let head = &mut learner.online_mut().q.additive.as_mut().unwrap().head;
+        let [_, h, a] = head.weight.val().dims();
+        head.weight = Param::from_data(TensorData::new(vec![0.0f32; n * h * a], [n, h, a]), &dev);
+        let bias: Vec<f32> = (0..n * a)
+            .map(|k| if k < a { 20.0 } else { -20.0 })
+            .collect();
+        head.bias = Param::from_data(TensorData::new(bias, [n, 1, a]), &dev);
+    }
+    let before = listen_probability(&learner, &batch);
+    let coord_before = learner
+        .online()
+        .coord
+        .as_ref()
+        .unwrap()
+        .valid()
+        .into_record()
+        .into_bytes()
+        .unwrap()
+        .to_vec();
+    let stats = learner.update(&batch).unwrap();
+    let after = listen_probability(&learner, &batch);
+    let coord_after = learner
+        .online()
+        .coord
+        .as_ref()
+        .unwrap()
+        .valid()
+        .into_record()
+        .into_bytes()
+        .unwrap()
+        .to_vec();
+    assert!(
+        stats.coord_loss > 0.0,
+        "planted gain gives a positive loss: {stats:?}"
+    );
+    assert!(
+        (stats.good_ratio - 0.5).abs() < 1e-6,
+        "(0,1) bad, (1,0) good: {}",
+        stats.good_ratio
+    );
+    assert_eq!(stats.coord_rate, 0.0);
+    assert_ne!(
+        coord_before, coord_after,
+        "the Coordinator's gradient is not zero"
+    );
+    // [n, B, n]: pair (0, 1) at index (0·B + r)·n + 1, pair (1, 0) at (1·B + r)·n.
+    for r in 0..batch.b {
+        let (b01, a01) = (before[r * n + 1], after[r * n + 1]);
+        assert!(
+            a01 > b01,
+            "row {r}: p(0 listens to 1) {b01} → {a01} must rise"
+        );
+        let (b10, a10) = (before[(batch.b + r) * n], after[(batch.b + r) * n]);
+        assert_eq!(
+            a10, b10,
+            "row {r}: receiver 1 had nothing to gain, its Coordinator is untouched"
+        );
+    }
+}
+
+#[test]
+fn coord_loss_variants_and_no_comm_run() {
+    for (coord_loss, combine, weights) in [
+        (CoordLoss::Inverse, Combine::Gated, true),
+        (CoordLoss::True, Combine::Additive, false),
+        (CoordLoss::Optout, Combine::Gated, true),
+    ] {
+        let mut cfg = config(true, combine);
+        cfg.train.coord_loss = coord_loss;
+        cfg.train.coord_weights = weights;
+        let batch = acted_batch(&cfg, &info(3), 3, 2, 1);
+        let mut learner = Learner::new(&cfg, &info(3));
+        let s = learner.update(&batch).unwrap();
+        assert!(
+            s.coord_loss.is_finite() && s.coord_loss >= 0.0,
+            "{coord_loss:?}: {s:?}"
+        );
+        assert!((0.0..=1.0).contains(&s.good_ratio) && (0.0..=1.0).contains(&s.coord_rate));
+        assert!(s.td_loss.is_finite() && s.grad_norm > 0.0);
+    }
+    let cfg = config(false, Combine::Additive);
+    let batch = acted_batch(&cfg, &info(3), 3, 2, 2);
+    let mut learner = Learner::new(&cfg, &info(3));
+    let s = learner.update(&batch).unwrap();
+    assert_eq!(
+        (s.coord_loss, s.q_coord_norm, s.coord_rate),
+        (0.0, 0.0, 0.0)
+    );
+    assert!(s.q_self_norm > 0.0);
+}
+
+#[test]
+fn policy_bytes_round_trip_gives_identical_q() {
+    let cfg = config(true, Combine::Additive);
+    let inf = info(3);
+    let mut learner = Learner::new(&cfg, &inf);
+    let obs: Vec<f32> = (0..2 * 3 * 4).map(|k| (k as f32 * 0.37).sin()).collect();
+    let present: Vec<bool> = (0..2 * 9).map(|k| (k / 3) % 3 != k % 3).collect();
+    let q_of = |p: &Policy| {
+        let mut st = RecurrentState::zeros(2, 3, p.hidden_len());
+        let own = p.self_step(&obs, &mut st);
+        p.coordinate(&own, own.messages(), &present, &mut st, None)
+    };
+    // Before training: the learner's net is Policy::new with the same seed.
+    let p0 = Policy::from_bytes(&cfg.agent, &inf, &learner.policy_bytes().unwrap()).unwrap();
+    assert_eq!(q_of(&p0), q_of(&Policy::new(&cfg.agent, &inf, cfg.seed)));
+    // After an update: bytes → policy → bytes is exact, and the policy computes with the new weights.
+    learner.update(&acted_batch(&cfg, &inf, 2, 2, 3)).unwrap();
+    let bytes = learner.policy_bytes().unwrap();
+    let p1 = Policy::from_bytes(&cfg.agent, &inf, &bytes).unwrap();
+    assert_eq!(p1.to_bytes().unwrap(), bytes);
+    assert_ne!(q_of(&p1).q(), q_of(&p0).q());
+    let mut p2 = Policy::new(&cfg.agent, &inf, 1234);
+    p2.load_bytes(&bytes).unwrap();
+    assert_eq!(q_of(&p2), q_of(&p1));
+}
+
+#[test]
+fn state_round_trip_gives_an_identical_next_update_and_corruption_is_an_error() {
+    for (target_update, optimizer) in [
+        (TargetUpdate::Soft, crate::config::Optimizer::Adam),
+        (TargetUpdate::Hard, crate::config::Optimizer::RmsProp),
+    ] {
+        let mut cfg = config(true, Combine::Additive);
+        cfg.train.target_update = target_update;
+        cfg.train.hard_target_every = 2;
+        cfg.train.optimizer = optimizer;
+        let inf = info(3);
+        let batch = acted_batch(&cfg, &inf, 3, 2, 4);
+        let mut a = Learner::new(&cfg, &inf);
+        a.update(&batch).unwrap();
+        a.update(&batch).unwrap();
+        let bytes = a.state_bytes().unwrap();
+        let mut other = cfg.clone();
+        other.seed = 99;
+        let mut b = Learner::new(&other, &inf);
+        b.load_state(&bytes).unwrap();
+        assert_eq!(b.updates(), 2);
+        let (sa, sb) = (a.update(&batch).unwrap(), b.update(&batch).unwrap());
+        assert_eq!(sa, sb, "{target_update:?}: the next update is identical");
+        assert_eq!(a.policy_bytes().unwrap(), b.policy_bytes().unwrap());
+        // (State bytes need not be byte-equal: the optimiser record's order follows a hash map.)
+        let (sa, sb) = (a.update(&batch).unwrap(), b.update(&batch).unwrap());
+        assert_eq!(sa, sb);
+
+        // Corrupt, truncated, foreign: errors, and the learner keeps working.
+        let mut bad = bytes.clone();
+        let mid = bad.len() / 3;
+        bad[mid] ^= 0x10;
+        assert!(matches!(b.load_state(&bad), Err(Error::Checkpoint { .. })));
+        assert!(b.load_state(&bytes[..bytes.len() / 2]).is_err());
+        assert!(b.load_state(&[]).is_err());
+        assert!(b.load_state(&a.policy_bytes().unwrap()).is_err());
+        let bigger = Learner::new(
+            &Config {
+                agent: AgentConfig {
+                    hidden: 20,
+                    ..cfg.agent.clone()
+                },
+                ..cfg.clone()
+            },
+            &inf,
+        );
+        assert!(b.load_state(&bigger.state_bytes().unwrap()).is_err());
+        assert_eq!(b.updates(), 4);
+        b.update(&batch).unwrap();
+    }
+}
+
+#[test]
+fn loss_decreases_on_a_fixed_batch() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.loss = TdLoss::Mse;
+    cfg.train.lr_q = 1e-3;
+    let inf = info(3);
+    let batch = acted_batch(&cfg, &inf, 8, 2, 6);
+    let mut learner = Learner::new(&cfg, &inf);
+    let losses: Vec<f32> = (0..50)
+        .map(|_| learner.update(&batch).unwrap().td_loss)
+        .collect();
+    let first = losses[..5].iter().sum::<f32>() / 5.0;
+    let last = losses[45..].iter().sum::<f32>() / 5.0;
+    assert!(last < 0.5 * first, "TD loss {first} → {last}: {losses:?}");
+    assert_eq!(learner.updates(), 50);
+}

@@ -1,0 +1,28 @@
+//! # comix — the CoMix algorithm, pure
+//!
+//! Everything that is mathematics or simulation lives here, with no networking, no async, no
+//! clocks and no files beyond what a caller hands in:
+//!
+//! * [`env`] — the multi-agent environments (Switch, Predator-Prey), one trait, a vectorised
+//!   wrapper, episode traces;
+//! * [`config`] — the typed experiment configuration a `configs/*.toml` file resolves to;
+//! * [`model`] — the CoMix agent network (stacked per-agent weights) and the QMIX mixer, with
+//!   the acting [`model::Policy`];
+//! * [`learn`] — the learner: TD loss, Coordinator loss, optimisers, targets;
+//! * [`replay`], [`explore`], [`runner`] — sequence replay, exploration, the acting loop.
+//!
+//! The `actor` and `learner` crates are I/O shells around these functions.
+//!
+//! Start reading at [`env::MultiAgentEnv`] and [`config::Config`], then [`runner::Runner::step`]
+//! (one acting step, phase by phase) and [`learn::Learner::update`] (one training step).
+
+pub mod config;
+pub mod env;
+mod error;
+pub mod explore;
+pub mod learn;
+pub mod model;
+pub mod replay;
+pub mod runner;
+
+pub use error::Error;

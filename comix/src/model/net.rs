@@ -1,0 +1,808 @@
+//! The CoMix agent network (SPEC §2, REFERENCE §2.2–2.5), every per-agent part stacked.
+//!
+//! Layout convention: agent-major, `[n, rows, features]`, where `rows` are env rows (acting)
+//! or `(t, b)` pairs flattened as `t·B + b` (learning). A message table is `[rows, n, P]`
+//! (row-major as it travels), a listen mask `[n (receiver), rows, n (sender)]`.
+
+use burn::module::{Module, Param};
+use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use super::init::{Init, WeightInit};
+use super::layers::{Dense, StackedGruCell, StackedLayerNorm, StackedLinear, gru_update};
+use crate::config::{AgentConfig, Combine};
+use crate::env::EnvInfo;
+
+/// Every size and switch that shapes the network; two networks with equal `NetDims` have the
+/// same parameters and can exchange weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct NetDims {
+    /// n
+    pub n_agents: usize,
+    /// d
+    pub obs_dim: usize,
+    /// A
+    pub n_actions: usize,
+    /// h: feature = GRU = intent size
+    pub hidden: usize,
+    /// hc: Coordinator GRU size per direction
+    pub coord_hidden: usize,
+    /// hm: mixer embedding size
+    pub mixer_hidden: usize,
+    /// S = n·d: mixer state length
+    pub state_dim: usize,
+    /// 2 (d→2h→h) or 3 (d→4h→2h→h)
+    pub fe_layers: usize,
+    pub layer_norm: bool,
+    pub combine: Combine,
+    /// `false`: Q_i = Q_self_i and no Coordinator exists.
+    pub comm: bool,
+}
+
+impl NetDims {
+    pub fn new(agent: &AgentConfig, info: &EnvInfo) -> Self {
+        Self {
+            n_agents: info.n_agents,
+            obs_dim: info.obs_dim,
+            n_actions: info.n_actions,
+            hidden: agent.hidden,
+            coord_hidden: agent.coord_hidden,
+            mixer_hidden: agent.mixer_hidden,
+            state_dim: info.state_dim,
+            fe_layers: agent.fe_layers,
+            layer_norm: agent.layer_norm,
+            combine: agent.combine,
+            comm: agent.comm,
+        }
+    }
+
+    /// P = n + h + A: message `[onehot_n(i), x_i, onehot_A(â_i)]`.
+    pub fn msg_dim(&self) -> usize {
+        self.n_agents + self.hidden + self.n_actions
+    }
+
+    /// Floats of recurrent state per agent: GRU `h` (h), then the Coordinator's forward and
+    /// backward final states (hc each) when `comm`.
+    pub fn hidden_len(&self) -> usize {
+        self.hidden + if self.comm { 2 * self.coord_hidden } else { 0 }
+    }
+
+    /// The sizes as integers, for weight headers (order fixed; append only).
+    pub(crate) fn to_words(self) -> [u64; 11] {
+        [
+            self.n_agents as u64,
+            self.obs_dim as u64,
+            self.n_actions as u64,
+            self.hidden as u64,
+            self.coord_hidden as u64,
+            self.mixer_hidden as u64,
+            self.state_dim as u64,
+            self.fe_layers as u64,
+            u64::from(self.layer_norm),
+            match self.combine {
+                Combine::Additive => 0,
+                Combine::Gated => 1,
+            },
+            u64::from(self.comm),
+        ]
+    }
+}
+
+/// Shared feature extractor FE: d → 2h → h (or d → 4h → 2h → h), ReLU after every layer
+/// (features ≥ 0), Kaiming-normal weights, zero biases.
+#[derive(Module, Debug)]
+pub struct FeatureExtractor {
+    pub(crate) layers: Vec<Dense>,
+}
+
+impl FeatureExtractor {
+    fn new(init: &mut Init, dims: &NetDims, device: &Device) -> Self {
+        let h = dims.hidden;
+        let sizes: Vec<usize> = if dims.fe_layers == 3 {
+            vec![dims.obs_dim, 4 * h, 2 * h, h]
+        } else {
+            vec![dims.obs_dim, 2 * h, h]
+        };
+        let layers = sizes
+            .windows(2)
+            .map(|w| Dense::new(init, WeightInit::KaimingNormal, w[0], w[1], device))
+            .collect();
+        Self { layers }
+    }
+
+    /// `[rows, d] → [rows, h]`
+    pub fn forward(&self, obs: Tensor<2>) -> Tensor<2> {
+        self.layers
+            .iter()
+            .fold(obs, |x, layer| relu(layer.forward(x)))
+    }
+}
+
+/// Intent extractor E_i (receiver-specific): Linear(P → h), ReLU, Linear(h → h); Kaiming.
+#[derive(Module, Debug)]
+pub struct IntentNet {
+    pub(crate) l1: StackedLinear,
+    pub(crate) l2: StackedLinear,
+}
+
+impl IntentNet {
+    /// `u_ij = E_i(m_j)` for every receiver i and sender j: `table [rows, n, P]` →
+    /// `[n (receiver), rows, n (sender), h]`.
+    pub fn forward(&self, table: Tensor<3>) -> Tensor<4> {
+        let [rows, n, p] = table.dims();
+        let x = table.reshape([1, rows * n, p]).expand([n, rows * n, p]); // [n, rows·n, P]
+        let u = self.l2.forward(relu(self.l1.forward(x))); // [n, rows·n, h]
+        let h = u.dims()[2];
+        u.reshape([n, rows, n, h])
+    }
+}
+
+/// Thesis eq. 3.1 (`combine = additive`): `Q_coord_i = head2_i(GRU2_i(ū_i, h'_i))`.
+#[derive(Module, Debug)]
+pub struct AdditiveQ {
+    pub(crate) gru: StackedGruCell,
+    pub(crate) head: StackedLinear,
+}
+
+/// Release §2.5 (`combine = gated`): `g_i = σ(F_i([h'_i, ū_i]))`, F = Linear(2h→h) ReLU
+/// Linear(h→A), Kaiming.
+#[derive(Module, Debug)]
+pub struct GatedQ {
+    pub(crate) f1: StackedLinear,
+    pub(crate) f2: StackedLinear,
+}
+
+/// Everything of the agent that produces Q values: FE, GRU_i, LN_i, Q_self head, intents and
+/// the coordinated-Q part. (The Coordinator is separate: it has its own optimiser and no
+/// target copy.)
+#[derive(Module, Debug)]
+pub struct QNet {
+    pub(crate) fe: FeatureExtractor,
+    pub(crate) gru: StackedGruCell,
+    pub(crate) ln: Option<StackedLayerNorm>,
+    pub(crate) head: StackedLinear,
+    pub(crate) intents: Option<IntentNet>,
+    pub(crate) additive: Option<AdditiveQ>,
+    pub(crate) gated: Option<GatedQ>,
+}
+
+/// The outcome of combining Q_self with the listened intents.
+pub struct Combined {
+    /// `[n, rows, A]` final Q_i
+    pub q: Tensor<3>,
+    /// `[n, rows, A]` Q_i − Q_self_i (zero where nobody is listened to)
+    pub q_coord: Tensor<3>,
+}
+
+impl QNet {
+    fn new(init: &mut Init, dims: &NetDims, device: &Device) -> Self {
+        let (n, h, a, p) = (dims.n_agents, dims.hidden, dims.n_actions, dims.msg_dim());
+        let fe = FeatureExtractor::new(init, dims, device);
+        let gru = StackedGruCell::new(init, n, h, h, device);
+        let ln = dims.layer_norm.then(|| StackedLayerNorm::new(n, h, device));
+        let head = StackedLinear::new(init, WeightInit::TorchDefault, n, h, a, device);
+        let (intents, additive, gated) = if dims.comm {
+            let intents = IntentNet {
+                l1: StackedLinear::new(init, WeightInit::KaimingNormal, n, p, h, device),
+                l2: StackedLinear::new(init, WeightInit::KaimingNormal, n, h, h, device),
+            };
+            match dims.combine {
+                Combine::Additive => {
+                    let add = AdditiveQ {
+                        gru: StackedGruCell::new(init, n, h, h, device),
+                        head: StackedLinear::new(init, WeightInit::TorchDefault, n, h, a, device),
+                    };
+                    (Some(intents), Some(add), None)
+                }
+                Combine::Gated => {
+                    let gated = GatedQ {
+                        f1: StackedLinear::new(
+                            init,
+                            WeightInit::KaimingNormal,
+                            n,
+                            2 * h,
+                            h,
+                            device,
+                        ),
+                        f2: StackedLinear::new(init, WeightInit::KaimingNormal, n, h, a, device),
+                    };
+                    (Some(intents), None, Some(gated))
+                }
+            }
+        } else {
+            (None, None, None)
+        };
+        Self {
+            fe,
+            gru,
+            ln,
+            head,
+            intents,
+            additive,
+            gated,
+        }
+    }
+
+    /// Shared features for every agent of every row: `obs [rows, n, d]` → `x [n, rows, h]`.
+    pub fn features(&self, obs: Tensor<3>) -> Tensor<3> {
+        let [rows, n, d] = obs.dims();
+        let x = self.fe.forward(obs.reshape([rows * n, d])); // [rows·n, h]
+        let h = x.dims()[1];
+        x.reshape([rows, n, h]).swap_dims(0, 1)
+    }
+
+    /// `h'_i = GRU_i(x_i, h_i)`: `[n, rows, h]` each.
+    pub fn recur(&self, x: Tensor<3>, h: Tensor<3>) -> Tensor<3> {
+        self.gru.forward(x, h)
+    }
+
+    /// `Q_self_i = Hd_i(LN_i(h'_i))`: `[n, rows, h] → [n, rows, A]`. The carried hidden stays
+    /// the un-normalised h'.
+    pub fn q_self(&self, h: Tensor<3>) -> Tensor<3> {
+        let z = match &self.ln {
+            Some(ln) => ln.forward(h),
+            None => h,
+        };
+        self.head.forward(z)
+    }
+
+    /// Intents of every sender for every receiver: `table [rows, n, P] → [n, rows, n, h]`.
+    /// `None` with `comm = false`.
+    pub fn intents(&self, table: Tensor<3>) -> Option<Tensor<4>> {
+        self.intents.as_ref().map(|e| e.forward(table))
+    }
+
+    /// Combine Q_self with the mean listened intent ū (`[n, rows, h]`); `any [n, rows, 1]` is 1
+    /// where at least one peer is listened to (else Q_i = Q_self_i exactly).
+    pub fn combine(
+        &self,
+        q_self: Tensor<3>,
+        h: Tensor<3>,
+        mean_intent: Tensor<3>,
+        any: Tensor<3>,
+    ) -> Combined {
+        if let Some(add) = &self.additive {
+            // Thesis eq. 3.1: Q_i = Q_self_i + head2_i(GRU2_i(ū_i, h'_i)), 0 when nobody listened.
+            let q_coord = add.head.forward(add.gru.forward(mean_intent, h)) * any; // [n, rows, A]
+            Combined {
+                q: q_self + q_coord.clone(),
+                q_coord,
+            }
+        } else if let Some(g) = &self.gated {
+            // Release §2.5: Q_i = Q_self_i ⊙ (1 + σ(F_i([h'_i, ū_i]))), Q_self_i when nobody listened.
+            let gate =
+                sigmoid(g.f2.forward(relu(g.f1.forward(Tensor::cat(vec![h, mean_intent], 2)))));
+            let q_coord = q_self.clone() * gate * any; // [n, rows, A]
+            Combined {
+                q: q_self + q_coord.clone(),
+                q_coord,
+            }
+        } else {
+            let q_coord = q_self.zeros_like();
+            Combined { q: q_self, q_coord }
+        }
+    }
+}
+
+/// Mean of the listened intents: `u [n, rows, n, h]`, `listen [n, rows, n]` (0/1) →
+/// (`ū [n, rows, h]`, `any [n, rows, 1]`).
+pub fn mean_intent(u: Tensor<4>, listen: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+    let [n, rows, senders, h] = u.dims();
+    let count = listen.clone().sum_dim(2); // [n, rows, 1]
+    let sum = listen
+        .reshape([n * rows, 1, senders])
+        .matmul(u.reshape([n * rows, senders, h])) // [n·rows, 1, h]
+        .reshape([n, rows, h]);
+    (sum / count.clone().clamp_min(1.0), count.clamp_max(1.0))
+}
+
+/// The same for `k` alternative masks per receiver and row: `listen [n, rows, k, n]` →
+/// (`ū [n, rows·k, h]`, `any [n, rows·k, 1]`).
+pub fn mean_intent_alternatives(u: Tensor<4>, listen: Tensor<4>) -> (Tensor<3>, Tensor<3>) {
+    let [n, rows, senders, h] = u.dims();
+    let k = listen.dims()[2];
+    let count = listen.clone().sum_dim(3).reshape([n, rows * k, 1]);
+    let sum = listen
+        .reshape([n * rows, k, senders])
+        .matmul(u.reshape([n * rows, senders, h])) // [n·rows, k, h]
+        .reshape([n, rows * k, h]);
+    (sum / count.clone().clamp_min(1.0), count.clamp_max(1.0))
+}
+
+/// Coordinator_i (per receiver): a bidirectional GRU over the pairs `[m_i, m_j]` of the present
+/// peers j ≠ i in index order, hidden carried across steps, then LNc_i, Linear(2hc→hc), ReLU,
+/// Linear(hc→2) per pair. Logit index 1 = listen.
+///
+/// Both directions of all receivers form 2n GRU slots (slot `dir·n + i`), so one position of
+/// the sequence is one batched cell call. The input projection `[m_i, m_j] · W_ih` is split
+/// into the receiver part `m_i · W_own` (per receiver, both directions) and the sender part
+/// `m_j · W_peer`, which for every slot at once is one plain 2-D matmul of the message table.
+/// Receiver i's sequence holds the n − 1 peers j ≠ i (the self pair is never in it).
+#[derive(Module, Debug)]
+pub struct Coordinator {
+    /// `m_i` part of W_ih and b_ih: `[n, P, 2·3hc]` (columns: forward r|z|n, backward r|z|n).
+    pub(crate) own: StackedLinear,
+    /// `m_j` part of W_ih for every slot: `[P, 2n·3hc]` (column block s = slot s).
+    pub(crate) peer: Param<Tensor<2>>,
+    /// Hidden projection W_hh, b_hh per slot: `[2n, hc, 3hc]`.
+    pub(crate) hh: StackedLinear,
+    pub(crate) ln: Option<StackedLayerNorm>,
+    pub(crate) head1: StackedLinear,
+    pub(crate) head2: StackedLinear,
+    pub(crate) hidden: usize,
+}
+
+impl Coordinator {
+    fn new(init: &mut Init, dims: &NetDims, device: &Device) -> Self {
+        let (n, hc, p) = (dims.n_agents, dims.coord_hidden, dims.msg_dim());
+        let g = 3 * hc;
+        // Each slot's W_ih is orthogonal over its whole [3hc, 2P] matrix (PyTorch layout),
+        // then split into the own (first P inputs) and peer (last P inputs) parts.
+        let mut own = vec![0.0f32; n * p * 2 * g];
+        let mut peer = vec![0.0f32; p * 2 * n * g];
+        for s in 0..2 * n {
+            let (dir, i) = (s / n, s % n);
+            let w = init.weight(WeightInit::Orthogonal, 2 * p, g); // [2P, 3hc]
+            for row in 0..p {
+                for col in 0..g {
+                    own[(i * p + row) * 2 * g + dir * g + col] = w[row * g + col];
+                    peer[row * 2 * n * g + s * g + col] = w[(p + row) * g + col];
+                }
+            }
+        }
+        let hh = StackedLinear::new(init, WeightInit::Orthogonal, 2 * n, hc, g, device);
+        Self {
+            own: StackedLinear {
+                weight: Param::from_data(TensorData::new(own, [n, p, 2 * g]), device),
+                bias: Param::from_data(TensorData::new(vec![0.0f32; n * 2 * g], [n, 1, 2 * g]), device),
+            },
+            peer: Param::from_data(TensorData::new(peer, [p, 2 * n * g]), device),
+            hh,
+            ln: dims.layer_norm.then(|| StackedLayerNorm::new(n, 2 * hc, device)),
+            head1: StackedLinear::new(init, WeightInit::XavierNormal, n, 2 * hc, hc, device),
+            head2: StackedLinear::new(init, WeightInit::XavierNormal, n, hc, 2, device),
+            hidden: hc,
+        }
+    }
+
+    /// One step of every receiver's BiGRU over its senders (thesis eq. 3.2–3.3).
+    ///
+    /// * `own [n, rows, P]`: the receiver's own plan m_i
+    /// * `table [rows, n, P]`: the senders' messages m_j
+    /// * `present [n, rows, n]`: 1 = m_j is in i's sequence (arrived, sender alive; j ≠ i)
+    /// * `h0 [n, rows, 2hc]`: carried state, forward | backward
+    ///
+    /// Returns `logits [n, rows, n, 2]` (0 at the self pair; meaningless where not present:
+    /// mask them) and the new state `[n, rows, 2hc]` (forward after the last present sender,
+    /// backward after the first).
+    ///
+    /// Absent peers are *skipped*, not fed as zeros: at an absent position the state passes
+    /// through unchanged and the output is zero, which is exactly running the GRU on the
+    /// shortened sequence and scattering its outputs back.
+    pub fn forward(&self, own: Tensor<3>, table: Tensor<3>, present: Tensor<3>, h0: Tensor<3>) -> (Tensor<4>, Tensor<3>) {
+        let rows = h0.dims()[1];
+        self.forward_seq(own, table, present, h0, rows)
+    }
+
+    /// [`Self::forward`] over T consecutive steps of `b` rows each (row `t·b + r`), the state
+    /// carried from step to step: inputs `[n, T·b, …]` / `[T·b, n, P]`, `h0 [n, b, 2hc]`.
+    /// Projections and heads run once for all steps; only the recurrence loops.
+    pub fn forward_seq(
+        &self,
+        own: Tensor<3>,
+        table: Tensor<3>,
+        present: Tensor<3>,
+        h0: Tensor<3>,
+        b: usize,
+    ) -> (Tensor<4>, Tensor<3>) {
+        let [n, rows, p] = own.dims();
+        let (hc, g) = (self.hidden, 3 * self.hidden);
+        let device = own.device();
+        if n < 2 {
+            return (Tensor::zeros([n, rows, n, 2], &device), h0);
+        }
+        let (k_len, slots) = (n - 1, 2 * n);
+        let steps = rows / b;
+        // Sequence position k of receiver i is sender j(i, k) = k + [k ≥ i]; the backward slot
+        // of i reads i's sequence reversed.
+        let sender = |i: usize, k: usize| k + usize::from(k >= i);
+        let seq_sender = |s: usize, k: usize| {
+            let (dir, i) = (s / n, s % n);
+            sender(i, if dir == 0 { k } else { k_len - 1 - k })
+        };
+        let index = |v: Vec<i64>| {
+            let len = v.len();
+            Tensor::<1, Int>::from_data(TensorData::new(v, [len]), &device)
+        };
+        // gi[s, r, k] = m_i W_own + b + m_j W_peer, j = seq_sender(s, k). // [2n, rows, n−1, 3hc]
+        let own_proj = self
+            .own
+            .forward(own) // [n, rows, 2·3hc]
+            .reshape([n, rows, 2, g])
+            .permute([2, 0, 1, 3])
+            .reshape([slots, rows, 1, g]);
+        let peer_proj = table.reshape([rows * n, p]).matmul(self.peer.val()).reshape([rows, n * slots, g]); // (j, s)
+        let pick: Vec<i64> = (0..slots).flat_map(|s| (0..k_len).map(move |k| (seq_sender(s, k) * slots + s) as i64)).collect();
+        let gi = peer_proj
+            .select(1, index(pick))
+            .reshape([rows, slots, k_len, g])
+            .permute([1, 0, 2, 3])
+            + own_proj;
+        // mask[s, r, k] = present[i, r, j] in the same order. // [2n, rows, n−1, 1]
+        let pick: Vec<i64> = (0..slots).flat_map(|s| (0..k_len).map(move |k| ((s % n) * n + seq_sender(s, k)) as i64)).collect();
+        let mask = present
+            .permute([1, 0, 2])
+            .reshape([rows, n * n])
+            .select(1, index(pick))
+            .reshape([rows, slots, k_len, 1])
+            .permute([1, 0, 2, 3]);
+
+        // The recurrence: T steps × (n − 1) positions, both directions of all receivers at once.
+        let mut h = Tensor::cat(vec![h0.clone().narrow(2, 0, hc), h0.narrow(2, hc, hc)], 0); // [2n, b, hc]
+        let mut outs = Vec::with_capacity(steps);
+        for t in 0..steps {
+            let gi_t = gi.clone().narrow(1, t * b, b);
+            let mask_t = mask.clone().narrow(1, t * b, b);
+            let mut out_t = Vec::with_capacity(k_len);
+            for k in 0..k_len {
+                let m_k = mask_t.clone().narrow(2, k, 1).reshape([slots, b, 1]);
+                let h_new = gru_update(gi_t.clone().narrow(2, k, 1).reshape([slots, b, g]), &self.hh, h.clone(), hc);
+                // Present: take the step; absent: skip it (state unchanged, output 0).
+                h = h.clone() + (h_new - h) * m_k.clone();
+                out_t.push(h.clone() * m_k);
+            }
+            outs.push(Tensor::stack::<4>(out_t, 2)); // [2n, b, n−1, hc]
+        }
+        let out = Tensor::cat(outs, 1); // [2n, rows, n−1, hc], backward half reversed
+        let scores = Tensor::cat(vec![out.clone().narrow(0, 0, n), out.narrow(0, n, n).flip([2])], 3); // [n, rows, n−1, 2hc]
+        let h1 = Tensor::cat(vec![h.clone().narrow(0, 0, n), h.narrow(0, n, n)], 2); // [n, b, 2hc]
+        let mut z = scores.reshape([n, rows * k_len, 2 * hc]);
+        if let Some(ln) = &self.ln {
+            z = ln.forward(z);
+        }
+        let logits = self.head2.forward(relu(self.head1.forward(z))); // [n, rows·(n−1), 2]
+        // Back to sender positions j: logit (i, j) sits at k = j − [j > i]; the self pair reads
+        // position 0 and is zeroed.
+        let pick: Vec<i64> =
+            (0..n).flat_map(|i| (0..n).map(move |j| (i * k_len + if j == i { 0 } else { j - usize::from(j > i) }) as i64)).collect();
+        let not_self: Vec<f32> = (0..n * n).map(|ij| f32::from(u8::from(ij / n != ij % n))).collect();
+        let not_self = Tensor::<4>::from_data(TensorData::new(not_self, [n, 1, n, 1]), &device);
+        let logits = logits
+            .reshape([n, rows, k_len, 2])
+            .permute([1, 0, 2, 3])
+            .reshape([rows, n * k_len, 2])
+            .select(1, index(pick))
+            .reshape([rows, n, n, 2])
+            .permute([1, 0, 2, 3])
+            * not_self;
+        (logits, h1)
+    }
+}
+
+/// The whole decentralised agent side: what actors run and the learner trains.
+#[derive(Module, Debug)]
+pub struct CoMixNet {
+    pub q: QNet,
+    /// `None` with `comm = false`.
+    pub coord: Option<Coordinator>,
+    #[module(skip)]
+    pub(crate) dims: NetDims,
+}
+
+impl CoMixNet {
+    /// A freshly initialised network; the same `seed` gives the same weights everywhere.
+    pub fn new(dims: NetDims, seed: u64, device: &Device) -> Self {
+        Self::with_init(dims, &mut Init::new(seed), device)
+    }
+
+    /// A network of the right shapes with all-zero weights, to load weights into.
+    pub fn blank(dims: NetDims, device: &Device) -> Self {
+        Self::with_init(dims, &mut Init::blank(), device)
+    }
+
+    fn with_init(dims: NetDims, init: &mut Init, device: &Device) -> Self {
+        let q = QNet::new(init, &dims, device);
+        let coord = dims.comm.then(|| Coordinator::new(init, &dims, device));
+        Self { q, coord, dims }
+    }
+
+    pub fn dims(&self) -> NetDims {
+        self.dims
+    }
+}
+
+/// Plans `m_i = [onehot_n(i), x_i, onehot_A(argmax Q_self_i)]`, zero for agents not alive:
+/// `x [n, rows, h]`, `q_self [n, rows, A]`, `alive [n, rows, 1]` → `[n, rows, P]`.
+/// (Device-side twin of the acting path's host-side message builder; ties → first index.)
+pub fn plans(x: Tensor<3>, q_self: Tensor<3>, alive: Tensor<3>) -> Tensor<3> {
+    let [n, rows, a] = q_self.dims();
+    let device = x.device();
+    let ids = Tensor::<2>::eye(n, &device)
+        .reshape([n, 1, n])
+        .expand([n, rows, n]);
+    let greedy = q_self.argmax(2).reshape([n, rows]).one_hot::<3>(a).float(); // [n, rows, A]
+    Tensor::cat(vec![ids, x, greedy], 2) * alive
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::default_device;
+    use crate::model::layers::tests::{
+        affine, assert_close, data, gru, gru_from, layer_norm_rows, lin, random, slot,
+    };
+    use burn::tensor::TensorData;
+
+    pub(crate) fn dims(
+        comm: bool,
+        combine: Combine,
+        layer_norm: bool,
+        fe_layers: usize,
+    ) -> NetDims {
+        NetDims {
+            n_agents: 3,
+            obs_dim: 4,
+            n_actions: 5,
+            hidden: 6,
+            coord_hidden: 5,
+            mixer_hidden: 4,
+            state_dim: 12,
+            fe_layers,
+            layer_norm,
+            combine,
+            comm,
+        }
+    }
+
+    fn relu_v(v: Vec<f32>) -> Vec<f32> {
+        v.into_iter().map(|x| x.max(0.0)).collect()
+    }
+
+    fn dense(l: &Dense, x: &[f32]) -> Vec<f32> {
+        let [d_in, d_out] = l.weight.val().dims();
+        affine(x, &data(l.weight.val()), &data(l.bias.val()), d_in, d_out)
+    }
+
+    /// Randomise every bias (zero at init) so the tests see them.
+    fn with_random_biases(net: CoMixNet, seed: u64) -> CoMixNet {
+        struct Shake(Init);
+        impl burn::module::ModuleMapper for Shake {
+            fn map_float<const D: usize>(
+                &mut self,
+                p: burn::module::Param<Tensor<D>>,
+            ) -> burn::module::Param<Tensor<D>> {
+                p.map(|t| {
+                    let dims = t.dims();
+                    let len = dims.iter().product();
+                    let noise = Tensor::<D>::from_data(
+                        TensorData::new(self.0.normal(len, 0.3), dims),
+                        &t.device(),
+                    );
+                    t + noise
+                })
+            }
+        }
+        net.map(&mut Shake(Init::new(seed)))
+    }
+
+    #[test]
+    fn fe_gru_heads_and_intents_equal_a_per_agent_loop() {
+        let dev = default_device();
+        for (combine, ln, fe_layers) in [(Combine::Additive, false, 2), (Combine::Gated, true, 3)] {
+            let d = dims(true, combine, ln, fe_layers);
+            let net = with_random_biases(CoMixNet::new(d, 5, &dev), 9);
+            let (n, rows, h, a, p) = (d.n_agents, 2, d.hidden, d.n_actions, d.msg_dim());
+            let mut init = Init::new(1);
+            let obs = random(&mut init, [rows, n, d.obs_dim], &dev);
+            let h0 = random(&mut init, [n, rows, h], &dev);
+            let table = random(&mut init, [rows, n, p], &dev);
+            let listen_v: Vec<f32> = (0..n * rows * n)
+                .map(|k| ((k * 7) % 3 == 0) as u8 as f32)
+                .collect();
+            let listen =
+                Tensor::<3>::from_data(TensorData::new(listen_v.clone(), [n, rows, n]), &dev);
+
+            let x = net.q.features(obs.clone());
+            let h1 = net.q.recur(x.clone(), h0.clone());
+            let qs = net.q.q_self(h1.clone());
+            let u = net.q.intents(table.clone()).unwrap();
+            let (mean, any) = mean_intent(u.clone(), listen);
+            let comb = net.q.combine(qs.clone(), h1.clone(), mean, any);
+            let (xv, h1v, qsv, uv, qv) = (data(x), data(h1), data(qs), data(u), data(comb.q));
+            let (obs_v, h0v, table_v) = (data(obs), data(h0), data(table));
+
+            for i in 0..n {
+                // FE (shared) on agent i's observations of each row.
+                let oi: Vec<f32> = (0..rows)
+                    .flat_map(|r| {
+                        obs_v[(r * n + i) * d.obs_dim..(r * n + i + 1) * d.obs_dim].to_vec()
+                    })
+                    .collect();
+                let xi = net.q.fe.layers.iter().fold(oi, |v, l| relu_v(dense(l, &v)));
+                assert_close(&xv[i * rows * h..(i + 1) * rows * h], &xi, 1e-5, "features");
+                let hi = gru(&net.q.gru, i, &xi, &h0v[i * rows * h..(i + 1) * rows * h]);
+                assert_close(&h1v[i * rows * h..(i + 1) * rows * h], &hi, 1e-5, "gru");
+                let zi = match &net.q.ln {
+                    None => hi.clone(),
+                    Some(l) => layer_norm_rows(&hi, h, &slot(&l.gamma, i), &slot(&l.beta, i)),
+                };
+                let qi = lin(&net.q.head, i, &zi);
+                assert_close(&qsv[i * rows * a..(i + 1) * rows * a], &qi, 1e-4, "q_self");
+                // Intents E_i(m_j) for every row and sender, then the listened mean and combination.
+                let e = net.q.intents.as_ref().unwrap();
+                let ui = lin(&e.l2, i, &relu_v(lin(&e.l1, i, &table_v)));
+                assert_close(
+                    &uv[i * rows * n * h..(i + 1) * rows * n * h],
+                    &ui,
+                    1e-4,
+                    "intents",
+                );
+                for r in 0..rows {
+                    let c: Vec<f32> = (0..n).map(|j| listen_v[(i * rows + r) * n + j]).collect();
+                    let cnt: f32 = c.iter().sum();
+                    let mut mean = vec![0.0; h];
+                    for j in 0..n {
+                        for k in 0..h {
+                            mean[k] += c[j] * ui[(r * n + j) * h + k] / cnt.max(1.0);
+                        }
+                    }
+                    let q_self_r = &qi[r * a..(r + 1) * a];
+                    let h_r = &hi[r * h..(r + 1) * h];
+                    let want: Vec<f32> = if cnt == 0.0 {
+                        q_self_r.to_vec()
+                    } else if let Some(add) = &net.q.additive {
+                        let g2 = gru(&add.gru, i, &mean, h_r);
+                        let qc = lin(&add.head, i, &g2);
+                        q_self_r.iter().zip(qc).map(|(s, c)| s + c).collect()
+                    } else {
+                        let g = net.q.gated.as_ref().unwrap();
+                        let inp: Vec<f32> = h_r.iter().chain(mean.iter()).copied().collect();
+                        let f = lin(&g.f2, i, &relu_v(lin(&g.f1, i, &inp)));
+                        q_self_r
+                            .iter()
+                            .zip(f)
+                            .map(|(s, f)| s * (1.0 + 1.0 / (1.0 + (-f).exp())))
+                            .collect()
+                    };
+                    let got = &qv[(i * rows + r) * a..(i * rows + r + 1) * a];
+                    assert_close(got, &want, 1e-4, "combined q");
+                }
+            }
+        }
+    }
+
+    /// Naive BiGRU of receiver i over an explicit (shortened) sender list, one row.
+    fn naive_coordinator(
+        c: &Coordinator,
+        n: usize,
+        i: usize,
+        own: &[f32],
+        msgs: &[Vec<f32>],
+        senders: &[usize],
+        h0: &[f32],
+    ) -> (Vec<Vec<f32>>, Vec<f32>) {
+        let hc = c.hidden;
+        let p = own.len();
+        // Slot s's whole W_ih [2P, 3hc] and b_ih, reassembled from the own / peer split.
+        let w_ih = |s: usize| -> (Vec<f32>, Vec<f32>) {
+            let (dir, g) = (s / n, 3 * hc);
+            let own_w = slot(&c.own.weight, s % n); // [P, 2·3hc]
+            let peer_w = data(c.peer.val()); // [P, 2n·3hc]
+            let mut w = Vec::with_capacity(2 * p * g);
+            for row in 0..p {
+                w.extend_from_slice(&own_w[row * 2 * g + dir * g..row * 2 * g + (dir + 1) * g]);
+            }
+            for row in 0..p {
+                w.extend_from_slice(&peer_w[row * 2 * n * g + s * g..row * 2 * n * g + (s + 1) * g]);
+            }
+            let b = slot(&c.own.bias, s % n)[dir * g..(dir + 1) * g].to_vec();
+            (w, b)
+        };
+        let step = |s: usize, x: &[f32], h: &[f32]| {
+            let (w, b) = w_ih(s);
+            gru_from(&affine(x, &w, &b, 2 * p, 3 * hc), &c.hh, s, h)
+        };
+        let inputs: Vec<Vec<f32>> = senders
+            .iter()
+            .map(|&j| own.iter().chain(msgs[j].iter()).copied().collect())
+            .collect();
+        let mut hf = h0[..hc].to_vec();
+        let mut fwd = Vec::new();
+        for x in &inputs {
+            hf = step(i, x, &hf);
+            fwd.push(hf.clone());
+        }
+        let mut hb = h0[hc..].to_vec();
+        let mut bwd = vec![Vec::new(); inputs.len()];
+        for (pos, x) in inputs.iter().enumerate().rev() {
+            hb = step(n + i, x, &hb);
+            bwd[pos] = hb.clone();
+        }
+        let logits = (0..inputs.len())
+            .map(|pos| {
+                let mut s: Vec<f32> = fwd[pos].iter().chain(bwd[pos].iter()).copied().collect();
+                if let Some(ln) = &c.ln {
+                    s = layer_norm_rows(&s, s.len(), &slot(&ln.gamma, i), &slot(&ln.beta, i));
+                }
+                lin(&c.head2, i, &relu_v(lin(&c.head1, i, &s)))
+            })
+            .collect();
+        (logits, hf.into_iter().chain(hb).collect())
+    }
+
+    #[test]
+    fn coordinator_with_absent_peers_equals_the_shortened_sequence() {
+        let dev = default_device();
+        for ln in [false, true] {
+            let d = NetDims {
+                n_agents: 4,
+                ..dims(true, Combine::Additive, ln, 2)
+            };
+            let net = with_random_biases(CoMixNet::new(d, 21, &dev), 4);
+            let coord = net.coord.as_ref().unwrap();
+            let (n, rows, p, hc) = (d.n_agents, 3, d.msg_dim(), d.coord_hidden);
+            let mut init = Init::new(8);
+            let own = random(&mut init, [n, rows, p], &dev);
+            let table = random(&mut init, [rows, n, p], &dev);
+            let h0 = random(&mut init, [n, rows, 2 * hc], &dev);
+            // Row 0: everyone present; row 1: peers 1 and 3 absent; row 2: nobody present.
+            let present_of = |i: usize, r: usize, j: usize| -> bool {
+                i != j
+                    && match r {
+                        0 => true,
+                        1 => j != 1 && j != 3,
+                        _ => false,
+                    }
+            };
+            let pv: Vec<f32> = (0..n * rows * n)
+                .map(|k| present_of(k / (rows * n), (k / n) % rows, k % n) as u8 as f32)
+                .collect();
+            let present = Tensor::<3>::from_data(TensorData::new(pv, [n, rows, n]), &dev);
+            let (logits, h1) = coord.forward(own.clone(), table.clone(), present, h0.clone());
+            let (lv, h1v, own_v, table_v, h0v) =
+                (data(logits), data(h1), data(own), data(table), data(h0));
+            for i in 0..n {
+                for r in 0..rows {
+                    let msgs: Vec<Vec<f32>> = (0..n)
+                        .map(|j| table_v[(r * n + j) * p..(r * n + j + 1) * p].to_vec())
+                        .collect();
+                    let senders: Vec<usize> = (0..n).filter(|&j| present_of(i, r, j)).collect();
+                    let o = &own_v[(i * rows + r) * p..(i * rows + r + 1) * p];
+                    let hs = &h0v[(i * rows + r) * 2 * hc..(i * rows + r + 1) * 2 * hc];
+                    let (want_logits, want_h) =
+                        naive_coordinator(coord, n, i, o, &msgs, &senders, hs);
+                    for (pos, &j) in senders.iter().enumerate() {
+                        let got =
+                            &lv[((i * rows + r) * n + j) * 2..((i * rows + r) * n + j + 1) * 2];
+                        assert_close(got, &want_logits[pos], 1e-4, "logits");
+                    }
+                    let got_h = &h1v[(i * rows + r) * 2 * hc..(i * rows + r + 1) * 2 * hc];
+                    assert_close(got_h, &want_h, 1e-5, "final state");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn plans_are_id_features_and_greedy_onehot() {
+        let dev = default_device();
+        let x = Tensor::<3>::from_data(
+            TensorData::new(vec![0.5f32, 0.25, 1.0, 2.0], [2, 1, 2]),
+            &dev,
+        );
+        // Agent 0: tie between actions 1 and 2 → 1 (first index); agent 1 → 0.
+        let q = Tensor::<3>::from_data(
+            TensorData::new(vec![0.0f32, 3.0, 3.0, 9.0, 1.0, 1.0], [2, 1, 3]),
+            &dev,
+        );
+        let alive = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 0.0], [2, 1, 1]), &dev);
+        let m = data(plans(x, q, alive));
+        assert_eq!(
+            m,
+            vec![
+                1.0, 0.0, 0.5, 0.25, 0.0, 1.0, 0.0, /* dead agent 1: */ 0.0, 0.0, 0.0, 0.0,
+                0.0, 0.0, 0.0
+            ]
+        );
+    }
+}

@@ -1,0 +1,237 @@
+//! The command tree (clap derive). Every command that reads a config takes `--set key=value`.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// comix — CoMix multi-agent reinforcement learning as a distributed actor–learner system.
+///
+/// Decentralised agents decide, step by step, whether to act selfishly or to coordinate with
+/// the peers whose intentions they hear; a learner trains them with QMIX.
+#[derive(Debug, Parser)]
+#[command(name = "comix", version, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Environments: run episodes with a random policy, print a summary, write traces, render.
+    #[command(subcommand)]
+    Env(EnvCommand),
+    /// Configuration: print the resolved config (defaults ← file ← --set).
+    #[command(subcommand)]
+    Config(ConfigCommand),
+    /// Train CoMix (`--local`: one process with vectorised envs).
+    Train(TrainArgs),
+    /// Greedy evaluation of a trained run: mean ± std team return, success / captures.
+    Eval(EvalArgs),
+    /// The learner process: a Zenoh router that ingests chunks, trains, publishes weights.
+    Learner(LearnerArgs),
+    /// An actor process: hosts envs and their agents, which talk A2A over the bus.
+    Actor(ActorArgs),
+    /// Learning curves from runs' metrics.jsonl as a PNG.
+    Plot(PlotArgs),
+    /// Benchmarks that print figures (env steps/s, acting µs, update ms, …).
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Train in this one process (vectorised envs, no bus).
+    #[arg(long, conflicts_with = "actors")]
+    pub local: bool,
+    /// Start a local cluster: one learner process and this many actor processes on loopback.
+    #[arg(long)]
+    pub actors: Option<usize>,
+    /// Learner endpoint of the local cluster (default: the config's cluster.learner_endpoint).
+    #[arg(long, value_name = "tcp/HOST:PORT")]
+    pub listen: Option<String>,
+    /// Seed (overrides the config's `seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Continue the run in this directory (e.g. runs/switch) from its checkpoint.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    /// Results root: the run goes to <runs>/<name>.
+    #[arg(long, default_value = "runs")]
+    pub runs: PathBuf,
+    /// Start over even if <runs>/<name> holds a run.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// No progress line.
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (default: the config's cluster.learner_endpoint).
+    #[arg(long, value_name = "tcp/HOST:PORT")]
+    pub listen: Option<String>,
+    /// Continue the run in <runs>/<name> from its checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    #[arg(long, default_value = "runs")]
+    pub runs: PathBuf,
+    /// No progress line.
+    #[arg(long, short = 'q')]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ActorArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// The learner's endpoint, e.g. tcp/10.0.0.5:7447 (default: the config's cluster.learner_endpoint).
+    #[arg(long, value_name = "tcp/HOST:PORT")]
+    pub learner: Option<String>,
+    /// Actor number, unique in the run.
+    #[arg(long, default_value_t = 0)]
+    pub id: u32,
+    /// Env instances to host (default: the config's train.n_envs).
+    #[arg(long)]
+    pub envs: Option<usize>,
+    /// Give up after this many seconds without a learner (default: wait forever).
+    #[arg(long)]
+    pub join_timeout: Option<u64>,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A run directory written by `comix train` (holds config.toml and policy.bin).
+    #[arg(long, value_name = "RUN_DIR")]
+    pub checkpoint: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Env seed (default: the run's evaluation seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Write the episodes as a JSON-lines trace (the `env rollout` schema).
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+    /// Also print the summary as one JSON line.
+    #[arg(long)]
+    pub json: bool,
+    /// Override values of the run's config (e.g. eval.epsilon=0.05).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum XAxis {
+    Updates,
+    EnvSteps,
+}
+
+#[derive(Debug, Args)]
+pub struct PlotArgs {
+    /// Run directories (each with metrics.jsonl).
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Metric name, e.g. charts/team_return or eval/team_return.
+    #[arg(long, default_value = "eval/team_return")]
+    pub metric: String,
+    #[arg(long, value_enum, default_value_t = XAxis::Updates)]
+    pub x: XAxis,
+    /// Output PNG.
+    #[arg(long, default_value = "curve.png")]
+    pub out: PathBuf,
+    /// Group runs whose names differ only by a trailing `-s<seed>`/`_seed<N>` and draw mean ± spread.
+    #[arg(long)]
+    pub group: bool,
+    /// Moving-average window (records) for noisy per-episode metrics.
+    #[arg(long, default_value_t = 1)]
+    pub smooth: usize,
+    #[arg(long)]
+    pub title: Option<String>,
+}
+
+/// A config file plus `--set` overrides.
+#[derive(Debug, Args, Clone)]
+pub struct ConfigArgs {
+    /// Experiment config (TOML), e.g. configs/predator_prey_4.toml. Default: the embedded
+    /// thesis Switch preset (configs/switch.toml, compiled into the binary).
+    #[arg(long, short = 'c')]
+    pub config: Option<PathBuf>,
+    /// Override a config value, e.g. `--set env.horizon=100` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum RolloutPolicy {
+    /// Uniformly random actions for every agent.
+    Random,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EnvCommand {
+    /// Run episodes and print mean team return ± std, success / captures and mean length;
+    /// `--trace` writes one JSON object per reset and per step (the trace schema).
+    Rollout {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Seed of the environment and the policy (default: the config's seed).
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, value_enum, default_value_t = RolloutPolicy::Random)]
+        policy: RolloutPolicy,
+        /// Write the JSON-lines trace here.
+        #[arg(long)]
+        trace: Option<PathBuf>,
+    },
+    /// Print the same episodes as text frames, one per step.
+    Render {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long, default_value_t = 1)]
+        episodes: usize,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ConfigCommand {
+    /// Print the resolved config as TOML.
+    Show {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Env steps/s and agent steps/s for one env and for the vectorised wrapper (random actions).
+    Env {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Instances in the vectorised wrapper.
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Env steps to time (per measurement).
+        #[arg(long, default_value_t = 2_000_000)]
+        steps: u64,
+    },
+    /// Acting µs per env step (all agents, batch E), update ms (B × C), and the end-to-end env
+    /// steps/s this implies at the config's replay ratio.
+    Train {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Timed repetitions of the update.
+        #[arg(long, default_value_t = 30)]
+        updates: usize,
+        /// Timed acting steps.
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+    },
+}

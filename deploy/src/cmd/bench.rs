@@ -1,0 +1,159 @@
+//! `comix bench env`: the env step function timed here (clocks belong in the I/O crate).
+
+use std::time::Instant;
+
+use comix::env::{MultiAgentEnv, VecEnv, make_env};
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use comix::config::CoordSampling;
+use comix::explore::ActionSelection;
+use comix::learn::Learner;
+use comix::model::Policy;
+use comix::replay::Replay;
+use comix::runner::Runner;
+
+use crate::cli::BenchCommand;
+
+/// Pre-drawn random actions, so the timing measures the env, not the RNG.
+const ACTION_TABLE_ROWS: usize = 4096;
+
+pub(crate) fn run(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Train { cfg, updates, steps } => {
+            let config = crate::load_config(cfg.config.as_deref(), &cfg.set)?;
+            bench_train(&config, updates, steps)
+        }
+        BenchCommand::Env { cfg, envs, steps } => {
+            let config = crate::load_config(cfg.config.as_deref(), &cfg.set)?;
+            anyhow::ensure!(envs >= 1, "--envs must be ≥ 1");
+            let info = config.env.info();
+            let n = info.n_agents;
+            let mut rng = Xoshiro256PlusPlus::seed_from_u64(config.seed);
+            let table: Vec<usize> =
+                (0..ACTION_TABLE_ROWS * n * envs).map(|_| rng.random_range(0..info.n_actions)).collect();
+
+            // One env.
+            let mut env = make_env(&config.env, config.seed);
+            env.reset(Some(config.seed));
+            let mut episodes = 0u64;
+            let start = Instant::now();
+            for s in 0..steps as usize {
+                let row = (s % ACTION_TABLE_ROWS) * n;
+                let over = env.step(&table[row..row + n]).episode_over();
+                if over {
+                    env.reset(None);
+                    episodes += 1;
+                }
+            }
+            let single = start.elapsed().as_secs_f64();
+
+            // Vectorised wrapper.
+            let mut venv = VecEnv::new(&config.env, envs, config.seed);
+            venv.reset_all();
+            let vec_steps = (steps as usize).div_ceil(envs);
+            let start = Instant::now();
+            for s in 0..vec_steps {
+                let row = (s % ACTION_TABLE_ROWS) * n * envs;
+                venv.step(&table[row..row + n * envs]);
+            }
+            let vectorised = start.elapsed().as_secs_f64();
+            let vec_total = (vec_steps * envs) as f64;
+
+            println!("{} ({} agents, obs {}), random actions, release build: {}", config.name, n, info.obs_dim, cfg!(not(debug_assertions)));
+            println!(
+                "  one env       {:>12.0} env steps/s  {:>12.0} agent steps/s  ({steps} steps, {episodes} episodes, {single:.3} s)",
+                steps as f64 / single,
+                (steps as f64) * n as f64 / single
+            );
+            println!(
+                "  vec env E={envs:<4}{:>12.0} env steps/s  {:>12.0} agent steps/s  ({} steps, {vectorised:.3} s)",
+                vec_total / vectorised,
+                vec_total * n as f64 / vectorised,
+                vec_total as u64
+            );
+            Ok(())
+        }
+    }
+}
+
+/// Acting µs per env step, update ms, and the env steps/s they imply at the replay ratio;
+/// then a real training loop (acting + updates at the ratio) timed end to end.
+fn bench_train(config: &comix::config::Config, n_updates: usize, n_steps: usize) -> anyhow::Result<()> {
+    let t = &config.train;
+    let info = config.env.info();
+    let mut learner = Learner::new(config, &info);
+    let mut policy = Policy::from_bytes(&config.agent, &info, &learner.policy_bytes()?)?;
+    let mut runner = Runner::for_training(config, &policy, config.seed);
+    let mut replay = Replay::new(t.buffer_capacity);
+    let how = ActionSelection::EpsilonGreedy(0.3);
+    let e = runner.n_envs();
+
+    // Acting: fill the replay with at least one batch worth of chunks while timing.
+    let start = Instant::now();
+    for _ in 0..n_steps {
+        for (_, c) in runner.step(&policy, how, config.agent.coord_sampling).chunks {
+            replay.push(c);
+        }
+    }
+    let act_s = start.elapsed().as_secs_f64() / n_steps as f64;
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
+    let batch = replay
+        .sample(t.batch_size, t.chunk_len, &mut rng)
+        .ok_or_else(|| anyhow::anyhow!("no chunks collected; raise --steps"))?;
+
+    // Updates (one warm-up call first).
+    learner.update(&batch)?;
+    let start = Instant::now();
+    for _ in 0..n_updates {
+        let b = replay.sample(t.batch_size, t.chunk_len, &mut rng).unwrap_or_else(|| batch.clone());
+        learner.update(&b)?;
+    }
+    let upd_s = start.elapsed().as_secs_f64() / n_updates as f64;
+    let start = Instant::now();
+    for _ in 0..n_updates {
+        policy.load_bytes(&learner.policy_bytes()?)?;
+    }
+    let sync_s = start.elapsed().as_secs_f64() / n_updates as f64;
+
+    // Implied: per env step, acting / E plus ratio × (update + weight sync).
+    let per_env_step = act_s / e as f64 + t.replay_ratio * (upd_s + sync_s);
+
+    // Measured: the loop of the trainer (act, store, update at the ratio, sync), no eval.
+    let mut credit = 0.0;
+    let mut loop_updates = 0;
+    let loop_steps = n_steps;
+    let start = Instant::now();
+    for _ in 0..loop_steps {
+        for (_, c) in runner.step(&policy, how, CoordSampling::Gumbel).chunks {
+            replay.push(c);
+        }
+        credit += e as f64 * t.replay_ratio;
+        while credit >= 1.0 {
+            credit -= 1.0;
+            if let Some(b) = replay.sample(t.batch_size, t.chunk_len, &mut rng) {
+                learner.update(&b)?;
+                policy.load_bytes(&learner.policy_bytes()?)?;
+                loop_updates += 1;
+            }
+        }
+    }
+    let loop_s = start.elapsed().as_secs_f64();
+
+    println!(
+        "{}: {} agents, E = {e}, batch {} × chunk {}, replay ratio {}",
+        config.name, info.n_agents, t.batch_size, t.chunk_len, t.replay_ratio
+    );
+    println!("  acting        {:>9.1} µs per vectorised step ({:.1} µs per env step)", act_s * 1e6, act_s * 1e6 / e as f64);
+    println!("  update        {:>9.2} ms (B × C = {} × {})", upd_s * 1e3, t.batch_size, t.chunk_len);
+    println!("  weight sync   {:>9.2} ms (policy bytes out + in)", sync_s * 1e3);
+    println!("  implied       {:>9.0} env steps/s at the replay ratio", 1.0 / per_env_step);
+    println!(
+        "  measured loop {:>9.0} env steps/s ({} env steps, {} updates, {:.2} s)",
+        (loop_steps * e) as f64 / loop_s,
+        loop_steps * e,
+        loop_updates,
+        loop_s
+    );
+    Ok(())
+}

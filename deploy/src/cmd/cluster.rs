@@ -1,0 +1,176 @@
+//! `comix learner`, `comix actor`, and the one-command local cluster (`comix train --actors N`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use actor::node::ActorOptions;
+use anyhow::Context;
+use learner::node::NodeOptions;
+use tracing::{info, warn};
+
+use crate::cli::{ActorArgs, LearnerArgs, TrainArgs};
+use crate::cmd::train::stop_flag;
+
+fn endpoint_or(cfg_endpoint: &str, given: Option<&String>) -> anyhow::Result<String> {
+    let e = given.cloned().unwrap_or_else(|| cfg_endpoint.to_string());
+    proto::bus::validate_endpoint(&e).map_err(|m| anyhow::anyhow!(m)).context("bad endpoint")?;
+    Ok(e)
+}
+
+pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
+    let config = crate::load_config(args.cfg.config.as_deref(), &args.cfg.set)?;
+    let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
+    let run_dir = args.runs.join(&config.name);
+    let stop = stop_flag()?;
+    let opts = NodeOptions { run_dir: run_dir.clone(), listen, resume: args.resume, progress: !args.quiet };
+    let summary = learner::node::run(&config, &opts, &stop)?;
+    println!(
+        "{}: learner done: {} env steps, {} updates, {} episodes in {:.1} s",
+        config.name, summary.env_steps, summary.updates, summary.episodes, summary.wall_s
+    );
+    if let Some(ev) = &summary.final_eval {
+        crate::cmd::train::print_eval(&config, ev);
+    }
+    println!("results: {}", run_dir.display());
+    Ok(())
+}
+
+pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
+    let config = crate::load_config(args.cfg.config.as_deref(), &args.cfg.set)?;
+    let learner = endpoint_or(&config.cluster.learner_endpoint, args.learner.as_ref())?;
+    let stop = stop_flag()?;
+    let opts = ActorOptions {
+        id: args.id,
+        learner,
+        n_envs: args.envs,
+        join_timeout: args.join_timeout.map(Duration::from_secs),
+    };
+    let s = actor::node::run(&config, &opts, &stop)?;
+    println!(
+        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {}; {}",
+        args.id,
+        s.env_steps,
+        s.episodes,
+        s.chunks_sent,
+        s.epochs,
+        s.weights_version,
+        s.weights_applied,
+        s.weights_rejected,
+        s.inbox.late,
+        s.inbox.missing,
+        s.inbox.decode_errors,
+        s.stop_reason
+    );
+    Ok(())
+}
+
+/// Send SIGINT (a clean stop) to a child.
+fn interrupt(child: &Child) {
+    // SAFETY: kill(2) on a pid we spawned and have not reaped; no memory is touched.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+}
+
+fn spawn(exe: &Path, args: &[String], log: Option<&Path>) -> anyhow::Result<Child> {
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null());
+    if let Some(log) = log {
+        let f = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let f2 = f.try_clone()?;
+        cmd.stdout(f).stderr(f2);
+    }
+    cmd.spawn().with_context(|| format!("starting {} {}", exe.display(), args.join(" ")))
+}
+
+/// The local cluster: the learner and N actors as processes on loopback; the learner's
+/// progress line is the cluster's; Ctrl-C is forwarded; actors log to runs/<name>/actor-K.log.
+pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<()> {
+    anyhow::ensure!((1..=64).contains(&n_actors), "--actors must be in 1..=64");
+    let mut set = args.cfg.set.clone();
+    if let Some(seed) = args.seed {
+        set.push(format!("seed={seed}"));
+    }
+    let config = crate::load_config(args.cfg.config.as_deref(), &set)?;
+    let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
+    let connect = listen.replace("0.0.0.0", "127.0.0.1");
+    let run_dir: PathBuf = args.runs.join(&config.name);
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    if args.resume.is_none() && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists() && !args.overwrite {
+        anyhow::bail!(
+            "{} already holds a run; add --overwrite to start over or --set name=OTHER",
+            run_dir.display()
+        );
+    }
+    if args.overwrite {
+        let _ = std::fs::remove_file(run_dir.join("metrics.jsonl"));
+    }
+    // Every process reads the same resolved config.
+    let launch = run_dir.join("launch.toml");
+    std::fs::write(&launch, config.to_toml()).with_context(|| format!("writing {}", launch.display()))?;
+    let exe = std::env::current_exe().context("locating the comix binary")?;
+    let cfg_arg = launch.to_string_lossy().into_owned();
+    let runs_arg = args.runs.to_string_lossy().into_owned();
+
+    let stop = stop_flag()?;
+    let mut learner_args = vec!["learner".into(), "--config".into(), cfg_arg.clone(), "--listen".into(), listen.clone(), "--runs".into(), runs_arg];
+    if args.quiet {
+        learner_args.push("--quiet".into());
+    }
+    let mut learner = spawn(&exe, &learner_args, None)?;
+    let mut actors: Vec<Child> = Vec::new();
+    for k in 0..n_actors {
+        let log = run_dir.join(format!("actor-{k}.log"));
+        let a = vec![
+            "actor".into(),
+            "--config".into(),
+            cfg_arg.clone(),
+            "--learner".into(),
+            connect.clone(),
+            "--id".into(),
+            k.to_string(),
+        ];
+        actors.push(spawn(&exe, &a, Some(&log))?);
+    }
+    info!(actors = n_actors, %listen, run = %config.name, "local cluster started");
+
+    // Wait for the learner; forward Ctrl-C once.
+    let mut forwarded = false;
+    let status = loop {
+        if stop.load(Ordering::Relaxed) && !forwarded {
+            forwarded = true;
+            interrupt(&learner);
+            for a in &actors {
+                interrupt(a);
+            }
+        }
+        if let Some(st) = learner.try_wait()? {
+            break st;
+        }
+        for (k, a) in actors.iter_mut().enumerate() {
+            if let Ok(Some(st)) = a.try_wait()
+                && !st.success()
+            {
+                warn!(actor = k, status = %st, "actor exited");
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    // The learner published Control::Stop on its way out; give actors time to finish.
+    let deadline = Instant::now() + Duration::from_secs(15);
+    for a in &mut actors {
+        while a.try_wait()?.is_none() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        if a.try_wait()?.is_none() {
+            interrupt(a);
+            std::thread::sleep(Duration::from_millis(500));
+            let _ = a.kill();
+            let _ = a.wait();
+        }
+    }
+    anyhow::ensure!(status.success(), "the learner exited with {status}");
+    Ok(())
+}

@@ -1,0 +1,23 @@
+//! One module per command group; each function loads its inputs, calls the library, prints.
+
+mod bench;
+mod cluster;
+mod config;
+mod env;
+mod plot;
+mod train;
+
+use crate::cli::{Cli, Command};
+
+pub(crate) fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Env(c) => env::run(c),
+        Command::Config(c) => config::run(c),
+        Command::Train(a) => train::run_train(a),
+        Command::Eval(a) => train::run_eval(a),
+        Command::Learner(a) => cluster::run_learner(a),
+        Command::Actor(a) => cluster::run_actor(a),
+        Command::Plot(a) => plot::run(a),
+        Command::Bench(c) => bench::run(c),
+    }
+}

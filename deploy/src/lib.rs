@@ -1,0 +1,56 @@
+//! # comix-deploy — the `comix` command
+//!
+//! The launcher and user-facing tools: environment rollouts and traces, config inspection,
+//! benchmarks, and (as the project grows) training, evaluation, plots and the local cluster.
+//! It only parses arguments, loads configs and moves data between files, the terminal and the
+//! library crates; the algorithm lives in `comix`. Start at [`cli::Cli`] for the command tree and
+//! [`run`] for the dispatch.
+
+pub mod cli;
+mod cmd;
+
+use std::path::Path;
+
+use anyhow::Context;
+use comix::config::Config;
+
+/// Exit code for a bad configuration or bad arguments (as documented in the README).
+pub const EXIT_CONFIG: u8 = 2;
+
+/// Set up structured logging once, from `RUST_LOG` (default: `info` for our crates, `warn` else).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(
+            "warn,comix=info,comix_deploy=info,actor=info,learner=info,zenoh=warn",
+        )
+    });
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+/// Map an error to the process exit code: 2 for configuration problems, 1 otherwise.
+pub fn exit_code(err: &anyhow::Error) -> u8 {
+    if err.chain().any(|e| e.downcast_ref::<comix::Error>().is_some_and(comix::Error::is_config)) {
+        EXIT_CONFIG
+    } else {
+        1
+    }
+}
+
+/// Run one parsed command line.
+pub fn run(cli: cli::Cli) -> anyhow::Result<()> {
+    cmd::dispatch(cli)
+}
+
+/// The thesis Switch preset, compiled in so that `comix train` works with no file at hand.
+pub const EMBEDDED_CONFIG: &str = include_str!("../../configs/switch.toml");
+
+/// Load and validate a config file (or the embedded default) with `--set` overrides.
+pub(crate) fn load_config(path: Option<&Path>, overrides: &[String]) -> anyhow::Result<Config> {
+    match path {
+        Some(path) => {
+            Config::load(path, overrides).with_context(|| format!("loading {}", path.display()))
+        }
+        None => Config::from_toml_str(EMBEDDED_CONFIG, Path::new("<embedded configs/switch.toml>"), overrides)
+            .context("loading the embedded default config"),
+    }
+}

@@ -1,0 +1,143 @@
+//! The `comix` binary as a user runs it: configs, error messages and exit codes, rollouts.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn comix(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_comix"))
+        .args(args)
+        .current_dir(repo())
+        .output()
+        .expect("run comix")
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn text(o: &Output) -> (String, String) {
+    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+const PRESETS: &[&str] = &[
+    "configs/switch.toml",
+    "configs/predator_prey_4.toml",
+    "configs/predator_prey_8.toml",
+    "configs/predator_prey_16.toml",
+    "configs/reference/switch.toml",
+    "configs/reference/predator_prey_4.toml",
+    "configs/reference/predator_prey_8.toml",
+    "configs/reference/predator_prey_16.toml",
+];
+
+#[test]
+fn every_preset_resolves_and_round_trips() {
+    for preset in PRESETS {
+        let o = comix(&["config", "show", "--config", preset]);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{preset}: {err}");
+        let resolved: toml::Table = out.parse().unwrap_or_else(|e| panic!("{preset}: {e}\n{out}"));
+        assert!(resolved.contains_key("env") && resolved.contains_key("train"), "{preset}");
+        // The printed config is itself a valid config file that resolves to the same thing.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("resolved.toml");
+        std::fs::write(&path, &out).unwrap();
+        let again = comix(&["config", "show", "--config", path.to_str().unwrap()]);
+        assert_eq!(text(&again).0, out, "{preset}");
+    }
+}
+
+#[test]
+fn overrides_apply_and_the_embedded_default_is_switch() {
+    let o = comix(&["config", "show", "--set", "env.horizon=100", "--set", "agent.combine=gated"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    let t: toml::Table = out.parse().unwrap();
+    assert_eq!(t["env"]["kind"].as_str(), Some("switch"));
+    assert_eq!(t["env"]["horizon"].as_integer(), Some(100));
+    assert_eq!(t["agent"]["combine"].as_str(), Some("gated"));
+}
+
+#[test]
+fn bad_configs_exit_2_naming_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[(&str, &str, &[&str])] = &[
+        ("unknown.toml", "[env]\nkind = \"switch\"\nhorizn = 5\n", &["unknown.toml", "horizn"]),
+        ("wrongtype.toml", "[train]\nbatch_size = \"big\"\n", &["wrongtype.toml", "batch_size"]),
+        ("choice.toml", "[agent]\ncombine = \"multiplicative\"\n", &["choice.toml", "multiplicative"]),
+        (
+            "many.toml",
+            "[env]\nkind = \"switch\"\nn_agents = 17\n[train]\ngamma = 1.5\nchunk_len = 0\n",
+            &["many.toml", "env.n_agents", "17", "train.gamma", "train.chunk_len"],
+        ),
+        ("syntax.toml", "[env\n", &["syntax.toml"]),
+    ];
+    for (name, body, needles) in cases {
+        let path = dir.path().join(name);
+        std::fs::write(&path, body).unwrap();
+        let o = comix(&["config", "show", "--config", path.to_str().unwrap()]);
+        let (_, err) = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{name}: {err}");
+        for n in *needles {
+            assert!(err.contains(n), "{name}: expected {n:?} in:\n{err}");
+        }
+        assert!(!err.contains("panicked"), "{name}: {err}");
+    }
+    let o = comix(&["config", "show", "--config", "does/not/exist.toml"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).1.contains("does/not/exist.toml"));
+    let o = comix(&["config", "show", "--set", "train.n_envs=0", "--set", "oops"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).1.contains("oops"), "{}", text(&o).1);
+}
+
+#[test]
+fn rollout_prints_a_summary_and_writes_the_trace() {
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("t.jsonl");
+    let o = comix(&[
+        "env",
+        "rollout",
+        "--config",
+        "configs/predator_prey_4.toml",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--trace",
+        trace.to_str().unwrap(),
+    ]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(out.contains("team return") && out.contains("captures"), "{out}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let resets = lines.iter().filter(|l| l["kind"] == "reset").count();
+    assert_eq!(resets, 2);
+    assert_eq!(lines[0]["env"], "predator_prey");
+    assert_eq!(lines[1]["t"], 1);
+    // Same seed, same trace.
+    let trace2 = dir.path().join("t2.jsonl");
+    let o = comix(&[
+        "env", "rollout", "--config", "configs/predator_prey_4.toml", "--episodes", "2", "--seed", "3",
+        "--trace", trace2.to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    assert_eq!(std::fs::read(&trace).unwrap(), std::fs::read(&trace2).unwrap());
+}
+
+#[test]
+fn render_prints_frames_and_help_explains_commands() {
+    let o = comix(&["env", "render", "--set", "env.horizon=3"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(out.lines().count() > 6, "{out}");
+    let o = comix(&["--help"]);
+    let (out, _) = text(&o);
+    for cmd in ["env", "config", "train", "eval", "plot", "bench"] {
+        assert!(out.contains(cmd), "help lacks {cmd}:\n{out}");
+    }
+}

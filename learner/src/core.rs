@@ -1,0 +1,396 @@
+//! What the single-process trainer and the learner process share: the learner, the replay,
+//! the replay-ratio accounting, metrics, evaluation, checkpoints and the progress line.
+//! The two drivers differ only in where data comes from (a local [`comix::runner::Runner`] or
+//! chunks arriving over the bus).
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use comix::config::Config;
+use comix::learn::{Learner, UpdateStats};
+use comix::model::Policy;
+use comix::replay::{Chunk, Replay};
+use rand::SeedableRng;
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::Serialize;
+use tracing::info;
+
+use crate::Error;
+use crate::checkpoint::{Checkpoint, TrainerState};
+use crate::eval::{EvalSummary, evaluate};
+use crate::metrics::{MetricsWriter, Stamp};
+
+/// How a training run ended.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainSummary {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub wall_s: f64,
+    pub interrupted: bool,
+    pub final_eval: Option<EvalSummary>,
+}
+
+/// One finished episode, from a local runner or an actor's `EpisodeStats`.
+#[derive(Clone, Debug)]
+pub struct EpisodeRecord {
+    pub team_return: f32,
+    pub length: usize,
+    pub agent_returns: Vec<f32>,
+    pub success: Option<bool>,
+    pub captures: Option<u32>,
+    pub listened_pairs: u64,
+    pub alive_pairs: u64,
+    /// The actor that ran it (distributed mode).
+    pub actor: Option<u32>,
+    /// Policy lag of the episode's last weights, in versions (distributed mode).
+    pub intents_missing: u64,
+}
+
+/// Running means for the periodic `train` metrics record.
+#[derive(Default)]
+struct Window {
+    td: f64,
+    coord: f64,
+    rate: f64,
+    good: f64,
+    q_self: f64,
+    q_coord: f64,
+    grad: f64,
+    updates: u64,
+}
+
+impl Window {
+    fn add(&mut self, s: &UpdateStats) {
+        self.td += f64::from(s.td_loss);
+        self.coord += f64::from(s.coord_loss);
+        self.rate += f64::from(s.coord_rate);
+        self.good += f64::from(s.good_ratio);
+        self.q_self += f64::from(s.q_self_norm);
+        self.q_coord += f64::from(s.q_coord_norm);
+        self.grad += f64::from(s.grad_norm);
+        self.updates += 1;
+    }
+}
+
+/// Prepare `run_dir`: create it and write the resolved config (on resume, check it matches).
+pub fn prepare_run_dir(cfg: &Config, run_dir: &Path, resume: bool) -> Result<(), Error> {
+    std::fs::create_dir_all(run_dir).map_err(|e| Error::io("creating run directory", run_dir, e))?;
+    let path = run_dir.join("config.toml");
+    if resume {
+        let old = std::fs::read_to_string(&path).map_err(|e| Error::io("reading", &path, e))?;
+        let old = Config::from_toml_str(&old, &path, &[])?;
+        if old.env != cfg.env || old.agent != cfg.agent {
+            return Err(Error::RunDir {
+                path: run_dir.to_path_buf(),
+                reason: "the env or agent settings differ from the run being resumed".into(),
+            });
+        }
+    }
+    crate::checkpoint::write_atomic(&path, cfg.to_toml().as_bytes())
+}
+
+/// Env seed of evaluation episodes, apart from every training seed.
+pub fn eval_seed(cfg: &Config) -> u64 {
+    cfg.seed.wrapping_add(cfg.eval.seed_offset)
+}
+
+/// The learner side of a run.
+pub struct Core {
+    pub cfg: Config,
+    pub run_dir: PathBuf,
+    pub learner: Learner,
+    /// Plain-device copy of the online policy for evaluation (and local acting).
+    pub policy: Policy,
+    pub replay: Replay,
+    pub st: TrainerState,
+    metrics: MetricsWriter,
+    started: Instant,
+    wall0: f64,
+    window: Window,
+    clock: (Instant, u64, u64),
+    last_print: Instant,
+    next_eval: u64,
+    pub last_return: Option<f64>,
+    pub last_eval: Option<f64>,
+    tty: bool,
+    pub progress: bool,
+}
+
+impl Core {
+    /// Fresh or resumed (from `run_dir/checkpoint.bin`).
+    pub fn new(cfg: &Config, run_dir: &Path, resume: bool, progress: bool) -> Result<Self, Error> {
+        prepare_run_dir(cfg, run_dir, resume)?;
+        let info = cfg.env.info();
+        let mut learner = Learner::new(cfg, &info);
+        let mut st = TrainerState {
+            env_steps: 0,
+            updates: 0,
+            episodes: 0,
+            update_credit: 0.0,
+            learning_since: None,
+            rng: Xoshiro256PlusPlus::seed_from_u64(cfg.seed ^ 0x0e91_ace5),
+            resumes: 0,
+            wall_s: 0.0,
+        };
+        if resume {
+            let ck = Checkpoint::load(run_dir)?;
+            learner.load_state(&ck.learner)?;
+            st = ck.trainer;
+            st.resumes += 1;
+            // The replay is not checkpointed: it refills, and updates restart after warm-up.
+            st.learning_since = None;
+            st.update_credit = 0.0;
+            info!(env_steps = st.env_steps, updates = st.updates, "resumed from checkpoint");
+        }
+        let policy = Policy::from_bytes(&cfg.agent, &info, &learner.policy_bytes()?)?;
+        let metrics = MetricsWriter::open(&run_dir.join("metrics.jsonl"))?;
+        let next_eval = next_multiple(st.episodes, cfg.eval.every_episodes);
+        Ok(Self {
+            cfg: cfg.clone(),
+            run_dir: run_dir.to_path_buf(),
+            learner,
+            policy,
+            replay: Replay::new(cfg.train.buffer_capacity),
+            wall0: st.wall_s,
+            clock: (Instant::now(), st.env_steps, st.updates),
+            st,
+            metrics,
+            started: Instant::now(),
+            window: Window::default(),
+            last_print: Instant::now(),
+            next_eval,
+            last_return: None,
+            last_eval: None,
+            tty: std::io::stderr().is_terminal(),
+            progress,
+        })
+    }
+
+    /// Seconds of training so far, across resumes.
+    pub fn wall(&self) -> f64 {
+        self.wall0 + self.started.elapsed().as_secs_f64()
+    }
+
+    fn stamp(&self) -> Stamp {
+        Stamp { env_steps: self.st.env_steps, updates: self.st.updates, episodes: self.st.episodes, wall_s: self.wall() }
+    }
+
+    pub fn budget_spent(&self) -> bool {
+        self.st.env_steps >= self.cfg.train.env_steps
+    }
+
+    /// Account `steps` new env steps; once the replay holds the warm-up they earn updates at
+    /// the replay ratio.
+    pub fn add_env_steps(&mut self, steps: u64) {
+        self.st.env_steps += steps;
+        if self.replay.steps() >= self.cfg.train.warmup_steps {
+            self.st.learning_since.get_or_insert(self.st.env_steps);
+            self.st.update_credit += steps as f64 * self.cfg.train.replay_ratio;
+        }
+    }
+
+    pub fn push_chunk(&mut self, chunk: Chunk) {
+        self.replay.push(chunk);
+    }
+
+    /// An update is owed by the replay ratio.
+    pub fn update_due(&self) -> bool {
+        self.st.update_credit >= 1.0 && self.replay.steps() >= self.cfg.train.warmup_steps
+    }
+
+    /// One gradient update from a sampled batch; refreshes the evaluation policy; logs and
+    /// checkpoints on their schedules. Returns the update's stats.
+    pub fn update_once(&mut self) -> Result<Option<UpdateStats>, Error> {
+        let t = &self.cfg.train;
+        self.st.update_credit -= 1.0;
+        let Some(batch) = self.replay.sample(t.batch_size, t.chunk_len, &mut self.st.rng) else {
+            return Ok(None);
+        };
+        let stats = self.learner.update(&batch)?;
+        self.st.updates += 1;
+        self.window.add(&stats);
+        if self.st.updates % self.cfg.train.log_every == 0 {
+            self.log_train()?;
+        }
+        if self.st.updates % self.cfg.train.checkpoint_every == 0 {
+            self.checkpoint()?;
+        }
+        Ok(Some(stats))
+    }
+
+    /// Copy the learner's online weights into the evaluation/acting policy.
+    pub fn sync_policy(&mut self) -> Result<(), Error> {
+        let bytes = self.learner.policy_bytes()?;
+        self.policy.load_bytes(&bytes)?;
+        Ok(())
+    }
+
+    /// Log a finished episode; evaluate if one is due.
+    pub fn record_episode(&mut self, ep: &EpisodeRecord, extra: &[(&str, f64)]) -> Result<(), Error> {
+        self.st.episodes += 1;
+        self.last_return = Some(f64::from(ep.team_return));
+        let mut vals = vec![
+            ("charts/team_return", f64::from(ep.team_return)),
+            ("charts/episode_length", ep.length as f64),
+            ("coord/episode_rate", ratio(ep.listened_pairs, ep.alive_pairs)),
+        ];
+        if let Some(ok) = ep.success {
+            vals.push(("charts/success", f64::from(u8::from(ok))));
+        }
+        if let Some(c) = ep.captures {
+            vals.push(("charts/captures", f64::from(c)));
+        }
+        if let Some(a) = ep.actor {
+            vals.push(("actor", f64::from(a)));
+            vals.push(("a2a/intents_missing", ep.intents_missing as f64));
+        }
+        let names: Vec<String> = (0..ep.agent_returns.len()).map(|i| format!("charts/agent_return_{i}")).collect();
+        for (name, r) in names.iter().zip(&ep.agent_returns) {
+            vals.push((name.as_str(), f64::from(*r)));
+        }
+        vals.extend_from_slice(extra);
+        let at = self.stamp();
+        self.metrics.write("episode", at, &vals)?;
+        if self.cfg.eval.every_episodes > 0 && self.st.episodes >= self.next_eval {
+            self.next_eval = next_multiple(self.st.episodes, self.cfg.eval.every_episodes);
+            self.sync_policy()?;
+            self.evaluate_now()?;
+        }
+        Ok(())
+    }
+
+    /// Greedy evaluation of the current policy, logged as an `eval` record.
+    pub fn evaluate_now(&mut self) -> Result<EvalSummary, Error> {
+        let ev = evaluate(&self.cfg, &self.policy, self.cfg.eval.episodes, eval_seed(&self.cfg), None)?;
+        self.last_eval = Some(ev.mean_team_return);
+        let mut vals = vec![
+            ("eval/team_return", ev.mean_team_return),
+            ("eval/team_return_std", ev.std_team_return),
+            ("eval/episode_length", ev.mean_length),
+            ("eval/coord_rate", ev.coord_rate),
+        ];
+        if let Some(s) = ev.success_rate {
+            vals.push(("eval/success_rate", s));
+        }
+        if let Some(c) = ev.mean_captures {
+            vals.push(("eval/captures", c));
+        }
+        info!(env_steps = self.st.env_steps, updates = self.st.updates, team_return = ev.mean_team_return, success = ?ev.success_rate, captures = ?ev.mean_captures, "evaluation");
+        let at = self.stamp();
+        self.metrics.write("eval", at, &vals)?;
+        self.metrics.flush()?;
+        Ok(ev)
+    }
+
+    /// Write a `system` metrics record (distributed mode: lag, drops, rates).
+    pub fn log_system(&mut self, values: &[(&str, f64)]) -> Result<(), Error> {
+        let at = self.stamp();
+        self.metrics.write("system", at, values)?;
+        self.metrics.flush()
+    }
+
+    fn log_train(&mut self) -> Result<(), Error> {
+        let w = &self.window;
+        let k = w.updates.max(1) as f64;
+        let dt = self.clock.0.elapsed().as_secs_f64().max(1e-9);
+        let window_steps = (self.st.env_steps - self.clock.1).max(1) as f64;
+        let vals = [
+            ("losses/td", w.td / k),
+            ("losses/coord", w.coord / k),
+            ("coord/rate", w.rate / k),
+            ("coord/good_ratio", w.good / k),
+            ("q/self_norm", w.q_self / k),
+            ("q/coord_norm", w.q_coord / k),
+            ("losses/grad_norm", w.grad / k),
+            ("perf/env_steps_per_s", (self.st.env_steps - self.clock.1) as f64 / dt),
+            ("perf/updates_per_s", (self.st.updates - self.clock.2) as f64 / dt),
+            ("perf/replay_ratio", w.updates as f64 / window_steps),
+            ("replay/steps", self.replay.steps() as f64),
+        ];
+        let at = self.stamp();
+        self.metrics.write("train", at, &vals)?;
+        self.window = Window::default();
+        self.clock = (Instant::now(), self.st.env_steps, self.st.updates);
+        self.metrics.flush()
+    }
+
+    /// Save a checkpoint now (atomic).
+    pub fn checkpoint(&mut self) -> Result<(), Error> {
+        let mut trainer = self.st.clone();
+        trainer.wall_s = self.wall();
+        Checkpoint { trainer, learner: self.learner.state_bytes()?, policy: self.learner.policy_bytes()? }
+            .save(&self.run_dir)
+    }
+
+    /// Print the progress line if it is time (`extra` is appended, e.g. cluster figures).
+    pub fn maybe_progress(&mut self, extra: &str) {
+        let every = if self.tty { 0.5 } else { 10.0 };
+        if self.progress && self.last_print.elapsed().as_secs_f64() >= every {
+            self.last_print = Instant::now();
+            self.print_progress(extra);
+        }
+    }
+
+    pub fn print_progress(&self, extra: &str) {
+        let budget = self.cfg.train.env_steps;
+        let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
+        let done_here = self.st.env_steps.saturating_sub(self.clock_start_steps()) as f64;
+        let rate = done_here / elapsed;
+        let eta = if rate > 0.0 { budget.saturating_sub(self.st.env_steps) as f64 / rate } else { 0.0 };
+        let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
+        let line = format!(
+            "[{}] steps {}/{} ({:.0}%) | updates {} | episodes {} | return {} | eval {} | {:.0} steps/s | ETA {:.0}s{}",
+            self.cfg.name,
+            self.st.env_steps,
+            budget,
+            100.0 * self.st.env_steps as f64 / budget as f64,
+            self.st.updates,
+            self.st.episodes,
+            fmt(self.last_return),
+            fmt(self.last_eval),
+            rate,
+            eta,
+            extra
+        );
+        let mut err = std::io::stderr();
+        let _ = if self.tty { write!(err, "\r{line}\x1b[K") } else { writeln!(err, "{line}") };
+    }
+
+    fn clock_start_steps(&self) -> u64 {
+        0
+    }
+
+    /// Final checkpoint, final evaluation (unless interrupted) and `summary.json`.
+    pub fn finish(mut self, interrupted: bool) -> Result<TrainSummary, Error> {
+        if self.progress {
+            self.print_progress("");
+            eprintln!();
+        }
+        self.sync_policy()?;
+        self.checkpoint()?;
+        let final_eval = if interrupted { None } else { Some(self.evaluate_now()?) };
+        self.metrics.flush()?;
+        let summary = TrainSummary {
+            env_steps: self.st.env_steps,
+            updates: self.st.updates,
+            episodes: self.st.episodes,
+            wall_s: self.wall(),
+            interrupted,
+            final_eval,
+        };
+        let path = self.run_dir.join("summary.json");
+        let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
+        crate::checkpoint::write_atomic(&path, text.as_bytes())?;
+        Ok(summary)
+    }
+}
+
+fn next_multiple(current: u64, every: u64) -> u64 {
+    if every == 0 { u64::MAX } else { (current / every + 1) * every }
+}
+
+pub(crate) fn ratio(a: u64, b: u64) -> f64 {
+    if b == 0 { 0.0 } else { a as f64 / b as f64 }
+}

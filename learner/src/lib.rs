@@ -1,0 +1,23 @@
+//! # comix-learner — training: the single-process trainer now, the learner process next
+//!
+//! The I/O shell around `comix`'s pure learning code: it moves data between the acting
+//! [`comix::runner::Runner`], the [`comix::replay::Replay`] and [`comix::learn::Learner`], holds
+//! the replay ratio, and writes what a run leaves behind under `runs/<name>/` — the resolved
+//! `config.toml`, `metrics.jsonl`, atomic checkpoints — plus greedy evaluation.
+//!
+//! Start reading at [`local::train`] (the whole training loop top to bottom) and
+//! [`node::run`] (the same over the bus); [`core::Core`] is what they share, [`checkpoint`]
+//! what resume restores, [`eval::evaluate`] the greedy evaluation.
+
+pub mod checkpoint;
+pub mod core;
+mod error;
+pub mod eval;
+pub mod local;
+pub mod metrics;
+pub mod node;
+
+pub use error::Error;
+
+/// The role name this process declares on the bus (`comix/<run>/alive/learner/<id>`).
+pub const ROLE: &str = "learner";

@@ -1,0 +1,113 @@
+//! Bus settings as data: the Zenoh configuration every comix process applies, without
+//! depending on zenoh here. Each process turns [`SessionSettings::json5_pairs`] into a
+//! `zenoh::Config` with `insert_json5(key, value)`.
+//!
+//! Topology: the learner is a Zenoh **router** listening on its endpoint; actors (and the
+//! launcher) are **peers** that connect to it and keep retrying when it is gone. Multicast and
+//! gossip scouting are off: only explicit endpoints connect, so two runs on one LAN never mix.
+
+/// The Zenoh mode of a process.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Router,
+    Peer,
+    Client,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Router => "router",
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+        }
+    }
+}
+
+/// What a process needs to join the bus.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SessionSettings {
+    pub mode: Mode,
+    /// Endpoints to listen on, e.g. `tcp/0.0.0.0:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to, e.g. `tcp/learner:7447`.
+    pub connect: Vec<String>,
+    /// Link lease in milliseconds: how fast a frozen peer is declared gone.
+    pub lease_ms: u64,
+}
+
+impl SessionSettings {
+    /// The learner: a router listening on `listen`.
+    pub fn learner(listen: &str) -> Self {
+        Self { mode: Mode::Router, listen: vec![listen.to_string()], connect: Vec::new(), lease_ms: 2_000 }
+    }
+
+    /// An actor or the launcher: a peer connecting to the learner at `connect`.
+    pub fn member(connect: &str) -> Self {
+        Self { mode: Mode::Peer, listen: Vec::new(), connect: vec![connect.to_string()], lease_ms: 2_000 }
+    }
+
+    /// `(key, json5 value)` pairs for `zenoh::Config::insert_json5`.
+    pub fn json5_pairs(&self) -> Vec<(&'static str, String)> {
+        let list = |v: &[String]| {
+            let quoted: Vec<String> = v.iter().map(|e| format!("{e:?}")).collect();
+            format!("[{}]", quoted.join(","))
+        };
+        let mut out = vec![
+            ("mode", format!("{:?}", self.mode.as_str())),
+            ("scouting/multicast/enabled", "false".to_string()),
+            ("scouting/gossip/enabled", "false".to_string()),
+            ("listen/endpoints", list(&self.listen)),
+            ("connect/endpoints", list(&self.connect)),
+            ("transport/link/tx/lease", self.lease_ms.to_string()),
+            // Keep retrying, in the background, a learner that is not up yet or went away.
+            ("connect/exit_on_failure", "false".to_string()),
+            ("connect/timeout_ms", "-1".to_string()),
+        ];
+        if self.mode == Mode::Router {
+            out.push(("timestamping/enabled", "true".to_string()));
+        }
+        out
+    }
+}
+
+/// Check an endpoint string of the form `tcp/HOST:PORT`.
+pub fn validate_endpoint(endpoint: &str) -> Result<(), String> {
+    let rest = endpoint
+        .strip_prefix("tcp/")
+        .ok_or_else(|| format!("endpoint {endpoint:?}: expected tcp/HOST:PORT"))?;
+    let (host, port) = rest
+        .rsplit_once(':')
+        .ok_or_else(|| format!("endpoint {endpoint:?}: missing :PORT"))?;
+    if host.is_empty() {
+        return Err(format!("endpoint {endpoint:?}: empty host"));
+    }
+    port.parse::<u16>()
+        .map(|_| ())
+        .map_err(|_| format!("endpoint {endpoint:?}: bad port {port:?}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pairs_quote_endpoints_and_turn_scouting_off() {
+        let s = SessionSettings::member("tcp/127.0.0.1:7447");
+        let pairs = s.json5_pairs();
+        assert!(pairs.contains(&("mode", "\"peer\"".to_string())));
+        assert!(pairs.contains(&("connect/endpoints", "[\"tcp/127.0.0.1:7447\"]".to_string())));
+        assert!(pairs.contains(&("listen/endpoints", "[]".to_string())));
+        assert!(pairs.contains(&("scouting/multicast/enabled", "false".to_string())));
+    }
+
+    #[test]
+    fn endpoints_are_checked() {
+        assert!(validate_endpoint("tcp/127.0.0.1:7447").is_ok());
+        assert!(validate_endpoint("tcp/learner:7447").is_ok());
+        assert!(validate_endpoint("udp/1.2.3.4:5").is_err());
+        assert!(validate_endpoint("tcp/host").is_err());
+        assert!(validate_endpoint("tcp/:80").is_err());
+        assert!(validate_endpoint("tcp/h:99999").is_err());
+    }
+}
