@@ -183,50 +183,6 @@ fn bench_update(c: &mut Criterion, preset: &Preset, b: usize, steps: usize) {
     group.finish();
 }
 
-fn micro(c: &mut Criterion) {
-    use burn::tensor::{Tensor, TensorData};
-    let dev = comix::model::default_device();
-    let mk = |s: [usize; 3]| Tensor::<3>::from_data(TensorData::new(vec![0.1f32; s.iter().product()], s), &dev);
-    let mut g = c.benchmark_group("micro");
-    for (name, a, b) in [
-        ("ih_8x32x274x384", [8, 32, 274], [8, 274, 384]),
-        ("hh_8x8x128x384", [8, 8, 128], [8, 128, 384]),
-        ("gru_4x8x128x384", [4, 8, 128], [4, 128, 384]),
-        ("tiny_4x8x8x8", [4, 8, 8], [4, 8, 8]),
-    ] {
-        let (x, w) = (mk(a), mk(b));
-        g.bench_function(name, |bch| bch.iter(|| black_box(x.clone().matmul(w.clone()))));
-    }
-    let mk2 = |s: [usize; 2]| Tensor::<2>::from_data(TensorData::new(vec![0.1f32; s.iter().product()], s), &dev);
-    for (name, a, b) in [("peer2d_32x137x3072", [32, 137], [137, 3072]), ("big_256x256x256", [256, 256], [256, 256]), ("hh2d_8x128x384", [8, 128], [128, 384])] {
-        let (x, w) = (mk2(a), mk2(b));
-        g.bench_function(name, |bch| bch.iter(|| black_box(x.clone().matmul(w.clone()))));
-    }
-    let x = mk([8, 8, 384]);
-    g.bench_function("add_8x8x384", |bch| bch.iter(|| black_box(x.clone() + x.clone())));
-    g.bench_function("sigmoid_8x8x256", |bch| bch.iter(|| black_box(burn::tensor::activation::sigmoid(x.clone().narrow(2, 0, 256)))));
-    g.bench_function("download_8x8x384", |bch| bch.iter(|| black_box(x.clone().into_data())));
-    g.finish();
-    let p = switch();
-    let policy = Policy::new(&p.agent, &p.info, 1);
-    let obs = vec![0.5f32; 8 * 4 * 5];
-    let mut state = RecurrentState::zeros(8, 4, policy.hidden_len());
-    let present = present(8, 4);
-    let mut g = c.benchmark_group("phase");
-    g.bench_function("self_step", |bch| bch.iter(|| black_box(policy.self_step(&obs, &mut state).greedy()[0])));
-    let own = policy.self_step(&obs, &mut state);
-    g.bench_function("coordinate_argmax", |bch| bch.iter(|| black_box(policy.coordinate(&own, own.messages(), &present, &mut state, None).q()[0])));
-    let net = policy.net();
-    let coord = net.coord.as_ref().unwrap();
-    let own_t = mk([4, 8, 137]);
-    let table = mk([8, 4, 137]);
-    let pr = mk([4, 8, 4]);
-    let h0 = mk([4, 8, 256]);
-    g.bench_function("coordinator_forward", |bch| bch.iter(|| black_box(coord.forward(own_t.clone(), table.clone(), pr.clone(), h0.clone()).1.into_data())));
-    g.bench_function("intents", |bch| bch.iter(|| black_box(net.q.intents(table.clone()).unwrap().into_data())));
-    g.finish();
-}
-
 fn acting(c: &mut Criterion) {
     bench_act(c, &switch(), 8);
     bench_act(c, &pp4(), 8);
@@ -237,5 +193,5 @@ fn learning(c: &mut Criterion) {
     bench_update(c, &pp4(), 16, 10);
 }
 
-criterion_group!(benches, micro, acting, learning);
+criterion_group!(benches, acting, learning);
 criterion_main!(benches);

@@ -275,12 +275,14 @@ impl Default for EvalConfig {
 pub struct ClusterConfig {
     /// How long an agent waits for its peers' intents of a step, in milliseconds.
     pub step_deadline_ms: u64,
-    /// The learner drops chunks produced by a policy older than this many versions.
+    /// The learner drops chunks produced by a policy older than this many updates.
     pub max_policy_lag: u64,
     /// Publish weights every this many updates.
     pub weights_every: u64,
     /// Learner listen endpoint for the local cluster.
     pub learner_endpoint: String,
+    /// The learner writes a `system` metrics record (lag, drops, per-actor steps) this often.
+    pub system_log_ms: u64,
 }
 
 impl Default for ClusterConfig {
@@ -290,6 +292,7 @@ impl Default for ClusterConfig {
             max_policy_lag: 50,
             weights_every: 10,
             learner_endpoint: "tcp/127.0.0.1:7447".into(),
+            system_log_ms: 5_000,
         }
     }
 }
@@ -524,6 +527,13 @@ impl Config {
             format!(
                 "cluster.learner_endpoint: must be a Zenoh TCP endpoint like tcp/127.0.0.1:7447, got {:?}",
                 c.learner_endpoint
+            ),
+        );
+        check(
+            (10..=3_600_000).contains(&c.system_log_ms),
+            format!(
+                "cluster.system_log_ms: must be in 10..=3600000, got {}",
+                c.system_log_ms
             ),
         );
         p

@@ -110,7 +110,14 @@ mod tests {
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(0);
         let q = [0.0, 3.0, 3.0, 1.0, 0.0, 9.0, 0.0, 0.0, 0.0, 0.0];
         let mut out = [0; 2];
-        select_actions(&q, 5, &[true, false], ActionSelection::Greedy, &mut rng, &mut out);
+        select_actions(
+            &q,
+            5,
+            &[true, false],
+            ActionSelection::Greedy,
+            &mut rng,
+            &mut out,
+        );
         assert_eq!(out, [1, STAY]);
     }
 
@@ -121,13 +128,30 @@ mod tests {
         let mut counts = [0usize; 5];
         let mut out = [0];
         for _ in 0..5000 {
-            select_actions(&q, 5, &[true], ActionSelection::EpsilonGreedy(1.0), &mut rng, &mut out);
+            select_actions(
+                &q,
+                5,
+                &[true],
+                ActionSelection::EpsilonGreedy(1.0),
+                &mut rng,
+                &mut out,
+            );
             counts[out[0]] += 1;
         }
-        assert!(counts.iter().all(|&c| (800..1200).contains(&c)), "{counts:?}");
+        assert!(
+            counts.iter().all(|&c| (800..1200).contains(&c)),
+            "{counts:?}"
+        );
         let mut high = 0;
         for _ in 0..2000 {
-            select_actions(&q, 5, &[true], ActionSelection::Boltzmann(1.0), &mut rng, &mut out);
+            select_actions(
+                &q,
+                5,
+                &[true],
+                ActionSelection::Boltzmann(1.0),
+                &mut rng,
+                &mut out,
+            );
             high += usize::from(out[0] == 4);
         }
         // softmax([0,0,0,0,5]) puts e^5/(4+e^5) ≈ 0.974 on action 4.

@@ -103,7 +103,11 @@ impl ChunkBuilder {
             heard: Vec::new(),
             hidden: Vec::new(),
         };
-        Self { chunk_len, store_state, current }
+        Self {
+            chunk_len,
+            store_state,
+            current,
+        }
     }
 
     /// Steps collected in the open chunk.
@@ -176,7 +180,13 @@ fn empty_like(c: &Chunk) -> Chunk {
 impl Chunk {
     /// Check every array against the shapes; used on chunks arriving from the wire.
     pub fn check_shapes(&self) -> Result<(), String> {
-        let (t, n, d, p, h) = (self.len, self.n_agents, self.obs_dim, self.msg_dim, self.hidden_len);
+        let (t, n, d, p, h) = (
+            self.len,
+            self.n_agents,
+            self.obs_dim,
+            self.msg_dim,
+            self.hidden_len,
+        );
         let want = [
             ("obs", self.obs.len(), (t + 1) * n * d),
             ("actions", self.actions.len(), t * n),
@@ -213,7 +223,12 @@ pub struct Replay {
 
 impl Replay {
     pub fn new(capacity_steps: usize) -> Self {
-        Self { capacity_steps, steps: 0, chunks: VecDeque::new(), inserted: 0 }
+        Self {
+            capacity_steps,
+            steps: 0,
+            chunks: VecDeque::new(),
+            inserted: 0,
+        }
     }
 
     /// Env steps currently held.
@@ -251,7 +266,9 @@ impl Replay {
         let picks: Vec<usize> = if self.chunks.len() >= b {
             rand::seq::index::sample(rng, self.chunks.len(), b).into_vec()
         } else {
-            (0..b).map(|_| rng.random_range(0..self.chunks.len())).collect()
+            (0..b)
+                .map(|_| rng.random_range(0..self.chunks.len()))
+                .collect()
         };
         Some(make_batch(picks.iter().map(|&i| &self.chunks[i]), b, c))
     }
@@ -367,8 +384,16 @@ mod tests {
         let c = push(&mut b, 2, None).expect("third step closes a C=3 chunk");
         assert_eq!(c.len, 3);
         assert_eq!(c.obs.len(), 4 * N * D);
-        assert_eq!(c.obs[3 * N * D], 3.0, "last obs row is the observation after the last step");
-        assert_eq!(c.hidden, vec![10.0; N * H], "stored state is the state at the chunk's start");
+        assert_eq!(
+            c.obs[3 * N * D],
+            3.0,
+            "last obs row is the observation after the last step"
+        );
+        assert_eq!(
+            c.hidden,
+            vec![10.0; N * H],
+            "stored state is the state at the chunk's start"
+        );
         c.check_shapes().unwrap();
         // The next chunk starts where the last ended and is closed by the terminal step.
         assert!(push(&mut b, 3, None).is_none());
@@ -377,7 +402,11 @@ mod tests {
         assert_eq!(c.obs[0], 3.0);
         assert_eq!(c.hidden, vec![13.0; N * H]);
         assert_eq!(c.terminated, vec![0, 1]);
-        assert_eq!(c.alive[2 * N..], [0, 0], "alive after the final step reflects done");
+        assert_eq!(
+            c.alive[2 * N..],
+            [0, 0],
+            "alive after the final step reflects done"
+        );
         assert_eq!(b.pending(), 0);
     }
 
@@ -403,15 +432,25 @@ mod tests {
         assert_eq!(replay.chunks(), 3);
         let c = push(&mut b, 6, None).unwrap();
         replay.push(c);
-        assert_eq!(replay.steps(), 4, "oldest chunk evicted to stay within 5 steps");
+        assert_eq!(
+            replay.steps(),
+            4,
+            "oldest chunk evicted to stay within 5 steps"
+        );
         assert_eq!(replay.inserted(), 7);
 
-        let short = Chunk { ..replay.chunks[0].clone() };
+        let short = Chunk {
+            ..replay.chunks[0].clone()
+        };
         assert_eq!(short.len, 1);
         let batch = make_batch(std::iter::once(&short), 1, 2);
         assert_eq!(batch.valid, vec![1.0, 0.0]);
         assert_eq!(batch.obs.len(), 3 * N * D);
-        assert_eq!(batch.obs[2 * N * D], batch.obs[N * D], "padding repeats the last obs");
+        assert_eq!(
+            batch.obs[2 * N * D],
+            batch.obs[N * D],
+            "padding repeats the last obs"
+        );
         assert_eq!(batch.listen[..4], [1.0, 0.0, 1.0, 1.0]);
         assert_eq!(batch.listen[4..], [0.0; 4]);
 

@@ -57,7 +57,13 @@ pub struct Runner {
 
 impl Runner {
     /// `collect = false` skips chunk building (evaluation).
-    pub fn new(env: &EnvConfig, n_envs: usize, seed: u64, policy: &Policy, train_chunk: Option<(usize, bool)>) -> Self {
+    pub fn new(
+        env: &EnvConfig,
+        n_envs: usize,
+        seed: u64,
+        policy: &Policy,
+        train_chunk: Option<(usize, bool)>,
+    ) -> Self {
         let mut venv = VecEnv::new(env, n_envs, seed);
         venv.reset_all();
         let info = venv.info();
@@ -65,7 +71,16 @@ impl Runner {
         let hidden_len = policy.hidden_len();
         let (chunk_len, store) = train_chunk.unwrap_or((1, false));
         let builders = (0..n_envs)
-            .map(|_| ChunkBuilder::new(chunk_len, n, info.obs_dim, policy.msg_dim(), hidden_len, store))
+            .map(|_| {
+                ChunkBuilder::new(
+                    chunk_len,
+                    n,
+                    info.obs_dim,
+                    policy.msg_dim(),
+                    hidden_len,
+                    store,
+                )
+            })
             .collect();
         Self {
             venv,
@@ -88,7 +103,13 @@ impl Runner {
 
     /// A runner for training: chunks of `cfg.train.chunk_len`, stored state per config.
     pub fn for_training(cfg: &Config, policy: &Policy, seed: u64) -> Self {
-        Self::new(&cfg.env, cfg.train.n_envs, seed, policy, Some((cfg.train.chunk_len, cfg.train.stored_state)))
+        Self::new(
+            &cfg.env,
+            cfg.train.n_envs,
+            seed,
+            policy,
+            Some((cfg.train.chunk_len, cfg.train.stored_state)),
+        )
     }
 
     pub fn n_envs(&self) -> usize {
@@ -97,13 +118,22 @@ impl Runner {
 
     /// Step every instance once, every alive peer's message arriving (one process).
     /// `sampling` picks how the Coordinator decides (Gumbel while training, argmax in evaluation).
-    pub fn step(&mut self, policy: &Policy, how: ActionSelection, sampling: CoordSampling) -> StepReport {
+    pub fn step(
+        &mut self,
+        policy: &Policy,
+        how: ActionSelection,
+        sampling: CoordSampling,
+    ) -> StepReport {
         let own = self.begin_step(policy);
         let (n, e_count) = (self.n, self.venv.n_envs());
         // Every alive peer's message arrives in a single process. // [E, n(receiver), n(sender)]
         let mut present = std::mem::take(&mut self.present);
         for e in 0..e_count {
-            fill_present(&self.alive_before[e * n..(e + 1) * n], n, &mut present[e * n * n..(e + 1) * n * n]);
+            fill_present(
+                &self.alive_before[e * n..(e + 1) * n],
+                n,
+                &mut present[e * n * n..(e + 1) * n * n],
+            );
         }
         let report = self.finish_step(policy, &own, own.messages(), &present, how, sampling);
         self.present = present;
@@ -159,7 +189,14 @@ impl Runner {
         };
         let acted = policy.coordinate(own, messages, present, &mut self.state, noise);
 
-        select_actions(acted.q(), self.n_actions, &self.alive_before, how, &mut self.rng, &mut self.actions);
+        select_actions(
+            acted.q(),
+            self.n_actions,
+            &self.alive_before,
+            how,
+            &mut self.rng,
+            &mut self.actions,
+        );
         self.venv.step(&self.actions);
 
         let mut report = StepReport::default();
@@ -170,7 +207,10 @@ impl Runner {
             let alive = &self.alive_before[e * n..(e + 1) * n];
             let alive_count = alive.iter().filter(|&&a| a).count() as u64;
             self.alive_pairs[e] += alive_count * alive_count.saturating_sub(1);
-            self.listened[e] += listen[e * n * n..(e + 1) * n * n].iter().filter(|&&l| l).count() as u64;
+            self.listened[e] += listen[e * n * n..(e + 1) * n * n]
+                .iter()
+                .filter(|&&l| l)
+                .count() as u64;
             if self.collect {
                 let record = StepRecord {
                     obs: &self.obs_before[e * n * d..(e + 1) * n * d],

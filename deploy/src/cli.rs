@@ -78,6 +78,10 @@ pub struct LearnerArgs {
     /// Continue the run in <runs>/<name> from its checkpoint.
     #[arg(long)]
     pub resume: bool,
+    /// Resume if <runs>/<name> holds a checkpoint, else start fresh (for restarts by a
+    /// supervisor such as docker compose).
+    #[arg(long, conflicts_with = "resume")]
+    pub auto_resume: bool,
     #[arg(long, default_value = "runs")]
     pub runs: PathBuf,
     /// No progress line.

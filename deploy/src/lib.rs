@@ -24,7 +24,12 @@ pub fn init_tracing() {
             "warn,comix=info,comix_deploy=info,actor=info,learner=info,zenoh=warn",
         )
     });
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    use std::io::IsTerminal;
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 /// Map an error to the process exit code: 2 for configuration problems, 1 otherwise.
@@ -33,6 +38,20 @@ pub fn exit_code(err: &anyhow::Error) -> u8 {
         EXIT_CONFIG
     } else {
         1
+    }
+}
+
+/// The whole program: parse arguments, set up tracing once, run, map the error to an exit code.
+pub fn main() -> std::process::ExitCode {
+    use clap::Parser;
+    let cli = cli::Cli::parse();
+    init_tracing();
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::from(exit_code(&err))
+        }
     }
 }
 

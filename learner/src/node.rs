@@ -3,9 +3,9 @@
 //! queryable for joining actors), until the budget is spent or it is told to stop.
 //!
 //! Bad input never stops it: an undecodable or ill-shaped chunk, one from an unknown actor
-//! epoch or one older than `max_policy_lag` versions is counted and dropped.
+//! epoch or one older than `max_policy_lag` updates is counted and dropped.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -51,6 +51,8 @@ pub struct IngestCounters {
     pub episode_decode_errors: u64,
     /// Times the update loop waited for data (the ratio was owed no update).
     pub waits_for_data: u64,
+    /// Chunks dropped unread because the staging queue was over its bound (oldest first).
+    pub backlog_dropped: u64,
 }
 
 /// Per-actor bookkeeping.
@@ -203,7 +205,7 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
     let bus = Bus::open(&run, &opts.listen)?;
     let dims = core.learner.dims();
     let (n, d, p, hl) = (dims.n_agents, dims.obs_dim, dims.msg_dim(), dims.hidden_len());
-    let mut version = core.st.updates.max(1);
+    let mut version = weights_version(&core);
     publish_weights(&bus, &mut core, version)?;
     info!(listen = %opts.listen, run = %run, version, "learner up");
 
@@ -214,6 +216,8 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
     let mut last_status = Instant::now();
     let mut last_system = Instant::now();
     let weights_every = cfg.cluster.weights_every;
+    let mut staged: VecDeque<Sample> = VecDeque::new();
+    let mut staged_bytes = 0usize;
 
     let stop_reason: String = loop {
         if stop.load(Ordering::Relaxed) {
@@ -273,15 +277,24 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
             }
         }
 
+        // Arrivals go to a staging queue at once, so the bus never backs up into the
+        // transport while the learner is busy; the staged chunks enter the replay only as fast
+        // as the replay ratio allows (the oldest are dropped, and counted, past the bound).
+        while let Ok(Some(s)) = bus.transitions.try_recv() {
+            stage(&mut staged, &mut staged_bytes, s, &mut counters);
+        }
         // Updates owed by the replay ratio come first; otherwise take in data.
         if core.update_due() {
             if core.update_once()?.is_some() && core.st.updates % weights_every == 0 {
-                version += 1;
+                version = weights_version(&core);
                 publish_weights(&bus, &mut core, version)?;
             }
+        } else if let Some(s) = staged.pop_front() {
+            staged_bytes -= s.payload().len();
+            ingest(&s, &mut core, &mut counters, &mut actors, &live, &mut lags, version, cfg, (n, d, p, hl));
         } else {
             match bus.transitions.recv_timeout(Duration::from_millis(20)) {
-                Ok(Some(s)) => ingest(&s, &mut core, &mut counters, &mut actors, &live, &mut lags, version, cfg, (n, d, p, hl)),
+                Ok(Some(s)) => stage(&mut staged, &mut staged_bytes, s, &mut counters),
                 Ok(None) => counters.waits_for_data += 1,
                 Err(e) => {
                     warn!(error = %e, "transitions subscriber closed");
@@ -307,7 +320,7 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
             );
             core.maybe_progress(&extra);
         }
-        if last_system.elapsed() >= Duration::from_secs(5) {
+        if last_system.elapsed() >= Duration::from_millis(cfg.cluster.system_log_ms) {
             last_system = Instant::now();
             log_system(&mut core, version, &live, &mut lags, &counters, &actors)?;
         }
@@ -325,6 +338,23 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
     let summary = core.finish(interrupted)?;
     let _ = bus.session.close().wait();
     Ok(summary)
+}
+
+/// Bound of the staging queue, in payload bytes.
+const STAGING_BYTES: usize = 256 << 20;
+
+fn stage(staged: &mut VecDeque<Sample>, bytes: &mut usize, s: Sample, counters: &mut IngestCounters) {
+    *bytes += s.payload().len();
+    staged.push_back(s);
+    while *bytes > STAGING_BYTES {
+        match staged.pop_front() {
+            Some(old) => {
+                *bytes -= old.payload().len();
+                counters.backlog_dropped += 1;
+            }
+            None => break,
+        }
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -387,6 +417,13 @@ fn ingest(
     core.add_env_steps(steps);
 }
 
+/// The version of the weights after the current update: the update count plus one, with the
+/// learner's restart count in the high bits, so versions only grow, also across a resume
+/// from an older checkpoint. Policy lag is therefore measured in updates.
+fn weights_version(core: &Core) -> u64 {
+    (core.st.resumes << 40) + core.st.updates + 1
+}
+
 fn publish_weights(bus: &Bus, core: &mut Core, version: u64) -> Result<(), Error> {
     let record = core.learner.policy_bytes()?;
     let w = Weights::new(version, core.st.updates, core.st.env_steps, record);
@@ -442,6 +479,7 @@ fn log_system(
         ("system/seq_gaps".into(), c.seq_gaps as f64),
         ("system/waits_for_data".into(), c.waits_for_data as f64),
         ("system/episode_decode_errors".into(), c.episode_decode_errors as f64),
+        ("system/backlog_dropped".into(), c.backlog_dropped as f64),
     ];
     for (a, info) in actors {
         vals.push((format!("system/actor_{a}_env_steps"), info.env_steps as f64));

@@ -2,8 +2,8 @@
 //! depending on zenoh here. Each process turns [`SessionSettings::json5_pairs`] into a
 //! `zenoh::Config` with `insert_json5(key, value)`.
 //!
-//! Topology: the learner is a Zenoh **router** listening on its endpoint; actors (and the
-//! launcher) are **peers** that connect to it and keep retrying when it is gone. Multicast and
+//! Topology: the learner is a Zenoh **router** listening on its endpoint; actors (and tools)
+//! are **clients** that connect to it and keep retrying when it is gone. Multicast and
 //! gossip scouting are off: only explicit endpoints connect, so two runs on one LAN never mix.
 
 /// The Zenoh mode of a process.
@@ -42,9 +42,11 @@ impl SessionSettings {
         Self { mode: Mode::Router, listen: vec![listen.to_string()], connect: Vec::new(), lease_ms: 2_000 }
     }
 
-    /// An actor or the launcher: a peer connecting to the learner at `connect`.
+    /// An actor (or a tool): a client of the learner's router at `connect`. Everything it
+    /// sends or hears goes through the router, which is what lets actors on other machines
+    /// reach each other with nothing but the learner's endpoint.
     pub fn member(connect: &str) -> Self {
-        Self { mode: Mode::Peer, listen: Vec::new(), connect: vec![connect.to_string()], lease_ms: 2_000 }
+        Self { mode: Mode::Client, listen: Vec::new(), connect: vec![connect.to_string()], lease_ms: 2_000 }
     }
 
     /// `(key, json5 value)` pairs for `zenoh::Config::insert_json5`.
@@ -60,6 +62,9 @@ impl SessionSettings {
             ("listen/endpoints", list(&self.listen)),
             ("connect/endpoints", list(&self.connect)),
             ("transport/link/tx/lease", self.lease_ms.to_string()),
+            // A learner busy with an evaluation must not get its links closed by a blocked
+            // sender: wait up to a minute (µs) before giving up on a blocking message.
+            ("transport/link/tx/queue/congestion_control/block/wait_before_close", "60000000".to_string()),
             // Keep retrying, in the background, a learner that is not up yet or went away.
             ("connect/exit_on_failure", "false".to_string()),
             ("connect/timeout_ms", "-1".to_string()),
@@ -95,7 +100,7 @@ mod tests {
     fn pairs_quote_endpoints_and_turn_scouting_off() {
         let s = SessionSettings::member("tcp/127.0.0.1:7447");
         let pairs = s.json5_pairs();
-        assert!(pairs.contains(&("mode", "\"peer\"".to_string())));
+        assert!(pairs.contains(&("mode", "\"client\"".to_string())));
         assert!(pairs.contains(&("connect/endpoints", "[\"tcp/127.0.0.1:7447\"]".to_string())));
         assert!(pairs.contains(&("listen/endpoints", "[]".to_string())));
         assert!(pairs.contains(&("scouting/multicast/enabled", "false".to_string())));

@@ -5,5 +5,8 @@
 //! episode trace written by `comix::env` and reports the first line where the env disagrees with
 //! the rules. Start with [`trace_check::check_trace`] and [`trace_check::Expect`]; the
 //! integration test `tests/traces.rs` feeds it traces of random rollouts of every preset.
+//! [`cluster::Harness`] runs real learner and actor processes on loopback for
+//! `tests/cluster.rs`.
 
+pub mod cluster;
 pub mod trace_check;

@@ -151,8 +151,13 @@ impl Learner {
         let coord_pass = match (&self.online.coord, &inp.hc0) {
             (Some(coord), Some(hc0)) => {
                 // [n, R, n, 2] logits with gradient; the state after step C−1 (no gradient).
-                let (logits, hc_end) =
-                    coord.forward_seq(inp.own.clone(), inp.table.clone(), present_now.clone(), hc0.clone(), b);
+                let (logits, hc_end) = coord.forward_seq(
+                    inp.own.clone(),
+                    inp.table.clone(),
+                    present_now.clone(),
+                    hc0.clone(),
+                    b,
+                );
                 Some((logits, hc_end.without_autodiff()))
             }
             _ => None,
@@ -568,7 +573,12 @@ fn greedy_unroll(
     let (logits, _) = coord.forward_seq(own, table.clone(), present.clone(), hc, b); // [n, T·B, n, 2]
     let logits = logits.narrow(1, keep_from * b, kept);
     // Argmax: listen iff ℓ_1 > ℓ_0 (ties → not listening), present peers only. // [n, kept, n]
-    let listen = logits.clone().narrow(3, 1, 1).greater(logits.narrow(3, 0, 1)).float().reshape([n, kept, n])
+    let listen = logits
+        .clone()
+        .narrow(3, 1, 1)
+        .greater(logits.narrow(3, 0, 1))
+        .float()
+        .reshape([n, kept, n])
         * present.narrow(1, keep_from * b, kept);
     let Some(u) = qnet.intents(table.narrow(0, keep_from * b, kept)) else {
         return q_self.narrow(1, keep_from * b, kept);

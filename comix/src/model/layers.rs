@@ -7,7 +7,6 @@
 //! per-agent modules, no loop over agents.
 
 use burn::module::{Module, Param};
-use burn::tensor::activation::{sigmoid, tanh};
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::init::{Init, WeightInit};
@@ -135,14 +134,32 @@ impl StackedGruCell {
     }
 }
 
+/// σ(x) = 1 / (1 + e^−x) through `exp`: burn-flex's own `sigmoid` runs a branchy scalar loop
+/// that costs about twice as much, and the gates are a large share of acting and learning.
+/// (Limits are exact: e^−x → ∞ gives 0, → 0 gives 1.)
+pub fn fast_sigmoid<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    x.neg().exp().add_scalar(1.0).recip()
+}
+
+/// tanh(x) = 2σ(2x) − 1 through `exp` (libm's `tanhf` is ~3× an `expf` here); absolute error
+/// ~1e-7.
+pub fn fast_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    x.mul_scalar(-2.0)
+        .exp()
+        .add_scalar(1.0)
+        .recip()
+        .mul_scalar(2.0)
+        .sub_scalar(1.0)
+}
+
 /// The GRU update from an input projection `gi [s, rows, 3H]` and the hidden projection `hh`
 /// (r, z, n gates, PyTorch `reset_after` semantics).
 pub(crate) fn gru_update(gi: Tensor<3>, hh: &StackedLinear, h: Tensor<3>, hd: usize) -> Tensor<3> {
     let gh = hh.forward(h.clone()); // [s, rows, 3H]
-    let rz = sigmoid(gi.clone().narrow(2, 0, 2 * hd) + gh.clone().narrow(2, 0, 2 * hd));
+    let rz = fast_sigmoid(gi.clone().narrow(2, 0, 2 * hd) + gh.clone().narrow(2, 0, 2 * hd));
     let r = rz.clone().narrow(2, 0, hd);
     let z = rz.narrow(2, hd, hd);
-    let n = tanh(gi.narrow(2, 2 * hd, hd) + r * gh.narrow(2, 2 * hd, hd));
+    let n = fast_tanh(gi.narrow(2, 2 * hd, hd) + r * gh.narrow(2, 2 * hd, hd));
     // h' = (1 − z) ⊙ ñ + z ⊙ h = ñ + z ⊙ (h − ñ)
     n.clone() + z * (h - n)
 }

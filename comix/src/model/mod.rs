@@ -13,7 +13,9 @@
 //!   `w̄_i(s)` for the Coordinator loss.
 //!
 //! Shapes are agent-major inside (`[n, rows, …]`) and row-major at the API (`[E, n, …]`).
-//! Initial weights come from our own seeded RNG ([`init`]), identical on every backend.
+//! Initial weights come from our own seeded RNG (`init.rs`, REFERENCE §2.2 initialisers),
+//! identical on every backend; weights travel as a checked container around burn's record
+//! bytes ([`Policy::to_bytes`]).
 
 mod codec;
 pub(crate) mod init;
@@ -22,7 +24,7 @@ mod mixer;
 mod net;
 mod policy;
 
-pub use layers::{Dense, StackedGruCell, StackedLayerNorm, StackedLinear};
+pub use layers::{Dense, StackedGruCell, StackedLayerNorm, StackedLinear, fast_sigmoid, fast_tanh};
 pub use mixer::Mixer;
 pub use net::{
     AdditiveQ, CoMixNet, Combined, Coordinator, FeatureExtractor, GatedQ, IntentNet, NetDims, QNet,

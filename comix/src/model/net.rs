@@ -5,11 +5,13 @@
 //! (row-major as it travels), a listen mask `[n (receiver), rows, n (sender)]`.
 
 use burn::module::{Module, Param};
-use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::init::{Init, WeightInit};
-use super::layers::{Dense, StackedGruCell, StackedLayerNorm, StackedLinear, gru_update};
+use super::layers::{
+    Dense, StackedGruCell, StackedLayerNorm, StackedLinear, fast_sigmoid, gru_update,
+};
 use crate::config::{AgentConfig, Combine};
 use crate::env::EnvInfo;
 
@@ -270,8 +272,9 @@ impl QNet {
             }
         } else if let Some(g) = &self.gated {
             // Release §2.5: Q_i = Q_self_i ⊙ (1 + σ(F_i([h'_i, ū_i]))), Q_self_i when nobody listened.
-            let gate =
-                sigmoid(g.f2.forward(relu(g.f1.forward(Tensor::cat(vec![h, mean_intent], 2)))));
+            let gate = fast_sigmoid(
+                g.f2.forward(relu(g.f1.forward(Tensor::cat(vec![h, mean_intent], 2)))),
+            );
             let q_coord = q_self.clone() * gate * any; // [n, rows, A]
             Combined {
                 q: q_self + q_coord.clone(),
@@ -354,11 +357,16 @@ impl Coordinator {
         Self {
             own: StackedLinear {
                 weight: Param::from_data(TensorData::new(own, [n, p, 2 * g]), device),
-                bias: Param::from_data(TensorData::new(vec![0.0f32; n * 2 * g], [n, 1, 2 * g]), device),
+                bias: Param::from_data(
+                    TensorData::new(vec![0.0f32; n * 2 * g], [n, 1, 2 * g]),
+                    device,
+                ),
             },
             peer: Param::from_data(TensorData::new(peer, [p, 2 * n * g]), device),
             hh,
-            ln: dims.layer_norm.then(|| StackedLayerNorm::new(n, 2 * hc, device)),
+            ln: dims
+                .layer_norm
+                .then(|| StackedLayerNorm::new(n, 2 * hc, device)),
             head1: StackedLinear::new(init, WeightInit::XavierNormal, n, 2 * hc, hc, device),
             head2: StackedLinear::new(init, WeightInit::XavierNormal, n, hc, 2, device),
             hidden: hc,
@@ -379,7 +387,13 @@ impl Coordinator {
     /// Absent peers are *skipped*, not fed as zeros: at an absent position the state passes
     /// through unchanged and the output is zero, which is exactly running the GRU on the
     /// shortened sequence and scattering its outputs back.
-    pub fn forward(&self, own: Tensor<3>, table: Tensor<3>, present: Tensor<3>, h0: Tensor<3>) -> (Tensor<4>, Tensor<3>) {
+    pub fn forward(
+        &self,
+        own: Tensor<3>,
+        table: Tensor<3>,
+        present: Tensor<3>,
+        h0: Tensor<3>,
+    ) -> (Tensor<4>, Tensor<3>) {
         let rows = h0.dims()[1];
         self.forward_seq(own, table, present, h0, rows)
     }
@@ -414,26 +428,18 @@ impl Coordinator {
             let len = v.len();
             Tensor::<1, Int>::from_data(TensorData::new(v, [len]), &device)
         };
-        // gi[s, r, k] = m_i W_own + b + m_j W_peer, j = seq_sender(s, k). // [2n, rows, n−1, 3hc]
-        let own_proj = self
-            .own
-            .forward(own) // [n, rows, 2·3hc]
-            .reshape([n, rows, 2, g])
-            .permute([2, 0, 1, 3])
-            .reshape([slots, rows, 1, g]);
-        let peer_proj = table.reshape([rows * n, p]).matmul(self.peer.val()).reshape([rows, n * slots, g]); // (j, s)
-        let pick: Vec<i64> = (0..slots).flat_map(|s| (0..k_len).map(move |k| (seq_sender(s, k) * slots + s) as i64)).collect();
-        let gi = peer_proj
-            .select(1, index(pick))
-            .reshape([rows, slots, k_len, g])
-            .permute([1, 0, 2, 3])
-            + own_proj;
-        // mask[s, r, k] = present[i, r, j] in the same order. // [2n, rows, n−1, 1]
-        let pick: Vec<i64> = (0..slots).flat_map(|s| (0..k_len).map(move |k| ((s % n) * n + seq_sender(s, k)) as i64)).collect();
+        let gi_pick: Vec<i64> = (0..slots)
+            .flat_map(|s| (0..k_len).map(move |k| (seq_sender(s, k) * slots + s) as i64))
+            .collect();
+        let gi_pick = index(gi_pick);
+        let mask_pick: Vec<i64> = (0..slots)
+            .flat_map(|s| (0..k_len).map(move |k| ((s % n) * n + seq_sender(s, k)) as i64))
+            .collect();
+        // mask[s, r, k] = present[i, r, j], j = seq_sender(s, k). // [2n, rows, n−1, 1]
         let mask = present
             .permute([1, 0, 2])
             .reshape([rows, n * n])
-            .select(1, index(pick))
+            .select(1, index(mask_pick))
             .reshape([rows, slots, k_len, 1])
             .permute([1, 0, 2, 3]);
 
@@ -441,12 +447,34 @@ impl Coordinator {
         let mut h = Tensor::cat(vec![h0.clone().narrow(2, 0, hc), h0.narrow(2, hc, hc)], 0); // [2n, b, hc]
         let mut outs = Vec::with_capacity(steps);
         for t in 0..steps {
-            let gi_t = gi.clone().narrow(1, t * b, b);
+            // gi[s, r, k] = m_i W_own + b + m_j W_peer, j = seq_sender(s, k). // [2n, b, n−1, 3hc]
+            // (Projected per step, so the per-position slices below stay small under autodiff.)
+            let own_proj = self
+                .own
+                .forward(own.clone().narrow(1, t * b, b)) // [n, b, 2·3hc]
+                .reshape([n, b, 2, g])
+                .permute([2, 0, 1, 3])
+                .reshape([slots, b, 1, g]);
+            let gi_t = table
+                .clone()
+                .narrow(0, t * b, b)
+                .reshape([b * n, p])
+                .matmul(self.peer.val()) // [b·n, 2n·3hc], index (j, s)
+                .reshape([b, n * slots, g])
+                .select(1, gi_pick.clone())
+                .reshape([b, slots, k_len, g])
+                .permute([1, 0, 2, 3])
+                + own_proj;
             let mask_t = mask.clone().narrow(1, t * b, b);
             let mut out_t = Vec::with_capacity(k_len);
             for k in 0..k_len {
                 let m_k = mask_t.clone().narrow(2, k, 1).reshape([slots, b, 1]);
-                let h_new = gru_update(gi_t.clone().narrow(2, k, 1).reshape([slots, b, g]), &self.hh, h.clone(), hc);
+                let h_new = gru_update(
+                    gi_t.clone().narrow(2, k, 1).reshape([slots, b, g]),
+                    &self.hh,
+                    h.clone(),
+                    hc,
+                );
                 // Present: take the step; absent: skip it (state unchanged, output 0).
                 h = h.clone() + (h_new - h) * m_k.clone();
                 out_t.push(h.clone() * m_k);
@@ -454,7 +482,10 @@ impl Coordinator {
             outs.push(Tensor::stack::<4>(out_t, 2)); // [2n, b, n−1, hc]
         }
         let out = Tensor::cat(outs, 1); // [2n, rows, n−1, hc], backward half reversed
-        let scores = Tensor::cat(vec![out.clone().narrow(0, 0, n), out.narrow(0, n, n).flip([2])], 3); // [n, rows, n−1, 2hc]
+        let scores = Tensor::cat(
+            vec![out.clone().narrow(0, 0, n), out.narrow(0, n, n).flip([2])],
+            3,
+        ); // [n, rows, n−1, 2hc]
         let h1 = Tensor::cat(vec![h.clone().narrow(0, 0, n), h.narrow(0, n, n)], 2); // [n, b, 2hc]
         let mut z = scores.reshape([n, rows * k_len, 2 * hc]);
         if let Some(ln) = &self.ln {
@@ -463,9 +494,16 @@ impl Coordinator {
         let logits = self.head2.forward(relu(self.head1.forward(z))); // [n, rows·(n−1), 2]
         // Back to sender positions j: logit (i, j) sits at k = j − [j > i]; the self pair reads
         // position 0 and is zeroed.
-        let pick: Vec<i64> =
-            (0..n).flat_map(|i| (0..n).map(move |j| (i * k_len + if j == i { 0 } else { j - usize::from(j > i) }) as i64)).collect();
-        let not_self: Vec<f32> = (0..n * n).map(|ij| f32::from(u8::from(ij / n != ij % n))).collect();
+        let pick: Vec<i64> = (0..n)
+            .flat_map(|i| {
+                (0..n).map(move |j| {
+                    (i * k_len + if j == i { 0 } else { j - usize::from(j > i) }) as i64
+                })
+            })
+            .collect();
+        let not_self: Vec<f32> = (0..n * n)
+            .map(|ij| f32::from(u8::from(ij / n != ij % n)))
+            .collect();
         let not_self = Tensor::<4>::from_data(TensorData::new(not_self, [n, 1, n, 1]), &device);
         let logits = logits
             .reshape([n, rows, k_len, 2])
@@ -693,7 +731,9 @@ mod tests {
                 w.extend_from_slice(&own_w[row * 2 * g + dir * g..row * 2 * g + (dir + 1) * g]);
             }
             for row in 0..p {
-                w.extend_from_slice(&peer_w[row * 2 * n * g + s * g..row * 2 * n * g + (s + 1) * g]);
+                w.extend_from_slice(
+                    &peer_w[row * 2 * n * g + s * g..row * 2 * n * g + (s + 1) * g],
+                );
             }
             let b = slot(&c.own.bias, s % n)[dir * g..(dir + 1) * g].to_vec();
             (w, b)

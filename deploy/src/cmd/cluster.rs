@@ -24,7 +24,9 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
     let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
     let run_dir = args.runs.join(&config.name);
     let stop = stop_flag()?;
-    let opts = NodeOptions { run_dir: run_dir.clone(), listen, resume: args.resume, progress: !args.quiet };
+    let resume = args.resume
+        || (args.auto_resume && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists());
+    let opts = NodeOptions { run_dir: run_dir.clone(), listen, resume, progress: !args.quiet };
     let summary = learner::node::run(&config, &opts, &stop)?;
     println!(
         "{}: learner done: {} env steps, {} updates, {} episodes in {:.1} s",
@@ -49,7 +51,7 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     };
     let s = actor::node::run(&config, &opts, &stop)?;
     println!(
-        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {}; {}",
+        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {}, bad control {}; {}",
         args.id,
         s.env_steps,
         s.episodes,
@@ -61,6 +63,7 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
         s.inbox.late,
         s.inbox.missing,
         s.inbox.decode_errors,
+        s.control_decode_errors,
         s.stop_reason
     );
     Ok(())

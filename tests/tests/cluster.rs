@@ -1,0 +1,187 @@
+//! The distributed system as processes: a learner and actors (`comix-e2e learner|actor`) on
+//! loopback, the learner's metrics read from its run directory. Every wait is bounded.
+
+use std::time::Duration;
+
+use comix_tests::cluster::{Harness, TINY, number_after, open_session};
+use proto::{Control, RunId, TransitionChunk, keys};
+use zenoh::Wait;
+
+const EXE: &str = env!("CARGO_BIN_EXE_comix-e2e");
+const WAIT: Duration = Duration::from_secs(90);
+
+/// The cluster tests run one at a time: each is several processes on a 2-core machine.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn stop(h: &Harness) {
+    let s = open_session(&h.endpoint);
+    let run = RunId::new("e2e").unwrap();
+    let bytes = proto::encode(&Control::Stop { reason: "test over".into() }).unwrap();
+    // The learner may not have matched the new peer yet: repeat a few times.
+    for _ in 0..5 {
+        s.put(keys::control(&run), bytes.clone()).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let _ = s.close().wait();
+}
+
+fn streaming(h: &Harness, actor: u32, more_than: f64) -> bool {
+    h.system(&format!("system/actor_{actor}_env_steps")) > more_than
+}
+
+#[test]
+fn two_actors_feed_one_learner_and_act_on_new_weights() {
+    let _serial = serial();
+    let mut h = Harness::new(std::path::Path::new(EXE), TINY);
+    h.start_learner(false);
+    h.start_actor(0);
+    h.start_actor(1);
+    let ok = h.wait_until(WAIT, |h| {
+        streaming(h, 0, 0.0) && streaming(h, 1, 0.0) && h.system("system/weights_version") > 3.0
+    });
+    assert!(ok, "no updates from both actors; last system record: {:?}", h.last_system());
+    // Updates were made from both actors' data.
+    let updates = h.last_system().and_then(|m| m["updates"].as_u64()).unwrap_or(0);
+    assert!(updates > 0);
+    stop(&h);
+    let (learner_log, actor_logs) = h.wait_all(Duration::from_secs(60));
+    assert!(learner_log.contains("learner done"), "{learner_log}");
+    for (id, log) in actor_logs {
+        let v = number_after(&log, "weights v").unwrap_or(0);
+        let applied = number_after(&log, &format!("weights v{v} (")).unwrap_or(0);
+        assert!(v > 1 && applied > 0, "actor {id} did not act with new weights:\n{log}");
+        assert!(log.contains("stop: test over"), "actor {id} did not get Stop:\n{log}");
+    }
+    let ingest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(h.run_dir().join("ingest.json")).unwrap()).unwrap();
+    assert_eq!(ingest["decode_errors"], 0);
+    assert!(ingest["chunks_used"].as_u64().unwrap() > 10);
+}
+
+#[test]
+fn a_killed_actor_leaves_the_learner_running_and_a_restarted_one_rejoins() {
+    let _serial = serial();
+    let mut h = Harness::new(std::path::Path::new(EXE), TINY);
+    h.start_learner(false);
+    h.start_actor(0);
+    h.start_actor(1);
+    assert!(h.wait_until(WAIT, |h| streaming(h, 0, 0.0) && streaming(h, 1, 0.0)), "{:?}", h.last_system());
+
+    let killed = h.kill_actor(1);
+    assert!(Harness::log_of(&killed).contains("joined the learner"));
+    let steps0 = h.system("system/actor_0_env_steps");
+    let steps1 = h.system("system/actor_1_env_steps");
+    let updates = h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0);
+    let version_at_kill = h.system("system/weights_version");
+    // The other actor's data keeps arriving and the learner keeps updating.
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 0, steps0 + 200.0)
+            && h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0) > updates + 5.0),
+        "learner stalled after an actor was killed: {:?}",
+        h.last_system()
+    );
+    assert!(Harness::running(h.learner.as_mut().unwrap()), "learner died");
+
+    // A restarted actor 1 joins with the latest weights and streams again (a new epoch).
+    std::thread::sleep(Duration::from_millis(500));
+    let steps1 = h.system("system/actor_1_env_steps").max(steps1);
+    h.start_actor(1);
+    assert!(
+        h.wait_until(WAIT, |h| Harness::log_of(&h.actors[&1]).contains("joined the learner")),
+        "restarted actor never joined"
+    );
+    assert!(h.wait_until(WAIT, |h| streaming(h, 1, steps1 + 50.0)), "{:?}", h.last_system());
+    let log = Harness::log_of(&h.actors[&1]);
+    let joined_at = number_after(&log, "version=").unwrap_or(0) as f64;
+    assert!(joined_at >= version_at_kill, "rejoined with version {joined_at} < {version_at_kill}:\n{log}");
+    stop(&h);
+    h.wait_all(Duration::from_secs(60));
+}
+
+#[test]
+fn garbage_on_every_topic_is_counted_and_ignored() {
+    let _serial = serial();
+    let mut h = Harness::new(std::path::Path::new(EXE), TINY);
+    h.start_learner(false);
+    h.start_actor(0);
+    assert!(h.wait_until(WAIT, |h| streaming(h, 0, 0.0)), "{:?}", h.last_system());
+
+    let s = open_session(&h.endpoint);
+    let run = RunId::new("e2e").unwrap();
+    let garbage: Vec<Vec<u8>> = vec![
+        vec![],
+        vec![0xff; 7],
+        (0..300u32).map(|i| (i * 37 % 256) as u8).collect(),
+        // A valid header of the wrong protocol version.
+        vec![0xC0, 0x31, 0x09, 0x00, 0x02, 1, 2, 3],
+    ];
+    // A well-formed chunk that does not fit the run (3 agents instead of 2) and one from an
+    // epoch nobody announced.
+    let bad_shape = TransitionChunk {
+        actor: 0,
+        epoch: 1,
+        seq: 0,
+        policy_version: 1,
+        env_slot: 0,
+        episode: 0,
+        t0: 0,
+        n_agents: 3,
+        obs_dim: 5,
+        n_actions: 5,
+        len: 1,
+        hidden_len: 1,
+        msg_dim: 1,
+        obs: vec![0.0; 2 * 3 * 5],
+        actions: vec![0; 3],
+        rewards: vec![0.0; 3],
+        alive: vec![1; 6],
+        messages: vec![0.0; 3],
+        listen: vec![0; 9],
+        heard: vec![0; 9],
+        terminated: vec![0],
+        truncated: vec![0],
+        hidden: vec![0.0; 3],
+    };
+    let control_garbage = vec![0xC0, 0x31, 0x01, 0x00, 0x06, 0xff, 0xff];
+    for _ in 0..3 {
+        for g in &garbage {
+            for key in [
+                keys::transitions(&run, 0),
+                keys::episodes(&run, 0),
+                keys::weights(&run),
+                keys::a2a(&run, 0, 0),
+            ] {
+                s.put(key, g.clone()).wait().unwrap();
+            }
+        }
+        s.put(keys::transitions(&run, 0), proto::encode(&bad_shape).unwrap()).wait().unwrap();
+        s.put(keys::control(&run), control_garbage.clone()).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let ok = h.wait_until(WAIT, |h| {
+        h.system("system/decode_errors") >= 4.0
+            && h.system("system/episode_decode_errors") >= 4.0
+            && h.system("system/unknown_epoch") + h.system("system/shape_errors") >= 1.0
+    });
+    assert!(ok, "garbage not counted: {:?}", h.last_system());
+    // Still serving: updates continue after the garbage.
+    let updates = h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0);
+    assert!(h.wait_until(WAIT, |h| h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0) > updates + 3.0));
+    assert!(Harness::running(h.learner.as_mut().unwrap()));
+    assert!(Harness::running(h.actors.get_mut(&0).unwrap()));
+    let _ = s.close().wait();
+    stop(&h);
+    let (_, logs) = h.wait_all(Duration::from_secs(60));
+    let log = &logs[&0];
+    assert!(number_after(log, "rejected), intents late ").is_some(), "{log}");
+    let rejected = number_after(log, " applied, ").unwrap_or(0);
+    assert!(rejected >= 4, "bad weights not counted:\n{log}");
+    let intents = &log[log.rfind("intents late ").unwrap()..];
+    let intents = &intents[..intents.find(", bad control").unwrap()];
+    assert!(number_after(intents, " bad ").unwrap_or(0) >= 4, "bad intents not counted:\n{log}");
+    assert!(number_after(log, "bad control ").unwrap_or(0) >= 1, "bad control not counted:\n{log}");
+}
