@@ -34,15 +34,27 @@ pub struct Agent {
 }
 
 impl Agent {
-    pub fn new(session: &zenoh::Session, run: &RunId, actor: u32, index: u16) -> Result<Self, Error> {
+    pub fn new(
+        session: &zenoh::Session,
+        run: &RunId,
+        actor: u32,
+        index: u16,
+    ) -> Result<Self, Error> {
         let publisher = session
             .declare_publisher(keys::a2a(run, actor, index))
             .congestion_control(CongestionControl::Block)
             .priority(Priority::InteractiveHigh)
             .express(true)
             .wait()
-            .map_err(|e| Error::Bus { what: "declaring an intent publisher", message: e.to_string() })?;
-        Ok(Self { index, publisher, sent: 0 })
+            .map_err(|e| Error::Bus {
+                what: "declaring an intent publisher",
+                message: e.to_string(),
+            })?;
+        Ok(Self {
+            index,
+            publisher,
+            sent: 0,
+        })
     }
 
     pub fn index(&self) -> usize {
@@ -90,10 +102,10 @@ impl Agent {
             greedy_actions: actions,
         };
         let bytes = proto::encode(&intent)?;
-        self.publisher
-            .put(bytes)
-            .wait()
-            .map_err(|e| Error::Bus { what: "publishing an intent", message: e.to_string() })?;
+        self.publisher.put(bytes).wait().map_err(|e| Error::Bus {
+            what: "publishing an intent",
+            message: e.to_string(),
+        })?;
         self.sent += 1;
         Ok(())
     }
@@ -132,8 +144,14 @@ impl Inbox {
             .declare_subscriber(keys::a2a_actor(run, actor))
             .with(FifoChannel::new(4096))
             .wait()
-            .map_err(|e| Error::Bus { what: "declaring the intent subscriber", message: e.to_string() })?;
-        Ok(Self { subscriber, counters: InboxCounters::default() })
+            .map_err(|e| Error::Bus {
+                what: "declaring the intent subscriber",
+                message: e.to_string(),
+            })?;
+        Ok(Self {
+            subscriber,
+            counters: InboxCounters::default(),
+        })
     }
 
     /// Wait until every sender in `expect` (`[n]`) has delivered its intent for `at`, or the
@@ -196,11 +214,19 @@ impl Inbox {
             for e in 0..n_envs {
                 if intent.present[e] {
                     let dst = (e * n + j) * msg_dim;
-                    messages[dst..dst + msg_dim].copy_from_slice(&intent.rows[e * msg_dim..(e + 1) * msg_dim]);
+                    messages[dst..dst + msg_dim]
+                        .copy_from_slice(&intent.rows[e * msg_dim..(e + 1) * msg_dim]);
                 }
             }
         }
-        self.counters.missing += expect.iter().zip(&arrived).filter(|&(&x, &a)| x && !a).count() as u64;
-        Received { arrived, waited: start.elapsed() }
+        self.counters.missing += expect
+            .iter()
+            .zip(&arrived)
+            .filter(|&(&x, &a)| x && !a)
+            .count() as u64;
+        Received {
+            arrived,
+            waited: start.elapsed(),
+        }
     }
 }

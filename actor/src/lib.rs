@@ -26,11 +26,13 @@ pub fn open_session(settings: &proto::bus::SessionSettings) -> Result<zenoh::Ses
     use zenoh::Wait;
     let mut config = zenoh::Config::default();
     for (key, value) in settings.json5_pairs() {
-        config
-            .insert_json5(key, &value)
-            .map_err(|e| Error::Bus { what: "configuring the session", message: format!("{key} = {value}: {e}") })?;
+        config.insert_json5(key, &value).map_err(|e| Error::Bus {
+            what: "configuring the session",
+            message: format!("{key} = {value}: {e}"),
+        })?;
     }
-    zenoh::open(config)
-        .wait()
-        .map_err(|e| Error::Bus { what: "opening the session", message: e.to_string() })
+    zenoh::open(config).wait().map_err(|e| Error::Bus {
+        what: "opening the session",
+        message: e.to_string(),
+    })
 }

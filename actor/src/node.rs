@@ -53,7 +53,10 @@ pub struct ActorSummary {
 
 /// A fresh epoch id: differs between restarts of the same actor number.
 fn new_epoch(id: u32) -> u64 {
-    let nanos = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0) as u64;
+    let nanos = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0) as u64;
     let mut x = nanos ^ (u64::from(std::process::id()) << 32) ^ u64::from(id).rotate_left(17);
     // splitmix64 finaliser, so consecutive starts give unrelated ids.
     x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
@@ -74,7 +77,10 @@ struct Bus {
 }
 
 fn bus_err(what: &'static str) -> impl Fn(zenoh::Error) -> Error {
-    move |e| Error::Bus { what, message: e.to_string() }
+    move |e| Error::Bus {
+        what,
+        message: e.to_string(),
+    }
 }
 
 impl Bus {
@@ -107,14 +113,29 @@ impl Bus {
             .with(FifoChannel::new(256))
             .wait()
             .map_err(bus_err("subscribing to liveliness"))?;
-        Ok(Self { session, run: run.clone(), id, transitions, episodes, weights, control, learners, token: None })
+        Ok(Self {
+            session,
+            run: run.clone(),
+            id,
+            transitions,
+            episodes,
+            weights,
+            control,
+            learners,
+            token: None,
+        })
     }
 
     /// Announce this actor's epoch (replacing an earlier token).
     fn announce(&mut self, epoch: u64) -> Result<(), Error> {
         self.token = None;
         let key = keys::alive(&self.run, Role::Actor, format!("{}-{epoch}", self.id))?;
-        let token = self.session.liveliness().declare_token(key).wait().map_err(bus_err("declaring liveliness"))?;
+        let token = self
+            .session
+            .liveliness()
+            .declare_token(key)
+            .wait()
+            .map_err(bus_err("declaring liveliness"))?;
         self.token = Some(token);
         Ok(())
     }
@@ -149,7 +170,10 @@ struct LearnerWatch {
 impl LearnerWatch {
     fn poll(&mut self, sub: &Subscriber<FifoChannelHandler<Sample>>) {
         while let Ok(Some(s)) = sub.try_recv() {
-            if !matches!(keys::parse_alive(s.key_expr().as_str()), Some((Role::Learner, _))) {
+            if !matches!(
+                keys::parse_alive(s.key_expr().as_str()),
+                Some((Role::Learner, _))
+            ) {
                 continue;
             }
             match s.kind() {
@@ -171,8 +195,9 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
     let info = cfg.env.info();
     let n = info.n_agents;
     let mut bus = Bus::open(&run, opts.id, &opts.learner)?;
-    let mut agents: Vec<Agent> =
-        (0..n).map(|i| Agent::new(&bus.session, &run, opts.id, i as u16)).collect::<Result<_, _>>()?;
+    let mut agents: Vec<Agent> = (0..n)
+        .map(|i| Agent::new(&bus.session, &run, opts.id, i as u16))
+        .collect::<Result<_, _>>()?;
     let mut inbox = Inbox::new(&bus.session, &run, opts.id)?;
     let deadline = Duration::from_millis(cfg.cluster.step_deadline_ms);
     let mut summary = ActorSummary::default();
@@ -186,8 +211,11 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         summary.stop_reason = "no learner answered".into();
         return Ok(summary);
     };
-    let mut policy = Policy::from_bytes(&cfg.agent, &info, &first.record)
-        .map_err(|e| Error::Weights { version: first.version, message: e.to_string() })?;
+    let mut policy =
+        Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(|e| Error::Weights {
+            version: first.version,
+            message: e.to_string(),
+        })?;
     let mut version = first.version;
     let mut learner_env_steps = first.env_steps;
     summary.weights_version = version;
@@ -242,18 +270,29 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         watch.poll(&bus.learners);
         if watch.lost {
             watch.lost = false;
-            warn!(actor = opts.id, epoch, "learner vanished; waiting to rejoin");
+            warn!(
+                actor = opts.id,
+                epoch, "learner vanished; waiting to rejoin"
+            );
             runner.discard_open_chunks();
             epoch = new_epoch(opts.id);
             seq = 0;
             bus.announce(epoch)?;
             summary.epochs += 1;
             let Some(w) = wait_for_weights(&bus, opts, stop) else {
-                summary.stop_reason = if stop.load(Ordering::Relaxed) { "interrupted" } else { "learner did not come back" }.into();
+                summary.stop_reason = if stop.load(Ordering::Relaxed) {
+                    "interrupted"
+                } else {
+                    "learner did not come back"
+                }
+                .into();
                 break;
             };
             if let Err(e) = policy.load_bytes(&w.record) {
-                return Err(Error::Weights { version: w.version, message: e.to_string() });
+                return Err(Error::Weights {
+                    version: w.version,
+                    message: e.to_string(),
+                });
             }
             version = w.version;
             learner_env_steps = w.env_steps;
@@ -261,13 +300,19 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         }
 
         // One step: phase 1 → intents out over the bus → peers' intents in → phase 2 → env.
-        let at = StepId { actor: opts.id, epoch, step };
+        let at = StepId {
+            actor: opts.id,
+            epoch,
+            step,
+        };
         let own = runner.begin_step(&policy);
         let alive = runner.alive_before().to_vec();
         for agent in &mut agents {
             agent.publish_intent(at, version, n, own.messages(), own.greedy(), &alive)?;
         }
-        let expect: Vec<bool> = (0..n).map(|j| (0..e_count).any(|e| alive[e * n + j])).collect();
+        let expect: Vec<bool> = (0..n)
+            .map(|j| (0..e_count).any(|e| alive[e * n + j]))
+            .collect();
         let got = inbox.collect(at, &expect, e_count, p, deadline, &mut table);
         for e in 0..e_count {
             for i in 0..n {
@@ -283,12 +328,27 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
             }
         }
         let how = ActionSelection::training(&cfg.agent, learner_env_steps, cfg.train.env_steps);
-        let report = runner.finish_step(&policy, &own, &table, &present, how, cfg.agent.coord_sampling);
+        let report = runner.finish_step(
+            &policy,
+            &own,
+            &table,
+            &present,
+            how,
+            cfg.agent.coord_sampling,
+        );
         step += 1;
         summary.env_steps += e_count as u64;
 
         for (slot, chunk) in report.chunks {
-            let msg = to_wire(&chunk, opts.id, epoch, seq, version, slot, episodes_per_slot[slot]);
+            let msg = to_wire(
+                &chunk,
+                opts.id,
+                epoch,
+                seq,
+                version,
+                slot,
+                episodes_per_slot[slot],
+            );
             seq += 1;
             let bytes = proto::encode(&msg)?;
             match bus.transitions.put(bytes).wait() {
@@ -299,7 +359,14 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         for ep in report.finished {
             episodes_per_slot[ep.env_slot] += 1;
             summary.episodes += 1;
-            let stats = episode_stats(&ep, opts.id, epoch, version, missing_pairs[ep.env_slot], inbox.counters.late);
+            let stats = episode_stats(
+                &ep,
+                opts.id,
+                epoch,
+                version,
+                missing_pairs[ep.env_slot],
+                inbox.counters.late,
+            );
             missing_pairs[ep.env_slot] = 0;
             let bytes = proto::encode(&stats)?;
             if let Err(e) = bus.episodes.put(bytes).wait() {
@@ -348,7 +415,15 @@ fn wait_for_weights(bus: &Bus, opts: &ActorOptions, stop: &AtomicBool) -> Option
     }
 }
 
-fn to_wire(c: &Chunk, actor: u32, epoch: u64, seq: u64, version: u64, slot: usize, episode: u64) -> TransitionChunk {
+fn to_wire(
+    c: &Chunk,
+    actor: u32,
+    epoch: u64,
+    seq: u64,
+    version: u64,
+    slot: usize,
+    episode: u64,
+) -> TransitionChunk {
     TransitionChunk {
         actor,
         epoch,
@@ -376,7 +451,14 @@ fn to_wire(c: &Chunk, actor: u32, epoch: u64, seq: u64, version: u64, slot: usiz
     }
 }
 
-fn episode_stats(ep: &FinishedEpisode, actor: u32, epoch: u64, version: u64, missing: u64, late: u64) -> EpisodeStats {
+fn episode_stats(
+    ep: &FinishedEpisode,
+    actor: u32,
+    epoch: u64,
+    version: u64,
+    missing: u64,
+    late: u64,
+) -> EpisodeStats {
     let s = &ep.summary;
     EpisodeStats {
         actor,

@@ -278,8 +278,7 @@ impl Replay {
 /// `valid = 0` steps (zeros; their next observation repeats the last one).
 pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usize) -> Batch {
     let mut batch: Option<Batch> = None;
-    let mut row = 0;
-    for ch in chunks {
+    for (row, ch) in chunks.take(b).enumerate() {
         let (n, d, p, h) = (ch.n_agents, ch.obs_dim, ch.msg_dim, ch.hidden_len);
         let bt = batch.get_or_insert_with(|| Batch {
             b,
@@ -322,7 +321,6 @@ pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usiz
             }
         }
         bt.hidden0[row * n * h..(row + 1) * n * h].copy_from_slice(&ch.hidden);
-        row += 1;
     }
     // The caller never passes an empty iterator (sample() checks), but stay total.
     batch.unwrap_or(Batch {
@@ -434,9 +432,10 @@ mod tests {
         replay.push(c);
         assert_eq!(
             replay.steps(),
-            4,
+            5,
             "oldest chunk evicted to stay within 5 steps"
         );
+        assert_eq!(replay.chunks(), 3);
         assert_eq!(replay.inserted(), 7);
 
         let short = Chunk {

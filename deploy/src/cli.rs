@@ -36,6 +36,8 @@ pub enum Command {
     /// Benchmarks that print figures (env steps/s, acting µs, update ms, …).
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Health check: succeed iff the run's learner answers with its latest weights.
+    Probe(ProbeArgs),
 }
 
 #[derive(Debug, Args)]
@@ -105,6 +107,19 @@ pub struct ActorArgs {
     /// Give up after this many seconds without a learner (default: wait forever).
     #[arg(long)]
     pub join_timeout: Option<u64>,
+}
+
+#[derive(Debug, Args)]
+pub struct ProbeArgs {
+    /// The config naming the run (`name`), as given to the learner.
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// The learner's endpoint (default: the config's cluster.learner_endpoint).
+    #[arg(long, value_name = "tcp/HOST:PORT")]
+    pub learner: Option<String>,
+    /// Give up (exit 1) after this many seconds without an answer.
+    #[arg(long, default_value_t = 5)]
+    pub timeout_s: u64,
 }
 
 #[derive(Debug, Args)]
@@ -225,6 +240,18 @@ pub enum BenchCommand {
         /// Env steps to time (per measurement).
         #[arg(long, default_value_t = 2_000_000)]
         steps: u64,
+    },
+    /// The bus: A2A intent round latency (p50/p99) for 4 and 16 agents, and the time to
+    /// broadcast and load the weights of a config's model, over a real Zenoh router on loopback.
+    Bus {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// A2A rounds to time per agent count.
+        #[arg(long, default_value_t = 2000)]
+        rounds: usize,
+        /// Weight broadcasts to time.
+        #[arg(long, default_value_t = 20)]
+        broadcasts: usize,
     },
     /// Acting µs per env step (all agents, batch E), update ms (B × C), and the end-to-end env
     /// steps/s this implies at the config's replay ratio.

@@ -34,7 +34,10 @@ pub fn init_tracing() {
 
 /// Map an error to the process exit code: 2 for configuration problems, 1 otherwise.
 pub fn exit_code(err: &anyhow::Error) -> u8 {
-    if err.chain().any(|e| e.downcast_ref::<comix::Error>().is_some_and(comix::Error::is_config)) {
+    if err.chain().any(|e| {
+        e.downcast_ref::<comix::Error>()
+            .is_some_and(comix::Error::is_config)
+    }) {
         EXIT_CONFIG
     } else {
         1
@@ -69,7 +72,11 @@ pub(crate) fn load_config(path: Option<&Path>, overrides: &[String]) -> anyhow::
         Some(path) => {
             Config::load(path, overrides).with_context(|| format!("loading {}", path.display()))
         }
-        None => Config::from_toml_str(EMBEDDED_CONFIG, Path::new("<embedded configs/switch.toml>"), overrides)
-            .context("loading the embedded default config"),
+        None => Config::from_toml_str(
+            EMBEDDED_CONFIG,
+            Path::new("<embedded configs/switch.toml>"),
+            overrides,
+        )
+        .context("loading the embedded default config"),
     }
 }

@@ -16,7 +16,10 @@ fn repo() -> PathBuf {
 }
 
 fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
 }
 
 const PRESETS: &[&str] = &[
@@ -36,8 +39,13 @@ fn every_preset_resolves_and_round_trips() {
         let o = comix(&["config", "show", "--config", preset]);
         let (out, err) = text(&o);
         assert!(o.status.success(), "{preset}: {err}");
-        let resolved: toml::Table = out.parse().unwrap_or_else(|e| panic!("{preset}: {e}\n{out}"));
-        assert!(resolved.contains_key("env") && resolved.contains_key("train"), "{preset}");
+        let resolved: toml::Table = out
+            .parse()
+            .unwrap_or_else(|e| panic!("{preset}: {e}\n{out}"));
+        assert!(
+            resolved.contains_key("env") && resolved.contains_key("train"),
+            "{preset}"
+        );
         // The printed config is itself a valid config file that resolves to the same thing.
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("resolved.toml");
@@ -49,7 +57,14 @@ fn every_preset_resolves_and_round_trips() {
 
 #[test]
 fn overrides_apply_and_the_embedded_default_is_switch() {
-    let o = comix(&["config", "show", "--set", "env.horizon=100", "--set", "agent.combine=gated"]);
+    let o = comix(&[
+        "config",
+        "show",
+        "--set",
+        "env.horizon=100",
+        "--set",
+        "agent.combine=gated",
+    ]);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
     let t: toml::Table = out.parse().unwrap();
@@ -62,13 +77,31 @@ fn overrides_apply_and_the_embedded_default_is_switch() {
 fn bad_configs_exit_2_naming_file_and_key() {
     let dir = tempfile::tempdir().unwrap();
     let cases: &[(&str, &str, &[&str])] = &[
-        ("unknown.toml", "[env]\nkind = \"switch\"\nhorizn = 5\n", &["unknown.toml", "horizn"]),
-        ("wrongtype.toml", "[train]\nbatch_size = \"big\"\n", &["wrongtype.toml", "batch_size"]),
-        ("choice.toml", "[agent]\ncombine = \"multiplicative\"\n", &["choice.toml", "multiplicative"]),
+        (
+            "unknown.toml",
+            "[env]\nkind = \"switch\"\nhorizn = 5\n",
+            &["unknown.toml", "horizn"],
+        ),
+        (
+            "wrongtype.toml",
+            "[train]\nbatch_size = \"big\"\n",
+            &["wrongtype.toml", "batch_size"],
+        ),
+        (
+            "choice.toml",
+            "[agent]\ncombine = \"multiplicative\"\n",
+            &["choice.toml", "multiplicative"],
+        ),
         (
             "many.toml",
             "[env]\nkind = \"switch\"\nn_agents = 17\n[train]\ngamma = 1.5\nchunk_len = 0\n",
-            &["many.toml", "env.n_agents", "17", "train.gamma", "train.chunk_len"],
+            &[
+                "many.toml",
+                "env.n_agents",
+                "17",
+                "train.gamma",
+                "train.chunk_len",
+            ],
         ),
         ("syntax.toml", "[env\n", &["syntax.toml"]),
     ];
@@ -109,7 +142,10 @@ fn rollout_prints_a_summary_and_writes_the_trace() {
     ]);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{err}");
-    assert!(out.contains("team return") && out.contains("captures"), "{out}");
+    assert!(
+        out.contains("team return") && out.contains("captures"),
+        "{out}"
+    );
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
         .unwrap()
         .lines()
@@ -122,11 +158,22 @@ fn rollout_prints_a_summary_and_writes_the_trace() {
     // Same seed, same trace.
     let trace2 = dir.path().join("t2.jsonl");
     let o = comix(&[
-        "env", "rollout", "--config", "configs/predator_prey_4.toml", "--episodes", "2", "--seed", "3",
-        "--trace", trace2.to_str().unwrap(),
+        "env",
+        "rollout",
+        "--config",
+        "configs/predator_prey_4.toml",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--trace",
+        trace2.to_str().unwrap(),
     ]);
     assert!(o.status.success());
-    assert_eq!(std::fs::read(&trace).unwrap(), std::fs::read(&trace2).unwrap());
+    assert_eq!(
+        std::fs::read(&trace).unwrap(),
+        std::fs::read(&trace2).unwrap()
+    );
 }
 
 #[test]

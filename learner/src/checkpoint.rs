@@ -59,7 +59,8 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     let tmp = path.with_extension("tmp");
     let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io("creating", &tmp, e))?;
-    f.write_all(bytes).map_err(|e| Error::io("writing", &tmp, e))?;
+    f.write_all(bytes)
+        .map_err(|e| Error::io("writing", &tmp, e))?;
     f.sync_all().map_err(|e| Error::io("syncing", &tmp, e))?;
     drop(f);
     std::fs::rename(&tmp, path).map_err(|e| Error::io("renaming checkpoint into", path, e))
@@ -70,7 +71,8 @@ impl Checkpoint {
     pub fn to_bytes(&self) -> Vec<u8> {
         // A struct of numbers and an RNG state serialises infallibly.
         let header = serde_json::to_vec(&self.trainer).unwrap_or_default();
-        let mut out = Vec::with_capacity(64 + header.len() + self.learner.len() + self.policy.len());
+        let mut out =
+            Vec::with_capacity(64 + header.len() + self.learner.len() + self.policy.len());
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&(header.len() as u32).to_le_bytes());
         out.extend_from_slice(&header);
@@ -85,7 +87,10 @@ impl Checkpoint {
 
     /// Parse and verify; `origin` names the file in errors.
     pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self, Error> {
-        let bad = |reason: &str| Error::Checkpoint { path: origin.to_path_buf(), reason: reason.into() };
+        let bad = |reason: &str| Error::Checkpoint {
+            path: origin.to_path_buf(),
+            reason: reason.into(),
+        };
         if bytes.len() < MAGIC.len() + 4 + 8 + 8 + 8 || &bytes[..8] != MAGIC {
             return Err(bad("not a comix checkpoint (bad magic or too short)"));
         }
@@ -96,19 +101,26 @@ impl Checkpoint {
         }
         let mut pos: usize = 8;
         let mut take = |len: usize| -> Result<&[u8], Error> {
-            let end = pos.checked_add(len).filter(|&e| e <= body.len()).ok_or_else(|| bad("truncated section"))?;
+            let end = pos
+                .checked_add(len)
+                .filter(|&e| e <= body.len())
+                .ok_or_else(|| bad("truncated section"))?;
             let s = &body[pos..end];
             pos = end;
             Ok(s)
         };
         let hlen = u32::from_le_bytes(take(4)?.try_into().map_err(|_| bad("truncated"))?) as usize;
-        let trainer: TrainerState = serde_json::from_slice(take(hlen)?)
-            .map_err(|e| bad(&format!("bad header: {e}")))?;
+        let trainer: TrainerState =
+            serde_json::from_slice(take(hlen)?).map_err(|e| bad(&format!("bad header: {e}")))?;
         let llen = u64::from_le_bytes(take(8)?.try_into().map_err(|_| bad("truncated"))?) as usize;
         let learner = take(llen)?.to_vec();
         let plen = u64::from_le_bytes(take(8)?.try_into().map_err(|_| bad("truncated"))?) as usize;
         let policy = take(plen)?.to_vec();
-        Ok(Self { trainer, learner, policy })
+        Ok(Self {
+            trainer,
+            learner,
+            policy,
+        })
     }
 
     /// Save into `dir` (checkpoint.bin and policy.bin, each atomically).
@@ -160,7 +172,10 @@ mod tests {
         ck.save(dir.path()).unwrap();
         assert_eq!(Checkpoint::load(dir.path()).unwrap(), ck);
         assert_eq!(load_policy(dir.path()).unwrap(), vec![1, 2, 3]);
-        assert!(!dir.path().join("checkpoint.tmp").exists(), "temp file renamed away");
+        assert!(
+            !dir.path().join("checkpoint.tmp").exists(),
+            "temp file renamed away"
+        );
     }
 
     #[test]
@@ -168,7 +183,9 @@ mod tests {
         let bytes = sample().to_bytes();
         let p = Path::new("x/checkpoint.bin");
         for cut in [0, 7, 20, bytes.len() / 2, bytes.len() - 1] {
-            let err = Checkpoint::from_bytes(&bytes[..cut], p).unwrap_err().to_string();
+            let err = Checkpoint::from_bytes(&bytes[..cut], p)
+                .unwrap_err()
+                .to_string();
             assert!(err.contains("x/checkpoint.bin"), "{err}");
         }
         let mut flipped = bytes.clone();

@@ -58,6 +58,8 @@ struct Window {
     q_self: f64,
     q_coord: f64,
     grad: f64,
+    q_tot: f64,
+    target: f64,
     updates: u64,
 }
 
@@ -70,13 +72,16 @@ impl Window {
         self.q_self += f64::from(s.q_self_norm);
         self.q_coord += f64::from(s.q_coord_norm);
         self.grad += f64::from(s.grad_norm);
+        self.q_tot += f64::from(s.q_tot_mean);
+        self.target += f64::from(s.target_mean);
         self.updates += 1;
     }
 }
 
 /// Prepare `run_dir`: create it and write the resolved config (on resume, check it matches).
 pub fn prepare_run_dir(cfg: &Config, run_dir: &Path, resume: bool) -> Result<(), Error> {
-    std::fs::create_dir_all(run_dir).map_err(|e| Error::io("creating run directory", run_dir, e))?;
+    std::fs::create_dir_all(run_dir)
+        .map_err(|e| Error::io("creating run directory", run_dir, e))?;
     let path = run_dir.join("config.toml");
     if resume {
         let old = std::fs::read_to_string(&path).map_err(|e| Error::io("reading", &path, e))?;
@@ -142,7 +147,11 @@ impl Core {
             // The replay is not checkpointed: it refills, and updates restart after warm-up.
             st.learning_since = None;
             st.update_credit = 0.0;
-            info!(env_steps = st.env_steps, updates = st.updates, "resumed from checkpoint");
+            info!(
+                env_steps = st.env_steps,
+                updates = st.updates,
+                "resumed from checkpoint"
+            );
         }
         let policy = Policy::from_bytes(&cfg.agent, &info, &learner.policy_bytes()?)?;
         let metrics = MetricsWriter::open(&run_dir.join("metrics.jsonl"))?;
@@ -174,7 +183,12 @@ impl Core {
     }
 
     fn stamp(&self) -> Stamp {
-        Stamp { env_steps: self.st.env_steps, updates: self.st.updates, episodes: self.st.episodes, wall_s: self.wall() }
+        Stamp {
+            env_steps: self.st.env_steps,
+            updates: self.st.updates,
+            episodes: self.st.episodes,
+            wall_s: self.wall(),
+        }
     }
 
     pub fn budget_spent(&self) -> bool {
@@ -205,16 +219,23 @@ impl Core {
     pub fn update_once(&mut self) -> Result<Option<UpdateStats>, Error> {
         let t = &self.cfg.train;
         self.st.update_credit -= 1.0;
-        let Some(batch) = self.replay.sample(t.batch_size, t.chunk_len, &mut self.st.rng) else {
+        let Some(batch) = self
+            .replay
+            .sample(t.batch_size, t.chunk_len, &mut self.st.rng)
+        else {
             return Ok(None);
         };
         let stats = self.learner.update(&batch)?;
         self.st.updates += 1;
         self.window.add(&stats);
-        if self.st.updates % self.cfg.train.log_every == 0 {
+        if self.st.updates.is_multiple_of(self.cfg.train.log_every) {
             self.log_train()?;
         }
-        if self.st.updates % self.cfg.train.checkpoint_every == 0 {
+        if self
+            .st
+            .updates
+            .is_multiple_of(self.cfg.train.checkpoint_every)
+        {
             self.checkpoint()?;
         }
         Ok(Some(stats))
@@ -228,13 +249,20 @@ impl Core {
     }
 
     /// Log a finished episode; evaluate if one is due.
-    pub fn record_episode(&mut self, ep: &EpisodeRecord, extra: &[(&str, f64)]) -> Result<(), Error> {
+    pub fn record_episode(
+        &mut self,
+        ep: &EpisodeRecord,
+        extra: &[(&str, f64)],
+    ) -> Result<(), Error> {
         self.st.episodes += 1;
         self.last_return = Some(f64::from(ep.team_return));
         let mut vals = vec![
             ("charts/team_return", f64::from(ep.team_return)),
             ("charts/episode_length", ep.length as f64),
-            ("coord/episode_rate", ratio(ep.listened_pairs, ep.alive_pairs)),
+            (
+                "coord/episode_rate",
+                ratio(ep.listened_pairs, ep.alive_pairs),
+            ),
         ];
         if let Some(ok) = ep.success {
             vals.push(("charts/success", f64::from(u8::from(ok))));
@@ -246,7 +274,9 @@ impl Core {
             vals.push(("actor", f64::from(a)));
             vals.push(("a2a/intents_missing", ep.intents_missing as f64));
         }
-        let names: Vec<String> = (0..ep.agent_returns.len()).map(|i| format!("charts/agent_return_{i}")).collect();
+        let names: Vec<String> = (0..ep.agent_returns.len())
+            .map(|i| format!("charts/agent_return_{i}"))
+            .collect();
         for (name, r) in names.iter().zip(&ep.agent_returns) {
             vals.push((name.as_str(), f64::from(*r)));
         }
@@ -263,7 +293,13 @@ impl Core {
 
     /// Greedy evaluation of the current policy, logged as an `eval` record.
     pub fn evaluate_now(&mut self) -> Result<EvalSummary, Error> {
-        let ev = evaluate(&self.cfg, &self.policy, self.cfg.eval.episodes, eval_seed(&self.cfg), None)?;
+        let ev = evaluate(
+            &self.cfg,
+            &self.policy,
+            self.cfg.eval.episodes,
+            eval_seed(&self.cfg),
+            None,
+        )?;
         self.last_eval = Some(ev.mean_team_return);
         let mut vals = vec![
             ("eval/team_return", ev.mean_team_return),
@@ -304,8 +340,16 @@ impl Core {
             ("q/self_norm", w.q_self / k),
             ("q/coord_norm", w.q_coord / k),
             ("losses/grad_norm", w.grad / k),
-            ("perf/env_steps_per_s", (self.st.env_steps - self.clock.1) as f64 / dt),
-            ("perf/updates_per_s", (self.st.updates - self.clock.2) as f64 / dt),
+            ("q/q_tot_mean", w.q_tot / k),
+            ("q/target_mean", w.target / k),
+            (
+                "perf/env_steps_per_s",
+                (self.st.env_steps - self.clock.1) as f64 / dt,
+            ),
+            (
+                "perf/updates_per_s",
+                (self.st.updates - self.clock.2) as f64 / dt,
+            ),
             ("perf/replay_ratio", w.updates as f64 / window_steps),
             ("replay/steps", self.replay.steps() as f64),
         ];
@@ -320,8 +364,12 @@ impl Core {
     pub fn checkpoint(&mut self) -> Result<(), Error> {
         let mut trainer = self.st.clone();
         trainer.wall_s = self.wall();
-        Checkpoint { trainer, learner: self.learner.state_bytes()?, policy: self.learner.policy_bytes()? }
-            .save(&self.run_dir)
+        Checkpoint {
+            trainer,
+            learner: self.learner.state_bytes()?,
+            policy: self.learner.policy_bytes()?,
+        }
+        .save(&self.run_dir)
     }
 
     /// Print the progress line if it is time (`extra` is appended, e.g. cluster figures).
@@ -338,7 +386,11 @@ impl Core {
         let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
         let done_here = self.st.env_steps.saturating_sub(self.clock_start_steps()) as f64;
         let rate = done_here / elapsed;
-        let eta = if rate > 0.0 { budget.saturating_sub(self.st.env_steps) as f64 / rate } else { 0.0 };
+        let eta = if rate > 0.0 {
+            budget.saturating_sub(self.st.env_steps) as f64 / rate
+        } else {
+            0.0
+        };
         let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
         let line = format!(
             "[{}] steps {}/{} ({:.0}%) | updates {} | episodes {} | return {} | eval {} | {:.0} steps/s | ETA {:.0}s{}",
@@ -355,7 +407,11 @@ impl Core {
             extra
         );
         let mut err = std::io::stderr();
-        let _ = if self.tty { write!(err, "\r{line}\x1b[K") } else { writeln!(err, "{line}") };
+        let _ = if self.tty {
+            write!(err, "\r{line}\x1b[K")
+        } else {
+            writeln!(err, "{line}")
+        };
     }
 
     fn clock_start_steps(&self) -> u64 {
@@ -370,7 +426,11 @@ impl Core {
         }
         self.sync_policy()?;
         self.checkpoint()?;
-        let final_eval = if interrupted { None } else { Some(self.evaluate_now()?) };
+        let final_eval = if interrupted {
+            None
+        } else {
+            Some(self.evaluate_now()?)
+        };
         self.metrics.flush()?;
         let summary = TrainSummary {
             env_steps: self.st.env_steps,
@@ -388,7 +448,9 @@ impl Core {
 }
 
 fn next_multiple(current: u64, every: u64) -> u64 {
-    if every == 0 { u64::MAX } else { (current / every + 1) * every }
+    current
+        .checked_div(every)
+        .map_or(u64::MAX, |k| (k + 1) * every)
 }
 
 pub(crate) fn ratio(a: u64, b: u64) -> f64 {

@@ -9,7 +9,11 @@ pub enum Error {
     #[error(transparent)]
     Proto(#[from] proto::ProtoError),
     #[error("{what} {path}: {source}")]
-    Io { what: &'static str, path: PathBuf, source: std::io::Error },
+    Io {
+        what: &'static str,
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: PathBuf, reason: String },
     #[error("bus: {what}: {message}")]
@@ -20,6 +24,10 @@ pub enum Error {
 
 impl Error {
     pub(crate) fn io(what: &'static str, path: &std::path::Path, source: std::io::Error) -> Self {
-        Error::Io { what, path: path.to_path_buf(), source }
+        Error::Io {
+            what,
+            path: path.to_path_buf(),
+            source,
+        }
     }
 }

@@ -70,7 +70,14 @@ pub fn evaluate(
             fill_present(&alive, n, &mut present);
             let own = policy.self_step(&obs, &mut state);
             let acted = policy.coordinate(&own, own.messages(), &present, &mut state, None);
-            select_actions(acted.q(), info.n_actions, &alive, how, &mut rng, &mut actions);
+            select_actions(
+                acted.q(),
+                info.n_actions,
+                &alive,
+                how,
+                &mut rng,
+                &mut actions,
+            );
             let a = alive.iter().filter(|&&x| x).count() as u64;
             alive_pairs += a * a.saturating_sub(1);
             listened += acted.listen().iter().filter(|&&l| l).count() as u64;
@@ -97,7 +104,11 @@ pub fn evaluate(
         success_rate: (env.name() == "switch").then(|| successes as f64 / k),
         mean_captures: (env.name() == "predator_prey").then(|| captures as f64 / k),
         mean_length: lengths.iter().sum::<f64>() / k,
-        coord_rate: if alive_pairs == 0 { 0.0 } else { listened as f64 / alive_pairs as f64 },
+        coord_rate: if alive_pairs == 0 {
+            0.0
+        } else {
+            listened as f64 / alive_pairs as f64
+        },
     })
 }
 

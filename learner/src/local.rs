@@ -28,7 +28,9 @@ pub struct LocalOptions {
 /// a checkpoint either way.
 pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<TrainSummary, Error> {
     let mut core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
-    let env_seed = cfg.seed.wrapping_add(core.st.resumes.wrapping_mul(0x9e37_79b9));
+    let env_seed = cfg
+        .seed
+        .wrapping_add(core.st.resumes.wrapping_mul(0x9e37_79b9));
     let mut runner = Runner::for_training(cfg, &core.policy, env_seed);
     let e_count = runner.n_envs() as u64;
 

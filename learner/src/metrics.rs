@@ -33,7 +33,10 @@ impl MetricsWriter {
             .append(true)
             .open(path)
             .map_err(|e| Error::io("opening metrics", path, e))?;
-        Ok(Self { path: path.to_path_buf(), out: BufWriter::new(file) })
+        Ok(Self {
+            path: path.to_path_buf(),
+            out: BufWriter::new(file),
+        })
     }
 
     /// Write one record of `kind` ("episode", "train", "eval", "system").
@@ -43,7 +46,10 @@ impl MetricsWriter {
         m.insert("env_steps".into(), Value::from(at.env_steps));
         m.insert("updates".into(), Value::from(at.updates));
         m.insert("episodes".into(), Value::from(at.episodes));
-        m.insert("wall_s".into(), Value::from((at.wall_s * 1000.0).round() / 1000.0));
+        m.insert(
+            "wall_s".into(),
+            Value::from((at.wall_s * 1000.0).round() / 1000.0),
+        );
         for (k, v) in values {
             if v.is_finite() {
                 m.insert((*k).into(), Value::from(*v));
@@ -54,7 +60,9 @@ impl MetricsWriter {
     }
 
     pub fn flush(&mut self) -> Result<(), Error> {
-        self.out.flush().map_err(|e| Error::io("writing metrics", &self.path, e))
+        self.out
+            .flush()
+            .map_err(|e| Error::io("writing metrics", &self.path, e))
     }
 }
 

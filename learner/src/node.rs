@@ -65,18 +65,24 @@ struct ActorInfo {
 }
 
 fn bus_err(what: &'static str) -> impl Fn(zenoh::Error) -> Error {
-    move |e| Error::Bus { what, message: e.to_string() }
+    move |e| Error::Bus {
+        what,
+        message: e.to_string(),
+    }
 }
 
 /// Open a Zenoh session from bus settings.
 fn open_session(settings: &SessionSettings) -> Result<zenoh::Session, Error> {
     let mut config = zenoh::Config::default();
     for (key, value) in settings.json5_pairs() {
-        config
-            .insert_json5(key, &value)
-            .map_err(|e| Error::Bus { what: "configuring the session", message: format!("{key} = {value}: {e}") })?;
+        config.insert_json5(key, &value).map_err(|e| Error::Bus {
+            what: "configuring the session",
+            message: format!("{key} = {value}: {e}"),
+        })?;
     }
-    zenoh::open(config).wait().map_err(bus_err("opening the session"))
+    zenoh::open(config)
+        .wait()
+        .map_err(bus_err("opening the session"))
 }
 
 struct Bus {
@@ -128,7 +134,10 @@ impl Bus {
             .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(bus_err("declaring the control publisher"))?;
-        let status = session.declare_publisher(keys::status(run)).wait().map_err(bus_err("declaring status"))?;
+        let status = session
+            .declare_publisher(keys::status(run))
+            .wait()
+            .map_err(bus_err("declaring status"))?;
         let latest: Arc<Mutex<Option<Vec<u8>>>> = Arc::new(Mutex::new(None));
         let served = latest.clone();
         let queryable = session
@@ -166,7 +175,13 @@ impl Bus {
 }
 
 /// Turn a validated wire chunk into a replay chunk, checking it fits this run's network.
-pub fn chunk_from_wire(m: &TransitionChunk, n_agents: usize, obs_dim: usize, msg_dim: usize, hidden_len: usize) -> Result<Chunk, String> {
+pub fn chunk_from_wire(
+    m: &TransitionChunk,
+    n_agents: usize,
+    obs_dim: usize,
+    msg_dim: usize,
+    hidden_len: usize,
+) -> Result<Chunk, String> {
     let fits = usize::from(m.n_agents) == n_agents
         && usize::from(m.obs_dim) == obs_dim
         && usize::from(m.msg_dim) == msg_dim
@@ -200,11 +215,19 @@ pub fn chunk_from_wire(m: &TransitionChunk, n_agents: usize, obs_dim: usize, msg
 
 /// Run the learner until its budget is spent, `Control::Stop` arrives, or `stop` is raised.
 pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainSummary, Error> {
-    let run = RunId::new(cfg.name.clone()).map_err(|e| Error::RunDir { path: opts.run_dir.clone(), reason: e.to_string() })?;
+    let run = RunId::new(cfg.name.clone()).map_err(|e| Error::RunDir {
+        path: opts.run_dir.clone(),
+        reason: e.to_string(),
+    })?;
     let mut core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
     let bus = Bus::open(&run, &opts.listen)?;
     let dims = core.learner.dims();
-    let (n, d, p, hl) = (dims.n_agents, dims.obs_dim, dims.msg_dim(), dims.hidden_len());
+    let (n, d, p, hl) = (
+        dims.n_agents,
+        dims.obs_dim,
+        dims.msg_dim(),
+        dims.hidden_len(),
+    );
     let mut version = weights_version(&core);
     publish_weights(&bus, &mut core, version)?;
     info!(listen = %opts.listen, run = %run, version, "learner up");
@@ -234,8 +257,13 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
 
         // Presence: actors joining and leaving (token id = "<actor>-<epoch>").
         while let Ok(Some(s)) = bus.alive.try_recv() {
-            let Some((Role::Actor, id)) = keys::parse_alive(s.key_expr().as_str()) else { continue };
-            let Some((a, e)) = id.split_once('-').and_then(|(a, e)| Some((a.parse::<u32>().ok()?, e.parse::<u64>().ok()?))) else {
+            let Some((Role::Actor, id)) = keys::parse_alive(s.key_expr().as_str()) else {
+                continue;
+            };
+            let Some((a, e)) = id
+                .split_once('-')
+                .and_then(|(a, e)| Some((a.parse::<u32>().ok()?, e.parse::<u64>().ok()?)))
+            else {
                 continue;
             };
             match s.kind() {
@@ -285,13 +313,23 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
         }
         // Updates owed by the replay ratio come first; otherwise take in data.
         if core.update_due() {
-            if core.update_once()?.is_some() && core.st.updates % weights_every == 0 {
+            if core.update_once()?.is_some() && core.st.updates.is_multiple_of(weights_every) {
                 version = weights_version(&core);
                 publish_weights(&bus, &mut core, version)?;
             }
         } else if let Some(s) = staged.pop_front() {
             staged_bytes -= s.payload().len();
-            ingest(&s, &mut core, &mut counters, &mut actors, &live, &mut lags, version, cfg, (n, d, p, hl));
+            ingest(
+                &s,
+                &mut core,
+                &mut counters,
+                &mut actors,
+                &live,
+                &mut lags,
+                version,
+                cfg,
+                (n, d, p, hl),
+            );
         } else {
             match bus.transitions.recv_timeout(Duration::from_millis(20)) {
                 Ok(Some(s)) => stage(&mut staged, &mut staged_bytes, s, &mut counters),
@@ -327,7 +365,9 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
     };
 
     info!(reason = %stop_reason, updates = core.st.updates, "learner stopping");
-    if let Ok(bytes) = proto::encode(&Control::Stop { reason: stop_reason.clone() }) {
+    if let Ok(bytes) = proto::encode(&Control::Stop {
+        reason: stop_reason.clone(),
+    }) {
         let _ = bus.control.put(bytes).wait();
     }
     log_system(&mut core, version, &live, &mut lags, &counters, &actors)?;
@@ -343,7 +383,12 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
 /// Bound of the staging queue, in payload bytes.
 const STAGING_BYTES: usize = 256 << 20;
 
-fn stage(staged: &mut VecDeque<Sample>, bytes: &mut usize, s: Sample, counters: &mut IngestCounters) {
+fn stage(
+    staged: &mut VecDeque<Sample>,
+    bytes: &mut usize,
+    s: Sample,
+    counters: &mut IngestCounters,
+) {
     *bytes += s.payload().len();
     staged.push_back(s);
     while *bytes > STAGING_BYTES {
@@ -383,10 +428,17 @@ fn ingest(
         warn!(key = %s.key_expr(), actor = m.actor, "chunk published under another actor's key");
         return;
     }
-    let known = live.contains(&(m.actor, m.epoch)) || actors.get(&m.actor).is_some_and(|a| a.epochs.contains(&m.epoch));
+    let known = live.contains(&(m.actor, m.epoch))
+        || actors
+            .get(&m.actor)
+            .is_some_and(|a| a.epochs.contains(&m.epoch));
     if !known {
         counters.unknown_epoch += 1;
-        warn!(actor = m.actor, epoch = m.epoch, "dropped a chunk from an unknown actor epoch");
+        warn!(
+            actor = m.actor,
+            epoch = m.epoch,
+            "dropped a chunk from an unknown actor epoch"
+        );
         return;
     }
     let lag = version.saturating_sub(m.policy_version);
@@ -427,16 +479,35 @@ fn weights_version(core: &Core) -> u64 {
 fn publish_weights(bus: &Bus, core: &mut Core, version: u64) -> Result<(), Error> {
     let record = core.learner.policy_bytes()?;
     let w = Weights::new(version, core.st.updates, core.st.env_steps, record);
-    let bytes = proto::encode(&w).map_err(|e| Error::Bus { what: "encoding weights", message: e.to_string() })?;
+    let bytes = proto::encode(&w).map_err(|e| Error::Bus {
+        what: "encoding weights",
+        message: e.to_string(),
+    })?;
     if let Ok(mut g) = bus.latest.lock() {
         *g = Some(bytes.clone());
     }
-    bus.weights.put(bytes).wait().map_err(bus_err("publishing weights"))
+    bus.weights
+        .put(bytes)
+        .wait()
+        .map_err(bus_err("publishing weights"))
 }
 
-fn status_of(core: &Core, version: u64, live: &HashSet<(u32, u64)>, lags: &[u64], c: &IngestCounters) -> Status {
-    let (lag_min, lag_max) = (lags.iter().copied().min().unwrap_or(0), lags.iter().copied().max().unwrap_or(0));
-    let lag_mean = if lags.is_empty() { 0.0 } else { lags.iter().sum::<u64>() as f32 / lags.len() as f32 };
+fn status_of(
+    core: &Core,
+    version: u64,
+    live: &HashSet<(u32, u64)>,
+    lags: &[u64],
+    c: &IngestCounters,
+) -> Status {
+    let (lag_min, lag_max) = (
+        lags.iter().copied().min().unwrap_or(0),
+        lags.iter().copied().max().unwrap_or(0),
+    );
+    let lag_mean = if lags.is_empty() {
+        0.0
+    } else {
+        lags.iter().sum::<u64>() as f32 / lags.len() as f32
+    };
     let wall = core.wall().max(1e-9);
     Status {
         updates: core.st.updates,
@@ -478,7 +549,10 @@ fn log_system(
         ("system/too_old".into(), c.too_old as f64),
         ("system/seq_gaps".into(), c.seq_gaps as f64),
         ("system/waits_for_data".into(), c.waits_for_data as f64),
-        ("system/episode_decode_errors".into(), c.episode_decode_errors as f64),
+        (
+            "system/episode_decode_errors".into(),
+            c.episode_decode_errors as f64,
+        ),
         ("system/backlog_dropped".into(), c.backlog_dropped as f64),
     ];
     for (a, info) in actors {

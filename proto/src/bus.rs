@@ -39,14 +39,24 @@ pub struct SessionSettings {
 impl SessionSettings {
     /// The learner: a router listening on `listen`.
     pub fn learner(listen: &str) -> Self {
-        Self { mode: Mode::Router, listen: vec![listen.to_string()], connect: Vec::new(), lease_ms: 2_000 }
+        Self {
+            mode: Mode::Router,
+            listen: vec![listen.to_string()],
+            connect: Vec::new(),
+            lease_ms: 2_000,
+        }
     }
 
     /// An actor (or a tool): a client of the learner's router at `connect`. Everything it
     /// sends or hears goes through the router, which is what lets actors on other machines
     /// reach each other with nothing but the learner's endpoint.
     pub fn member(connect: &str) -> Self {
-        Self { mode: Mode::Client, listen: Vec::new(), connect: vec![connect.to_string()], lease_ms: 2_000 }
+        Self {
+            mode: Mode::Client,
+            listen: Vec::new(),
+            connect: vec![connect.to_string()],
+            lease_ms: 2_000,
+        }
     }
 
     /// `(key, json5 value)` pairs for `zenoh::Config::insert_json5`.
@@ -64,7 +74,10 @@ impl SessionSettings {
             ("transport/link/tx/lease", self.lease_ms.to_string()),
             // A learner busy with an evaluation must not get its links closed by a blocked
             // sender: wait up to a minute (µs) before giving up on a blocking message.
-            ("transport/link/tx/queue/congestion_control/block/wait_before_close", "60000000".to_string()),
+            (
+                "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                "60000000".to_string(),
+            ),
             // Keep retrying, in the background, a learner that is not up yet or went away.
             ("connect/exit_on_failure", "false".to_string()),
             ("connect/timeout_ms", "-1".to_string()),

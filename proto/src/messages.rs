@@ -206,7 +206,12 @@ impl Message for TransitionChunk {
         )?;
         c.len("actions", self.actions.len(), &[t, n], "[len, n_agents]")?;
         c.len("rewards", self.rewards.len(), &[t, n], "[len, n_agents]")?;
-        c.len("alive", self.alive.len(), &[t + 1, n], "[len + 1, n_agents]")?;
+        c.len(
+            "alive",
+            self.alive.len(),
+            &[t + 1, n],
+            "[len + 1, n_agents]",
+        )?;
         c.len(
             "messages",
             self.messages.len(),

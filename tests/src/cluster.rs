@@ -104,10 +104,20 @@ impl Harness {
     }
 
     pub fn start_learner(&mut self, resume: bool) {
-        let log = self.dir.path().join(format!("learner-{}.log", self.restarts));
+        let log = self
+            .dir
+            .path()
+            .join(format!("learner-{}.log", self.restarts));
         self.restarts += 1;
         let cfg = self.config.to_string_lossy().into_owned();
-        let mut args = vec!["learner", "--config", &cfg, "--listen", &self.endpoint, "--quiet"];
+        let mut args = vec![
+            "learner",
+            "--config",
+            &cfg,
+            "--listen",
+            &self.endpoint,
+            "--quiet",
+        ];
         if resume {
             args.push("--resume");
         }
@@ -121,7 +131,15 @@ impl Harness {
         let cfg = self.config.to_string_lossy().into_owned();
         let id_s = id.to_string();
         let child = self.spawn(
-            &["actor", "--config", &cfg, "--learner", &self.endpoint, "--id", &id_s],
+            &[
+                "actor",
+                "--config",
+                &cfg,
+                "--learner",
+                &self.endpoint,
+                "--id",
+                &id_s,
+            ],
             &log,
         );
         self.restarts += 1;
@@ -158,12 +176,17 @@ impl Harness {
 
     /// The latest `system` record.
     pub fn last_system(&self) -> Option<Map<String, Value>> {
-        self.metrics().into_iter().rev().find(|m| m.get("kind").and_then(Value::as_str) == Some("system"))
+        self.metrics()
+            .into_iter()
+            .rev()
+            .find(|m| m.get("kind").and_then(Value::as_str) == Some("system"))
     }
 
     /// A numeric field of the latest system record (0 when absent).
     pub fn system(&self, key: &str) -> f64 {
-        self.last_system().and_then(|m| m.get(key).and_then(Value::as_f64)).unwrap_or(0.0)
+        self.last_system()
+            .and_then(|m| m.get(key).and_then(Value::as_f64))
+            .unwrap_or(0.0)
     }
 
     /// Poll `cond` every 100 ms until it holds or `timeout` passes.
@@ -234,6 +257,9 @@ pub fn open_session(endpoint: &str) -> zenoh::Session {
 /// Parse `key=value` numbers out of an actor's final summary line ("weights v7", …).
 pub fn number_after(text: &str, marker: &str) -> Option<u64> {
     let pos = text.rfind(marker)? + marker.len();
-    let digits: String = text[pos..].chars().take_while(|c| c.is_ascii_digit()).collect();
+    let digits: String = text[pos..]
+        .chars()
+        .take_while(|c| c.is_ascii_digit())
+        .collect();
     digits.parse().ok()
 }

@@ -20,7 +20,10 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 fn stop(h: &Harness) {
     let s = open_session(&h.endpoint);
     let run = RunId::new("e2e").unwrap();
-    let bytes = proto::encode(&Control::Stop { reason: "test over".into() }).unwrap();
+    let bytes = proto::encode(&Control::Stop {
+        reason: "test over".into(),
+    })
+    .unwrap();
     // The learner may not have matched the new peer yet: repeat a few times.
     for _ in 0..5 {
         s.put(keys::control(&run), bytes.clone()).wait().unwrap();
@@ -43,9 +46,16 @@ fn two_actors_feed_one_learner_and_act_on_new_weights() {
     let ok = h.wait_until(WAIT, |h| {
         streaming(h, 0, 0.0) && streaming(h, 1, 0.0) && h.system("system/weights_version") > 3.0
     });
-    assert!(ok, "no updates from both actors; last system record: {:?}", h.last_system());
+    assert!(
+        ok,
+        "no updates from both actors; last system record: {:?}",
+        h.last_system()
+    );
     // Updates were made from both actors' data.
-    let updates = h.last_system().and_then(|m| m["updates"].as_u64()).unwrap_or(0);
+    let updates = h
+        .last_system()
+        .and_then(|m| m["updates"].as_u64())
+        .unwrap_or(0);
     assert!(updates > 0);
     stop(&h);
     let (learner_log, actor_logs) = h.wait_all(Duration::from_secs(60));
@@ -53,11 +63,18 @@ fn two_actors_feed_one_learner_and_act_on_new_weights() {
     for (id, log) in actor_logs {
         let v = number_after(&log, "weights v").unwrap_or(0);
         let applied = number_after(&log, &format!("weights v{v} (")).unwrap_or(0);
-        assert!(v > 1 && applied > 0, "actor {id} did not act with new weights:\n{log}");
-        assert!(log.contains("stop: test over"), "actor {id} did not get Stop:\n{log}");
+        assert!(
+            v > 1 && applied > 0,
+            "actor {id} did not act with new weights:\n{log}"
+        );
+        assert!(
+            log.contains("stop: test over"),
+            "actor {id} did not get Stop:\n{log}"
+        );
     }
     let ingest: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(h.run_dir().join("ingest.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(h.run_dir().join("ingest.json")).unwrap())
+            .unwrap();
     assert_eq!(ingest["decode_errors"], 0);
     assert!(ingest["chunks_used"].as_u64().unwrap() > 10);
 }
@@ -69,35 +86,56 @@ fn a_killed_actor_leaves_the_learner_running_and_a_restarted_one_rejoins() {
     h.start_learner(false);
     h.start_actor(0);
     h.start_actor(1);
-    assert!(h.wait_until(WAIT, |h| streaming(h, 0, 0.0) && streaming(h, 1, 0.0)), "{:?}", h.last_system());
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 0, 0.0) && streaming(h, 1, 0.0)),
+        "{:?}",
+        h.last_system()
+    );
 
     let killed = h.kill_actor(1);
     assert!(Harness::log_of(&killed).contains("joined the learner"));
     let steps0 = h.system("system/actor_0_env_steps");
     let steps1 = h.system("system/actor_1_env_steps");
-    let updates = h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0);
+    let updates = h
+        .last_system()
+        .and_then(|m| m["updates"].as_f64())
+        .unwrap_or(0.0);
     let version_at_kill = h.system("system/weights_version");
     // The other actor's data keeps arriving and the learner keeps updating.
     assert!(
         h.wait_until(WAIT, |h| streaming(h, 0, steps0 + 200.0)
-            && h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0) > updates + 5.0),
+            && h.last_system()
+                .and_then(|m| m["updates"].as_f64())
+                .unwrap_or(0.0)
+                > updates + 5.0),
         "learner stalled after an actor was killed: {:?}",
         h.last_system()
     );
-    assert!(Harness::running(h.learner.as_mut().unwrap()), "learner died");
+    assert!(
+        Harness::running(h.learner.as_mut().unwrap()),
+        "learner died"
+    );
 
     // A restarted actor 1 joins with the latest weights and streams again (a new epoch).
     std::thread::sleep(Duration::from_millis(500));
     let steps1 = h.system("system/actor_1_env_steps").max(steps1);
     h.start_actor(1);
     assert!(
-        h.wait_until(WAIT, |h| Harness::log_of(&h.actors[&1]).contains("joined the learner")),
+        h.wait_until(WAIT, |h| Harness::log_of(&h.actors[&1])
+            .contains("joined the learner")),
         "restarted actor never joined"
     );
-    assert!(h.wait_until(WAIT, |h| streaming(h, 1, steps1 + 50.0)), "{:?}", h.last_system());
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 1, steps1 + 50.0)),
+        "{:?}",
+        h.last_system()
+    );
     let log = Harness::log_of(&h.actors[&1]);
     let joined_at = number_after(&log, "version=").unwrap_or(0) as f64;
-    assert!(joined_at >= version_at_kill, "rejoined with version {joined_at} < {version_at_kill}:\n{log}");
+    assert!(
+        joined_at >= version_at_kill,
+        "rejoined with version {joined_at} < {version_at_kill}:\n{log}"
+    );
     stop(&h);
     h.wait_all(Duration::from_secs(60));
 }
@@ -108,7 +146,11 @@ fn garbage_on_every_topic_is_counted_and_ignored() {
     let mut h = Harness::new(std::path::Path::new(EXE), TINY);
     h.start_learner(false);
     h.start_actor(0);
-    assert!(h.wait_until(WAIT, |h| streaming(h, 0, 0.0)), "{:?}", h.last_system());
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 0, 0.0)),
+        "{:?}",
+        h.last_system()
+    );
 
     let s = open_session(&h.endpoint);
     let run = RunId::new("e2e").unwrap();
@@ -158,8 +200,15 @@ fn garbage_on_every_topic_is_counted_and_ignored() {
                 s.put(key, g.clone()).wait().unwrap();
             }
         }
-        s.put(keys::transitions(&run, 0), proto::encode(&bad_shape).unwrap()).wait().unwrap();
-        s.put(keys::control(&run), control_garbage.clone()).wait().unwrap();
+        s.put(
+            keys::transitions(&run, 0),
+            proto::encode(&bad_shape).unwrap(),
+        )
+        .wait()
+        .unwrap();
+        s.put(keys::control(&run), control_garbage.clone())
+            .wait()
+            .unwrap();
         std::thread::sleep(Duration::from_millis(200));
     }
     let ok = h.wait_until(WAIT, |h| {
@@ -169,19 +218,36 @@ fn garbage_on_every_topic_is_counted_and_ignored() {
     });
     assert!(ok, "garbage not counted: {:?}", h.last_system());
     // Still serving: updates continue after the garbage.
-    let updates = h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0);
-    assert!(h.wait_until(WAIT, |h| h.last_system().and_then(|m| m["updates"].as_f64()).unwrap_or(0.0) > updates + 3.0));
+    let updates = h
+        .last_system()
+        .and_then(|m| m["updates"].as_f64())
+        .unwrap_or(0.0);
+    assert!(h.wait_until(WAIT, |h| {
+        h.last_system()
+            .and_then(|m| m["updates"].as_f64())
+            .unwrap_or(0.0)
+            > updates + 3.0
+    }));
     assert!(Harness::running(h.learner.as_mut().unwrap()));
     assert!(Harness::running(h.actors.get_mut(&0).unwrap()));
     let _ = s.close().wait();
     stop(&h);
     let (_, logs) = h.wait_all(Duration::from_secs(60));
     let log = &logs[&0];
-    assert!(number_after(log, "rejected), intents late ").is_some(), "{log}");
+    assert!(
+        number_after(log, "rejected), intents late ").is_some(),
+        "{log}"
+    );
     let rejected = number_after(log, " applied, ").unwrap_or(0);
     assert!(rejected >= 4, "bad weights not counted:\n{log}");
     let intents = &log[log.rfind("intents late ").unwrap()..];
     let intents = &intents[..intents.find(", bad control").unwrap()];
-    assert!(number_after(intents, " bad ").unwrap_or(0) >= 4, "bad intents not counted:\n{log}");
-    assert!(number_after(log, "bad control ").unwrap_or(0) >= 1, "bad control not counted:\n{log}");
+    assert!(
+        number_after(intents, " bad ").unwrap_or(0) >= 4,
+        "bad intents not counted:\n{log}"
+    );
+    assert!(
+        number_after(log, "bad control ").unwrap_or(0) >= 1,
+        "bad control not counted:\n{log}"
+    );
 }

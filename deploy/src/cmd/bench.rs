@@ -20,7 +20,19 @@ const ACTION_TABLE_ROWS: usize = 4096;
 
 pub(crate) fn run(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
-        BenchCommand::Train { cfg, updates, steps } => {
+        BenchCommand::Bus {
+            cfg,
+            rounds,
+            broadcasts,
+        } => {
+            let config = crate::load_config(cfg.config.as_deref(), &cfg.set)?;
+            crate::cmd::bench_bus::bench_bus(&config, rounds, broadcasts)
+        }
+        BenchCommand::Train {
+            cfg,
+            updates,
+            steps,
+        } => {
             let config = crate::load_config(cfg.config.as_deref(), &cfg.set)?;
             bench_train(&config, updates, steps)
         }
@@ -30,8 +42,9 @@ pub(crate) fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             let info = config.env.info();
             let n = info.n_agents;
             let mut rng = Xoshiro256PlusPlus::seed_from_u64(config.seed);
-            let table: Vec<usize> =
-                (0..ACTION_TABLE_ROWS * n * envs).map(|_| rng.random_range(0..info.n_actions)).collect();
+            let table: Vec<usize> = (0..ACTION_TABLE_ROWS * n * envs)
+                .map(|_| rng.random_range(0..info.n_actions))
+                .collect();
 
             // One env.
             let mut env = make_env(&config.env, config.seed);
@@ -60,7 +73,13 @@ pub(crate) fn run(cmd: BenchCommand) -> anyhow::Result<()> {
             let vectorised = start.elapsed().as_secs_f64();
             let vec_total = (vec_steps * envs) as f64;
 
-            println!("{} ({} agents, obs {}), random actions, release build: {}", config.name, n, info.obs_dim, cfg!(not(debug_assertions)));
+            println!(
+                "{} ({} agents, obs {}), random actions, release build: {}",
+                config.name,
+                n,
+                info.obs_dim,
+                cfg!(not(debug_assertions))
+            );
             println!(
                 "  one env       {:>12.0} env steps/s  {:>12.0} agent steps/s  ({steps} steps, {episodes} episodes, {single:.3} s)",
                 steps as f64 / single,
@@ -79,7 +98,11 @@ pub(crate) fn run(cmd: BenchCommand) -> anyhow::Result<()> {
 
 /// Acting µs per env step, update ms, and the env steps/s they imply at the replay ratio;
 /// then a real training loop (acting + updates at the ratio) timed end to end.
-fn bench_train(config: &comix::config::Config, n_updates: usize, n_steps: usize) -> anyhow::Result<()> {
+fn bench_train(
+    config: &comix::config::Config,
+    n_updates: usize,
+    n_steps: usize,
+) -> anyhow::Result<()> {
     let t = &config.train;
     let info = config.env.info();
     let mut learner = Learner::new(config, &info);
@@ -92,7 +115,10 @@ fn bench_train(config: &comix::config::Config, n_updates: usize, n_steps: usize)
     // Acting: fill the replay with at least one batch worth of chunks while timing.
     let start = Instant::now();
     for _ in 0..n_steps {
-        for (_, c) in runner.step(&policy, how, config.agent.coord_sampling).chunks {
+        for (_, c) in runner
+            .step(&policy, how, config.agent.coord_sampling)
+            .chunks
+        {
             replay.push(c);
         }
     }
@@ -106,7 +132,9 @@ fn bench_train(config: &comix::config::Config, n_updates: usize, n_steps: usize)
     learner.update(&batch)?;
     let start = Instant::now();
     for _ in 0..n_updates {
-        let b = replay.sample(t.batch_size, t.chunk_len, &mut rng).unwrap_or_else(|| batch.clone());
+        let b = replay
+            .sample(t.batch_size, t.chunk_len, &mut rng)
+            .unwrap_or_else(|| batch.clone());
         learner.update(&b)?;
     }
     let upd_s = start.elapsed().as_secs_f64() / n_updates as f64;
@@ -144,10 +172,25 @@ fn bench_train(config: &comix::config::Config, n_updates: usize, n_steps: usize)
         "{}: {} agents, E = {e}, batch {} × chunk {}, replay ratio {}",
         config.name, info.n_agents, t.batch_size, t.chunk_len, t.replay_ratio
     );
-    println!("  acting        {:>9.1} µs per vectorised step ({:.1} µs per env step)", act_s * 1e6, act_s * 1e6 / e as f64);
-    println!("  update        {:>9.2} ms (B × C = {} × {})", upd_s * 1e3, t.batch_size, t.chunk_len);
-    println!("  weight sync   {:>9.2} ms (policy bytes out + in)", sync_s * 1e3);
-    println!("  implied       {:>9.0} env steps/s at the replay ratio", 1.0 / per_env_step);
+    println!(
+        "  acting        {:>9.1} µs per vectorised step ({:.1} µs per env step)",
+        act_s * 1e6,
+        act_s * 1e6 / e as f64
+    );
+    println!(
+        "  update        {:>9.2} ms (B × C = {} × {})",
+        upd_s * 1e3,
+        t.batch_size,
+        t.chunk_len
+    );
+    println!(
+        "  weight sync   {:>9.2} ms (policy bytes out + in)",
+        sync_s * 1e3
+    );
+    println!(
+        "  implied       {:>9.0} env steps/s at the replay ratio",
+        1.0 / per_env_step
+    );
     println!(
         "  measured loop {:>9.0} env steps/s ({} env steps, {} updates, {:.2} s)",
         (loop_steps * e) as f64 / loop_s,

@@ -15,7 +15,9 @@ use crate::cmd::train::stop_flag;
 
 fn endpoint_or(cfg_endpoint: &str, given: Option<&String>) -> anyhow::Result<String> {
     let e = given.cloned().unwrap_or_else(|| cfg_endpoint.to_string());
-    proto::bus::validate_endpoint(&e).map_err(|m| anyhow::anyhow!(m)).context("bad endpoint")?;
+    proto::bus::validate_endpoint(&e)
+        .map_err(|m| anyhow::anyhow!(m))
+        .context("bad endpoint")?;
     Ok(e)
 }
 
@@ -26,7 +28,12 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
     let stop = stop_flag()?;
     let resume = args.resume
         || (args.auto_resume && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists());
-    let opts = NodeOptions { run_dir: run_dir.clone(), listen, resume, progress: !args.quiet };
+    let opts = NodeOptions {
+        run_dir: run_dir.clone(),
+        listen,
+        resume,
+        progress: !args.quiet,
+    };
     let summary = learner::node::run(&config, &opts, &stop)?;
     println!(
         "{}: learner done: {} env steps, {} updates, {} episodes in {:.1} s",
@@ -81,11 +88,13 @@ fn spawn(exe: &Path, args: &[String], log: Option<&Path>) -> anyhow::Result<Chil
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null());
     if let Some(log) = log {
-        let f = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let f =
+            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
         let f2 = f.try_clone()?;
         cmd.stdout(f).stderr(f2);
     }
-    cmd.spawn().with_context(|| format!("starting {} {}", exe.display(), args.join(" ")))
+    cmd.spawn()
+        .with_context(|| format!("starting {} {}", exe.display(), args.join(" ")))
 }
 
 /// The local cluster: the learner and N actors as processes on loopback; the learner's
@@ -101,7 +110,10 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
     let connect = listen.replace("0.0.0.0", "127.0.0.1");
     let run_dir: PathBuf = args.runs.join(&config.name);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    if args.resume.is_none() && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists() && !args.overwrite {
+    if args.resume.is_none()
+        && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists()
+        && !args.overwrite
+    {
         anyhow::bail!(
             "{} already holds a run; add --overwrite to start over or --set name=OTHER",
             run_dir.display()
@@ -112,13 +124,22 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
     }
     // Every process reads the same resolved config.
     let launch = run_dir.join("launch.toml");
-    std::fs::write(&launch, config.to_toml()).with_context(|| format!("writing {}", launch.display()))?;
+    std::fs::write(&launch, config.to_toml())
+        .with_context(|| format!("writing {}", launch.display()))?;
     let exe = std::env::current_exe().context("locating the comix binary")?;
     let cfg_arg = launch.to_string_lossy().into_owned();
     let runs_arg = args.runs.to_string_lossy().into_owned();
 
     let stop = stop_flag()?;
-    let mut learner_args = vec!["learner".into(), "--config".into(), cfg_arg.clone(), "--listen".into(), listen.clone(), "--runs".into(), runs_arg];
+    let mut learner_args = vec![
+        "learner".into(),
+        "--config".into(),
+        cfg_arg.clone(),
+        "--listen".into(),
+        listen.clone(),
+        "--runs".into(),
+        runs_arg,
+    ];
     if args.quiet {
         learner_args.push("--quiet".into());
     }

@@ -8,13 +8,24 @@ use crate::cli::{EnvCommand, RolloutPolicy};
 
 pub(crate) fn run(cmd: EnvCommand) -> anyhow::Result<()> {
     match cmd {
-        EnvCommand::Rollout { cfg, seed, episodes, policy: RolloutPolicy::Random, trace } => {
+        EnvCommand::Rollout {
+            cfg,
+            seed,
+            episodes,
+            policy: RolloutPolicy::Random,
+            trace,
+        } => {
             let config = crate::load_config(cfg.config.as_deref(), &cfg.set)?;
-            let opts = RolloutOptions { episodes, seed: seed.unwrap_or(config.seed) };
+            let opts = RolloutOptions {
+                episodes,
+                seed: seed.unwrap_or(config.seed),
+            };
             let mut writer = match &trace {
-                Some(path) => Some(BufWriter::new(
-                    File::create(path).with_context(|| format!("creating trace {}", path.display()))?,
-                )),
+                Some(path) => {
+                    Some(BufWriter::new(File::create(path).with_context(|| {
+                        format!("creating trace {}", path.display())
+                    })?))
+                }
                 None => None,
             };
             let summary = rollout_random(
@@ -33,9 +44,16 @@ pub(crate) fn run(cmd: EnvCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        EnvCommand::Render { cfg, seed, episodes } => {
+        EnvCommand::Render {
+            cfg,
+            seed,
+            episodes,
+        } => {
             let config = crate::load_config(cfg.config.as_deref(), &cfg.set)?;
-            let opts = RolloutOptions { episodes, seed: seed.unwrap_or(config.seed) };
+            let opts = RolloutOptions {
+                episodes,
+                seed: seed.unwrap_or(config.seed),
+            };
             let stdout = std::io::stdout();
             let mut out = stdout.lock();
             let summary = rollout_random(&config.env, &opts, None, Some(&mut out))
@@ -49,7 +67,10 @@ pub(crate) fn run(cmd: EnvCommand) -> anyhow::Result<()> {
 
 fn print_summary(name: &str, s: &RolloutSummary) {
     println!("{name}: {} episodes, random policy", s.episodes);
-    println!("  team return   {:.3} ± {:.3}", s.mean_team_return, s.std_team_return);
+    println!(
+        "  team return   {:.3} ± {:.3}",
+        s.mean_team_return, s.std_team_return
+    );
     if let Some(rate) = s.success_rate {
         println!("  all home      {:.1} %", 100.0 * rate);
     }

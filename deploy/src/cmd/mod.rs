@@ -1,10 +1,12 @@
 //! One module per command group; each function loads its inputs, calls the library, prints.
 
 mod bench;
+mod bench_bus;
 mod cluster;
 mod config;
 mod env;
 mod plot;
+mod probe;
 mod train;
 
 use crate::cli::{Cli, Command};
@@ -19,5 +21,6 @@ pub(crate) fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Actor(a) => cluster::run_actor(a),
         Command::Plot(a) => plot::run(a),
         Command::Bench(c) => bench::run(c),
+        Command::Probe(a) => probe::run(a),
     }
 }

@@ -11,6 +11,9 @@ use crate::cli::{PlotArgs, XAxis};
 /// One curve: (x, y) points sorted by x.
 type Series = Vec<(f64, f64)>;
 
+/// A labelled curve, with a (low, high) band when it aggregates several runs.
+type Curve = (String, Series, Option<(Series, Series)>);
+
 fn read_series(run: &Path, metric: &str, x: XAxis, smooth: usize) -> anyhow::Result<Series> {
     let path = run.join("metrics.jsonl");
     let (records, _bad) = learner::metrics::read_records(&path)?;
@@ -35,7 +38,10 @@ fn read_series(run: &Path, metric: &str, x: XAxis, smooth: usize) -> anyhow::Res
 
 /// Strip a trailing seed marker so runs of one config share a group name.
 fn group_name(run: &Path) -> String {
-    let name = run.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = run
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     for sep in ["-seed", "_seed", "-s", "_s"] {
         if let Some(pos) = name.rfind(sep) {
             let tail = &name[pos + sep.len()..];
@@ -70,7 +76,7 @@ fn aggregate(series: &[Series]) -> (Series, Series, Series) {
 }
 
 pub(crate) fn run(args: PlotArgs) -> anyhow::Result<()> {
-    let mut curves: Vec<(String, Series, Option<(Series, Series)>)> = Vec::new();
+    let mut curves: Vec<Curve> = Vec::new();
     if args.group {
         let mut groups: BTreeMap<String, Vec<Series>> = BTreeMap::new();
         for run in &args.runs {
@@ -80,12 +86,23 @@ pub(crate) fn run(args: PlotArgs) -> anyhow::Result<()> {
         for (name, list) in groups {
             let n = list.len();
             let (mean, lo, hi) = aggregate(&list);
-            curves.push((format!("{name} (mean of {n}, band = min..max)"), mean, Some((lo, hi))));
+            curves.push((
+                format!("{name} (mean of {n}, band = min..max)"),
+                mean,
+                Some((lo, hi)),
+            ));
         }
     } else {
         for run in &args.runs {
-            let name = run.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-            curves.push((name, read_series(run, &args.metric, args.x, args.smooth)?, None));
+            let name = run
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            curves.push((
+                name,
+                read_series(run, &args.metric, args.x, args.smooth)?,
+                None,
+            ));
         }
     }
     anyhow::ensure!(
@@ -98,13 +115,17 @@ pub(crate) fn run(args: PlotArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn draw(
-    out: &PathBuf,
-    args: &PlotArgs,
-    curves: &[(String, Series, Option<(Series, Series)>)],
-) -> anyhow::Result<()> {
-    let all = curves.iter().flat_map(|c| c.1.iter().chain(c.2.iter().flat_map(|b| b.0.iter().chain(b.1.iter()))));
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+fn draw(out: &PathBuf, args: &PlotArgs, curves: &[Curve]) -> anyhow::Result<()> {
+    let all = curves.iter().flat_map(|c| {
+        c.1.iter()
+            .chain(c.2.iter().flat_map(|b| b.0.iter().chain(b.1.iter())))
+    });
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     for &(x, y) in all {
         x0 = x0.min(x);
         x1 = x1.max(x);
@@ -150,7 +171,9 @@ fn draw(
             .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
             .map_err(|e| anyhow::anyhow!("{e}"))?
             .label(name.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
     }
     chart
         .configure_series_labels()

@@ -9,8 +9,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use comix::config::Config;
 use comix::model::Policy;
-use learner::eval::{EvalSummary, evaluate};
 use learner::core::eval_seed;
+use learner::eval::{EvalSummary, evaluate};
 use learner::local::{LocalOptions, train};
 
 use crate::cli::{EvalArgs, TrainArgs};
@@ -24,7 +24,9 @@ pub(crate) fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
             // Second Ctrl-C: give up on a clean stop.
             std::process::exit(130);
         }
-        eprintln!("\nstopping: finishing the step and writing a checkpoint (Ctrl-C again to abort)");
+        eprintln!(
+            "\nstopping: finishing the step and writing a checkpoint (Ctrl-C again to abort)"
+        );
     })
     .context("installing the Ctrl-C handler")?;
     Ok(stop)
@@ -61,7 +63,11 @@ pub(crate) fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         let _ = std::fs::remove_file(run_dir.join("metrics.jsonl"));
     }
     let stop = stop_flag()?;
-    let opts = LocalOptions { run_dir: run_dir.clone(), resume, progress: !args.quiet };
+    let opts = LocalOptions {
+        run_dir: run_dir.clone(),
+        resume,
+        progress: !args.quiet,
+    };
     let summary = train(&config, &opts, &stop)?;
     println!(
         "{}: {} env steps, {} updates, {} episodes in {:.1} s{}",
@@ -70,7 +76,11 @@ pub(crate) fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         summary.updates,
         summary.episodes,
         summary.wall_s,
-        if summary.interrupted { " (interrupted; resume with --resume)" } else { "" }
+        if summary.interrupted {
+            " (interrupted; resume with --resume)"
+        } else {
+            ""
+        }
     );
     if let Some(ev) = &summary.final_eval {
         print_eval(&config, ev);
@@ -87,11 +97,19 @@ pub(crate) fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let policy = Policy::from_bytes(&config.agent, &info, &bytes)
         .with_context(|| format!("loading the policy of {}", dir.display()))?;
     let mut writer = match &args.trace {
-        Some(p) => Some(BufWriter::new(File::create(p).with_context(|| format!("creating {}", p.display()))?)),
+        Some(p) => Some(BufWriter::new(
+            File::create(p).with_context(|| format!("creating {}", p.display()))?,
+        )),
         None => None,
     };
     let seed = args.seed.unwrap_or_else(|| eval_seed(&config));
-    let ev = evaluate(&config, &policy, args.episodes, seed, writer.as_mut().map(|w| w as &mut dyn Write))?;
+    let ev = evaluate(
+        &config,
+        &policy,
+        args.episodes,
+        seed,
+        writer.as_mut().map(|w| w as &mut dyn Write),
+    )?;
     if let Some(mut w) = writer {
         w.flush().context("writing trace")?;
     }
@@ -104,7 +122,10 @@ pub(crate) fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
 
 pub(crate) fn print_eval(cfg: &Config, ev: &EvalSummary) {
     println!("{}: greedy evaluation, {} episodes", cfg.name, ev.episodes);
-    println!("  team return   {:.3} ± {:.3}", ev.mean_team_return, ev.std_team_return);
+    println!(
+        "  team return   {:.3} ± {:.3}",
+        ev.mean_team_return, ev.std_team_return
+    );
     if let Some(s) = ev.success_rate {
         println!("  all home      {:.1} %", 100.0 * s);
     }
@@ -114,4 +135,3 @@ pub(crate) fn print_eval(cfg: &Config, ev: &EvalSummary) {
     println!("  mean length   {:.1}", ev.mean_length);
     println!("  coord rate    {:.3}", ev.coord_rate);
 }
-

@@ -1,0 +1,107 @@
+//! Checkpoint and resume through the single-process trainer, on a tiny config.
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use comix::config::Config;
+use learner::checkpoint::Checkpoint;
+use learner::local::{LocalOptions, train};
+
+fn tiny(budget: u64) -> Config {
+    let text = format!(
+        r#"
+name = "resume"
+seed = 3
+[env]
+kind = "switch"
+n_agents = 2
+horizon = 20
+[agent]
+hidden = 16
+coord_hidden = 16
+mixer_hidden = 8
+[train]
+env_steps = {budget}
+n_envs = 2
+batch_size = 4
+chunk_len = 2
+buffer_capacity = 1000
+warmup_steps = 100
+replay_ratio = 0.05
+log_every = 5
+checkpoint_every = 10
+[eval]
+every_episodes = 0
+episodes = 2
+"#
+    );
+    Config::from_toml_str(&text, Path::new("tiny.toml"), &[]).expect("tiny config")
+}
+
+#[test]
+fn training_resumes_where_it_stopped() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("resume");
+    let stop = AtomicBool::new(false);
+    let first = train(
+        &tiny(600),
+        &LocalOptions {
+            run_dir: run_dir.clone(),
+            resume: false,
+            progress: false,
+        },
+        &stop,
+    )
+    .unwrap();
+    assert!(!first.interrupted);
+    assert!(first.updates > 10, "{first:?}");
+    let ck = Checkpoint::load(&run_dir).unwrap();
+    assert_eq!(ck.trainer.updates, first.updates);
+    assert_eq!(ck.trainer.env_steps, first.env_steps);
+    let policy_before = ck.policy.clone();
+
+    // Resume with a larger budget: counters continue from the checkpoint, weights move on.
+    let second = train(
+        &tiny(1400),
+        &LocalOptions {
+            run_dir: run_dir.clone(),
+            resume: true,
+            progress: false,
+        },
+        &stop,
+    )
+    .unwrap();
+    assert!(second.env_steps >= 1400 && second.env_steps > first.env_steps);
+    assert!(second.updates > first.updates, "{second:?} vs {first:?}");
+    let ck2 = Checkpoint::load(&run_dir).unwrap();
+    assert_eq!(ck2.trainer.resumes, 1);
+    assert_ne!(
+        ck2.policy, policy_before,
+        "weights did not change after resuming"
+    );
+    // The metrics file was continued, not replaced.
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    assert!(metrics.lines().any(|l| l.contains("\"kind\":\"train\"")));
+
+    // A corrupted checkpoint is refused with an error naming the file.
+    let path = run_dir.join("checkpoint.bin");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&path, &bytes).unwrap();
+    let err = train(
+        &tiny(2000),
+        &LocalOptions {
+            run_dir,
+            resume: true,
+            progress: false,
+        },
+        &stop,
+    )
+    .unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        msg.contains("checkpoint.bin") && msg.contains("checksum"),
+        "{msg}"
+    );
+}
