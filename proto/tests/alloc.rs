@@ -86,7 +86,7 @@ fn check_hostile<M: Message>(what: &str, frame: &[u8]) {
 #[test]
 fn decode_allocation_is_bounded_by_the_input() {
     let chunk_scalars = (
-        1u32, 2u64, 3u64, 4u64, 5u32, 6u64, 7u32, 3u16, 5u16, 6u16, 4u16, 8u32,
+        1u32, 2u64, 3u64, 4u64, 5u32, 6u64, 7u32, 3u16, 5u16, 6u16, 4u16, 8u32, 2u16,
     );
     for shift in [10u32, 16, 20, 24, 27, 28, 29, 30, 32, 40] {
         let claim = 1u64 << shift;

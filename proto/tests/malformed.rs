@@ -322,7 +322,7 @@ fn claim_rejected_fast<M: Message + Debug>(what: &str, prefix: impl serde::Seria
 #[test]
 fn huge_length_prefix_fails_fast() {
     let chunk_scalars = (
-        1u32, 2u64, 3u64, 4u64, 5u32, 6u64, 7u32, 3u16, 5u16, 6u16, 4u16, 8u32,
+        1u32, 2u64, 3u64, 4u64, 5u32, 6u64, 7u32, 3u16, 5u16, 6u16, 4u16, 8u32, 2u16,
     );
     for claim in [1u64 << 20, 1 << 28, 1 << 31, 1 << 40, u64::MAX] {
         let intent_scalars = (1u32, 2u16, 3u64, 4u64, 5u64, 6u16, 7u16);
