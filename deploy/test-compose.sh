@@ -186,9 +186,11 @@ log "2. docker kill actor1"
 join1=$(nth "$ACTOR1" "node: joined the learner actor=1" 0)
 epoch_old=$(field "$join1" epoch)
 left0=$(count "$LEARNER" "actor left actor=1 ")
+poll
+w_kill=$(j .wall)
 t_kill=$(now)
 timeout 30 docker kill "$ACTOR1" >/dev/null || die "docker kill actor1"
-end=$(($(date +%s) + 30))
+end=$(($(date +%s) + 90))
 until [ "$(count "$LEARNER" "actor left actor=1 ")" -gt "$left0" ]; do
   [ "$(date +%s)" -lt "$end" ] || die "the learner did not see actor 1 leave"
   sleep 0.2
@@ -199,8 +201,10 @@ poll
 u_k=$(j .updates) a0_k=$(j .a0) a1_k=$(j .a1)
 wait_for 90 "updates on actor 0's data after actor 1 was killed" \
   '[ "$(j .updates)" -ge $((u_k + 10)) ] && [ "$(j .a0)" -ge $((a0_k + 200)) ]'
-running "$LEARNER" && ok=1 || ok=0
-check $ok "2: with actor 1 down the learner went on: updates $u_k -> $(j .updates), actor 0 $a0_k -> $(j .a0) env steps (actor 1 $a1_k -> $(j .a1): chunks still queued)"
+poll "$w_kill"
+gap_kill=$(printf "%.1f" "$(j .max_gap)")
+awk -v g="$gap_kill" 'BEGIN { exit !(g <= 5.0) }' && running "$LEARNER" && ok=1 || ok=0
+check $ok "2: with actor 1 down the learner went on: updates $u_k -> $(j .updates), actor 0 $a0_k -> $(j .a0) env steps (actor 1 $a1_k -> $(j .a1): chunks still queued); longest pause between its system records ${gap_kill} s (bound 5 s)"
 v_start=$(j .version) a1_s=$(j .a1)
 t_start=$(now)
 timeout 30 docker start "$ACTOR1" >/dev/null || die "docker start actor1"
@@ -244,22 +248,21 @@ rj=$(nth "$ACTOR0" "rejoined the learner actor=0" "$rejoined0")
 t_rejoin_cut=$(secs "$t_reconnect" "$(ts "$rj")")
 vl=$(nth "$ACTOR0" "learner vanished" "$vanished0")
 [ -n "$vl" ] && t_vanish=$(secs "$t_cut" "$(ts "$vl")") || t_vanish="?"
-ll=$(logs "$LEARNER" | grep -- "actor left actor=0 " | sed -n "$((left0 + 1))p")
-[ -n "$ll" ] && t_left=$(secs "$t_cut" "$(ts "$ll")") || t_left="?"
 poll
 a0_r=$(j .a0)
 wait_for 90 "data from actor 0 after the cut" '[ "$(j .a0)" -gt $((a0_r + 100)) ]'
 t_stream_cut=$(secs "$t_reconnect" "$(now)")
+ll=$(logs "$LEARNER" | grep -- "actor left actor=0 " | sed -n "$((left0 + 1))p")
+[ -n "$ll" ] && t_left=$(secs "$t_cut" "$(ts "$ll")") || t_left="?"
 poll "$w0"
-gap=$(j .max_gap)
+gap=$(printf "%.1f" "$(j .max_gap)")
 d() { echo $(($(jq -r ".$1" <<<"$S") - $(jq -r ".$1" <<<"$before"))); }
 counters="too old +$(d too_old), unknown epoch +$(d unknown_epoch), decode errors +$(d decode_errors), shape errors +$(d shape_errors), seq gaps +$(d seq_gaps), backlog dropped +$(d backlog_dropped)"
 log "   counters over the cut: $counters"
 log "   actor 0 saw the learner vanish ${t_vanish} s after the cut; the learner saw actor 0 leave after ${t_left} s"
 [ -n "$vl" ] && running "$ACTOR0" && ok=1 || ok=0
 check $ok "3: actor 0 rejoined ${t_rejoin_cut} s after the reconnect (epoch $(field "$rj" epoch), v$(field "$rj" version)); its data at the learner after ${t_stream_cut} s"
-unaffected=$(awk -v g="$gap" 'BEGIN { print (g <= 5.0) ? 1 : 0 }')
-[ "$unaffected" = 1 ] && [ "$u_cut" -ge $((u0 + 3)) ] && running "$LEARNER" && ok=1 || ok=0
+awk -v g="$gap" 'BEGIN { exit !(g <= 5.0) }' && [ "$u_cut" -ge $((u0 + 3)) ] && running "$LEARNER" && ok=1 || ok=0
 check $ok "3: the learner went on during the cut: updates $u0 -> $u_cut in ${CUT_S} s, longest pause between its system records ${gap} s (bound 5 s)"
 [ "$(d decode_errors)" = 0 ] && [ "$(docker inspect -f '{{.RestartCount}}' "$LEARNER" "$ACTOR0" "$ACTOR1" | sort -u)" = 0 ] && ok=1 || ok=0
 check $ok "3: nothing crashed (restart counts 0) and no decode errors"

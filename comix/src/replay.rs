@@ -86,23 +86,7 @@ impl ChunkBuilder {
         hidden_len: usize,
         store_state: bool,
     ) -> Self {
-        let current = Chunk {
-            len: 0,
-            n_agents,
-            obs_dim,
-            msg_dim,
-            hidden_len,
-            obs: Vec::new(),
-            actions: Vec::new(),
-            rewards: Vec::new(),
-            alive: Vec::new(),
-            terminated: Vec::new(),
-            truncated: Vec::new(),
-            messages: Vec::new(),
-            listen: Vec::new(),
-            heard: Vec::new(),
-            hidden: Vec::new(),
-        };
+        let current = Chunk::empty(n_agents, obs_dim, msg_dim, hidden_len);
         Self {
             chunk_len,
             store_state,
@@ -158,26 +142,31 @@ impl ChunkBuilder {
 }
 
 fn empty_like(c: &Chunk) -> Chunk {
-    Chunk {
-        len: 0,
-        n_agents: c.n_agents,
-        obs_dim: c.obs_dim,
-        msg_dim: c.msg_dim,
-        hidden_len: c.hidden_len,
-        obs: Vec::new(),
-        actions: Vec::new(),
-        rewards: Vec::new(),
-        alive: Vec::new(),
-        terminated: Vec::new(),
-        truncated: Vec::new(),
-        messages: Vec::new(),
-        listen: Vec::new(),
-        heard: Vec::new(),
-        hidden: Vec::new(),
-    }
+    Chunk::empty(c.n_agents, c.obs_dim, c.msg_dim, c.hidden_len)
 }
 
 impl Chunk {
+    /// A chunk of no steps with these sizes (what a builder starts from).
+    pub fn empty(n_agents: usize, obs_dim: usize, msg_dim: usize, hidden_len: usize) -> Self {
+        Chunk {
+            len: 0,
+            n_agents,
+            obs_dim,
+            msg_dim,
+            hidden_len,
+            obs: Vec::new(),
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            alive: Vec::new(),
+            terminated: Vec::new(),
+            truncated: Vec::new(),
+            messages: Vec::new(),
+            listen: Vec::new(),
+            heard: Vec::new(),
+            hidden: Vec::new(),
+        }
+    }
+
     /// Check every array against the shapes; used on chunks arriving from the wire.
     pub fn check_shapes(&self) -> Result<(), String> {
         let (t, n, d, p, h) = (
