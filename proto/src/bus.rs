@@ -72,11 +72,13 @@ impl SessionSettings {
             ("listen/endpoints", list(&self.listen)),
             ("connect/endpoints", list(&self.connect)),
             ("transport/link/tx/lease", self.lease_ms.to_string()),
-            // A learner busy with an evaluation must not get its links closed by a blocked
-            // sender: wait up to a minute (µs) before giving up on a blocking message.
+            // A sender blocked on a full queue gives the link up after 2 s (µs here): a peer
+            // cut off the network is then dropped in seconds instead of stalling the sender
+            // (the learner's loop, the other actors) for Zenoh's default 5 s or longer. A
+            // receiver paused longer than that is rejoined by the actors with a new epoch.
             (
                 "transport/link/tx/queue/congestion_control/block/wait_before_close",
-                "60000000".to_string(),
+                "2000000".to_string(),
             ),
             // Keep retrying, in the background, a learner that is not up yet or went away.
             ("connect/exit_on_failure", "false".to_string()),
