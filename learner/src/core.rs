@@ -44,7 +44,7 @@ pub struct EpisodeRecord {
     pub alive_pairs: u64,
     /// The actor that ran it (distributed mode).
     pub actor: Option<u32>,
-    /// Policy lag of the episode's last weights, in versions (distributed mode).
+    /// (step, receiver, sender) intents that missed the step deadline (distributed mode).
     pub intents_missing: u64,
 }
 
@@ -121,6 +121,8 @@ pub struct Core {
     pub last_eval: Option<f64>,
     tty: bool,
     pub progress: bool,
+    /// Env steps when this process started (the progress line's rate is over this session).
+    steps_at_start: u64,
 }
 
 impl Core {
@@ -155,6 +157,7 @@ impl Core {
         }
         let policy = Policy::from_bytes(&cfg.agent, &info, &learner.policy_bytes()?)?;
         let metrics = MetricsWriter::open(&run_dir.join("metrics.jsonl"))?;
+        let st_steps = st.env_steps;
         let next_eval = next_multiple(st.episodes, cfg.eval.every_episodes);
         Ok(Self {
             cfg: cfg.clone(),
@@ -174,6 +177,7 @@ impl Core {
             last_eval: None,
             tty: std::io::stderr().is_terminal(),
             progress,
+            steps_at_start: st_steps,
         })
     }
 
@@ -384,7 +388,7 @@ impl Core {
     pub fn print_progress(&self, extra: &str) {
         let budget = self.cfg.train.env_steps;
         let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
-        let done_here = self.st.env_steps.saturating_sub(self.clock_start_steps()) as f64;
+        let done_here = self.st.env_steps.saturating_sub(self.steps_at_start) as f64;
         let rate = done_here / elapsed;
         let eta = if rate > 0.0 {
             budget.saturating_sub(self.st.env_steps) as f64 / rate
@@ -412,10 +416,6 @@ impl Core {
         } else {
             writeln!(err, "{line}")
         };
-    }
-
-    fn clock_start_steps(&self) -> u64 {
-        0
     }
 
     /// Final checkpoint, final evaluation (unless interrupted) and `summary.json`.
