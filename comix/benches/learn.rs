@@ -113,6 +113,7 @@ fn acted_batch(policy: &Policy, info: &EnvInfo, b: usize, c: usize) -> Batch {
         rewards: (0..b * c * n).map(|_| rng.random_range(0.0..1.0)).collect(),
         alive: vec![1.0; b * (c + 1) * n],
         terminated: vec![0.0; b * c],
+        truncated: vec![0.0; b * c],
         valid: vec![1.0; b * c],
         messages: Vec::new(),
         listen: Vec::new(),

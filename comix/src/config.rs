@@ -175,6 +175,12 @@ pub struct TrainConfig {
     pub gamma: f32,
     /// Double Q (thesis "as in standard DDQN"); `false` = target's own max (release).
     pub double_q: bool,
+    /// Bootstrap from the final observation at a time-limit end (SPEC §3, default). `false`
+    /// treats it as terminal, as the release does — the right target when the observation
+    /// holds t/T (Switch): the time-augmented state at t = T is then a true terminal, and
+    /// bootstrapping from it reads a value no transition ever trains (measured in
+    /// docs/results.md: Q stays inflated while the greedy return is 0).
+    pub bootstrap_truncation: bool,
     pub loss: TdLoss,
     pub huber_delta: f32,
     /// Weight of the TD loss; per-step weight is `lambda_q / chunk_len` (release 10, thesis 1).
@@ -219,6 +225,7 @@ impl Default for TrainConfig {
             n_envs: 8,
             gamma: 0.99,
             double_q: true,
+            bootstrap_truncation: true,
             loss: TdLoss::L1,
             huber_delta: 1.0,
             lambda_q: 1.0,
@@ -326,12 +333,17 @@ impl Config {
                 problems,
             });
         }
-        let cfg: Config = toml::Value::Table(table)
-            .try_into()
-            .map_err(|e: toml::de::Error| Error::Parse {
-                path: origin.to_path_buf(),
-                message: e.to_string(),
-            })?;
+        let mut cfg: Config =
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(|e: toml::de::Error| Error::Parse {
+                    path: origin.to_path_buf(),
+                    message: e.to_string(),
+                })?;
+        // Per-run Switch starts are one draw for the whole run (every env, actor, evaluation).
+        if let EnvConfig::Switch(sw) = &mut cfg.env {
+            sw.start_seed.get_or_insert(cfg.seed);
+        }
         let problems = cfg.validate();
         if problems.is_empty() {
             Ok(cfg)
@@ -588,5 +600,29 @@ fn parse_value(raw: &str) -> toml::Value {
             .remove("v")
             .unwrap_or_else(|| toml::Value::String(raw.to_string())),
         Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn switch_start_seed_defaults_to_the_run_seed() {
+        let text = "seed = 42\n[env]\nkind = \"switch\"\n";
+        let cfg = Config::from_toml_str(text, Path::new("t.toml"), &[]).unwrap();
+        let EnvConfig::Switch(sw) = &cfg.env else {
+            panic!("switch expected")
+        };
+        assert_eq!(sw.start_seed, Some(42));
+        let over = ["seed=5".to_string(), "env.start_seed=9".to_string()];
+        let cfg = Config::from_toml_str(text, Path::new("t.toml"), &over).unwrap();
+        let EnvConfig::Switch(sw) = &cfg.env else {
+            panic!("switch expected")
+        };
+        assert_eq!((cfg.seed, sw.start_seed), (5, Some(9)));
+        // The resolved config keeps it, so a resumed run draws the same starts.
+        let again = Config::from_toml_str(&cfg.to_toml(), Path::new("r.toml"), &[]).unwrap();
+        assert_eq!(again, cfg);
     }
 }

@@ -277,6 +277,7 @@ pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usiz
             rewards: vec![0.0; b * c * n],
             alive: vec![0.0; b * (c + 1) * n],
             terminated: vec![0.0; b * c],
+            truncated: vec![0.0; b * c],
             valid: vec![0.0; b * c],
             messages: vec![0.0; b * c * n * p],
             listen: vec![0.0; b * c * n * n],
@@ -299,6 +300,7 @@ pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usiz
             let s = row * c + t;
             bt.valid[s] = 1.0;
             bt.terminated[s] = ch.terminated[t] as f32;
+            bt.truncated[s] = ch.truncated[t] as f32;
             for i in 0..n {
                 bt.actions[s * n + i] = i64::from(ch.actions[t * n + i]);
                 bt.rewards[s * n + i] = ch.rewards[t * n + i];
@@ -320,6 +322,7 @@ pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usiz
         rewards: Vec::new(),
         alive: Vec::new(),
         terminated: Vec::new(),
+        truncated: Vec::new(),
         valid: Vec::new(),
         messages: Vec::new(),
         listen: Vec::new(),

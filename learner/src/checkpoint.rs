@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::Error;
 
-const MAGIC: &[u8; 8] = b"COMIXCK1";
+const MAGIC: &[u8; 8] = b"COMIXCK2";
 pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
 pub const POLICY_FILE: &str = "policy.bin";
 
@@ -46,15 +46,6 @@ pub struct Checkpoint {
     pub policy: Vec<u8>,
 }
 
-fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
-
 /// Write `bytes` to `path` atomically: a sibling temp file, fsync, rename over the target.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     let tmp = path.with_extension("tmp");
@@ -80,7 +71,7 @@ impl Checkpoint {
         out.extend_from_slice(&self.learner);
         out.extend_from_slice(&(self.policy.len() as u64).to_le_bytes());
         out.extend_from_slice(&self.policy);
-        let sum = fnv1a(&out);
+        let sum = proto::checksum64(&out);
         out.extend_from_slice(&sum.to_le_bytes());
         out
     }
@@ -96,7 +87,7 @@ impl Checkpoint {
         }
         let (body, sum) = bytes.split_at(bytes.len() - 8);
         let sum = u64::from_le_bytes(sum.try_into().map_err(|_| bad("truncated"))?);
-        if fnv1a(body) != sum {
+        if proto::checksum64(body) != sum {
             return Err(bad("checksum mismatch: the file is truncated or corrupted"));
         }
         let mut pos: usize = 8;

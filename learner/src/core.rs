@@ -247,8 +247,7 @@ impl Core {
 
     /// Copy the learner's online weights into the evaluation/acting policy.
     pub fn sync_policy(&mut self) -> Result<(), Error> {
-        let bytes = self.learner.policy_bytes()?;
-        self.policy.load_bytes(&bytes)?;
+        self.policy.set_net(self.learner.online_net())?;
         Ok(())
     }
 

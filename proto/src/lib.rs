@@ -55,8 +55,9 @@ pub use codec::{HEADER_LEN, MAGIC, decode, encode, peek_header};
 pub use error::ProtoError;
 pub use keys::{Role, RunId};
 pub use messages::{
-    Control, EpisodeStats, Intent, MAX_ACTIONS, Message, Status, TransitionChunk, Weights, fnv1a64,
+    Control, EpisodeStats, Intent, MAX_ACTIONS, Message, Status, TransitionChunk, Weights,
+    checksum64,
 };
 
 /// Version of the wire format, in every frame header; [`decode`] rejects any other.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;

@@ -267,14 +267,14 @@ pub struct Weights {
     /// Serialised burn record of the acting network; opaque to this crate.
     #[serde(with = "crate::wire::bytes")]
     pub record: Vec<u8>,
-    /// [`fnv1a64`] of `record`.
+    /// [`checksum64`] of `record`.
     pub checksum: u64,
 }
 
 impl Weights {
     /// Wraps `record`, computing its checksum.
     pub fn new(version: u64, updates: u64, env_steps: u64, record: Vec<u8>) -> Self {
-        let checksum = fnv1a64(&record);
+        let checksum = checksum64(&record);
         Self {
             version,
             updates,
@@ -305,7 +305,7 @@ impl Message for Weights {
     const MAX_BYTES: usize = 256 * MIB;
 
     fn validate(&self) -> Result<(), ProtoError> {
-        let actual = fnv1a64(&self.record);
+        let actual = checksum64(&self.record);
         if actual != self.checksum {
             return Err(Check(Self::NAME).invalid(format!(
                 "checksum is {:#018x}, record hashes to {actual:#018x}",
@@ -316,13 +316,9 @@ impl Message for Weights {
     }
 }
 
-/// 64-bit FNV-1a hash, the checksum of [`Weights::record`].
-pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
-    const PRIME: u64 = 0x0100_0000_01b3;
-    bytes
-        .iter()
-        .fold(OFFSET, |h, &b| (h ^ u64::from(b)).wrapping_mul(PRIME))
+/// The checksum of [`Weights::record`]: 64-bit XXH3 (memory speed on megabyte records).
+pub fn checksum64(bytes: &[u8]) -> u64 {
+    xxhash_rust::xxh3::xxh3_64(bytes)
 }
 
 /// Summary of one finished episode of one env slot.
@@ -507,11 +503,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn fnv1a64_matches_reference_vectors() {
-        // From the FNV reference test suite.
-        assert_eq!(fnv1a64(b""), 0xcbf2_9ce4_8422_2325);
-        assert_eq!(fnv1a64(b"a"), 0xaf63_dc4c_8601_ec8c);
-        assert_eq!(fnv1a64(b"foobar"), 0x8594_4171_f739_67e8);
+    fn checksum64_is_xxh3_and_sees_one_bit() {
+        // XXH3-64 of the empty input, from the xxHash reference.
+        assert_eq!(checksum64(b""), 0x2d06_8005_38d3_94c2);
+        let mut bytes = vec![7u8; 4096];
+        let sum = checksum64(&bytes);
+        bytes[2049] ^= 0x10;
+        assert_ne!(checksum64(&bytes), sum);
     }
 
     #[test]

@@ -107,7 +107,8 @@ fn one_byte_over_the_limit_is_too_large() {
 
 #[test]
 fn wrong_version_is_rejected() {
-    for version in [0u16, 2, u16::MAX] {
+    let current = proto::PROTOCOL_VERSION;
+    for version in [0u16, current - 1, current + 1, u16::MAX] {
         let mut frame = encode(&common::chunks()[0]).unwrap();
         frame[2..4].copy_from_slice(&version.to_le_bytes());
         match decode::<TransitionChunk>(&frame) {

@@ -53,6 +53,13 @@ pub struct SwitchConfig {
     pub starts: SwitchStarts,
     /// Reward every not-done agent gets on a step without arrival (0 in thesis and release).
     pub step_cost: f32,
+    /// Seed of the per-run start cells (`starts = "per_run"`): one draw shared by every env of
+    /// the run — all training slots, every actor and the evaluation env — so that "drawn once
+    /// per run" (SPEC §1.2) holds however many envs there are. Unset in a file: a loaded
+    /// [`Config`](crate::config::Config) fills in the run's `seed`. `None` here: each env
+    /// draws its starts from its own seed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub start_seed: Option<u64>,
 }
 
 impl Default for SwitchConfig {
@@ -63,6 +70,7 @@ impl Default for SwitchConfig {
             horizon: 250,
             starts: SwitchStarts::PerRun,
             step_cost: 0.0,
+            start_seed: None,
         }
     }
 }

@@ -49,11 +49,28 @@ fn is_wall(x: usize, y: usize, corridor: usize) -> bool {
     (2..=4).contains(&x) && y != corridor
 }
 
+/// Salt of the per-run start draw (`start_seed`), apart from any env's own stream.
+const START_SALT: u64 = 0x5747_4348_5354_5254;
+
+/// Agents 0, 2 get an ordered pair of distinct left-room cells, agents 1, 3 one of the right.
+fn draw_starts(rng: &mut Xoshiro256PlusPlus) -> [usize; MAX_AGENTS] {
+    fn pair(rng: &mut Xoshiro256PlusPlus) -> (usize, usize) {
+        let a = rng.random_range(0..6u32) as usize;
+        let b = rng.random_range(0..5u32) as usize;
+        (a, if b >= a { b + 1 } else { b })
+    }
+    let (a, b) = pair(rng);
+    let (c, d) = pair(rng);
+    [LEFT_ROOM[a], RIGHT_ROOM[c], LEFT_ROOM[b], RIGHT_ROOM[d]].map(|(x, y)| idx(x, y))
+}
+
 /// The Switch environment (SPEC §1, Switch).
 pub struct Switch {
     n: usize,
     horizon: usize,
     starts_mode: SwitchStarts,
+    /// Seed of the per-run start cells (`None`: the env's own seed at each seeded reset).
+    start_seed: Option<u64>,
     step_cost: f64,
     rng: Xoshiro256PlusPlus,
     /// Padded start cell of each agent (kept across episodes unless `PerEpisode`).
@@ -114,6 +131,7 @@ impl Switch {
             starts_mode: cfg.starts,
             step_cost: f64::from(cfg.step_cost),
             rng: Xoshiro256PlusPlus::seed_from_u64(seed),
+            start_seed: cfg.start_seed,
             starts: FIXED_STARTS.map(|(x, y)| idx(x, y)),
             corridor: 0,
             blocked: [1; NP],
@@ -131,19 +149,6 @@ impl Switch {
         };
         env.reset(Some(seed));
         env
-    }
-
-    /// Agents 0, 2 get an ordered pair of distinct left-room cells, agents 1, 3 one of the right.
-    fn draw_starts(&mut self) {
-        fn pair(rng: &mut Xoshiro256PlusPlus) -> (usize, usize) {
-            let a = rng.random_range(0..6u32) as usize;
-            let b = rng.random_range(0..5u32) as usize;
-            (a, if b >= a { b + 1 } else { b })
-        }
-        let (a, b) = pair(&mut self.rng);
-        let (c, d) = pair(&mut self.rng);
-        self.starts =
-            [LEFT_ROOM[a], RIGHT_ROOM[c], LEFT_ROOM[b], RIGHT_ROOM[d]].map(|(x, y)| idx(x, y));
     }
 
     /// Opens the rooms and the corridor row, then marks the agents' cells.
@@ -257,11 +262,18 @@ impl MultiAgentEnv for Switch {
         if let Some(s) = seed {
             self.rng = Xoshiro256PlusPlus::seed_from_u64(s);
             if self.starts_mode == SwitchStarts::PerRun {
-                self.draw_starts();
+                match self.start_seed {
+                    // The run's shared draw, apart from this env's stream.
+                    Some(run) => {
+                        let mut rng = Xoshiro256PlusPlus::seed_from_u64(run ^ START_SALT);
+                        self.starts = draw_starts(&mut rng);
+                    }
+                    None => self.starts = draw_starts(&mut self.rng),
+                }
             }
         }
         if self.starts_mode == SwitchStarts::PerEpisode {
-            self.draw_starts();
+            self.starts = draw_starts(&mut self.rng);
         }
         self.corridor = self.rng.random_range(0..H as u32) as usize;
         self.pos = self.starts;
@@ -594,6 +606,23 @@ mod tests {
         // Reseeding with the construction seed redraws the same per-run starts.
         e.reset(Some(7));
         assert_eq!(e.starts(), starts);
+        // A run's start seed gives every env of the run the same starts, whatever its own seed;
+        // the corridor rows still follow each env's seed.
+        let run = SwitchConfig {
+            start_seed: Some(77),
+            ..SwitchConfig::default()
+        };
+        let (a, b) = (Switch::new(&run, 1), Switch::new(&run, 2));
+        assert_eq!(a.starts(), b.starts());
+        let rows = |mut e: Switch| {
+            (0..16)
+                .map(|_| {
+                    e.reset(None);
+                    e.corridor_row()
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_ne!(rows(a), rows(b));
         let other = Switch::new(&SwitchConfig::default(), 8).starts();
         let more = Switch::new(&SwitchConfig::default(), 9).starts();
         assert!(other != starts || more != starts);
@@ -620,6 +649,7 @@ mod tests {
                 horizon,
                 starts,
                 step_cost: -0.25,
+                start_seed: None,
             };
             let mut e = Switch::new(&cfg, n as u64);
             let mut arrivals = 0;

@@ -28,6 +28,8 @@ pub struct Batch {
     pub alive: Vec<f32>,
     /// `[B, C]` 1 = true terminal at step t (no bootstrap); truncation is not terminal.
     pub terminated: Vec<f32>,
+    /// `[B, C]` 1 = time-limit end at step t (bootstraps unless `bootstrap_truncation = false`).
+    pub truncated: Vec<f32>,
     /// `[B, C]` 1 = real step, 0 = padding after the episode's end.
     pub valid: Vec<f32>,
     /// `[B, C, n, P]` messages as sent when acting (zeros for absent).
@@ -48,6 +50,7 @@ impl Batch {
             ("rewards", self.rewards.len(), b * c * n),
             ("alive", self.alive.len(), b * (c + 1) * n),
             ("terminated", self.terminated.len(), b * c),
+            ("truncated", self.truncated.len(), b * c),
             ("valid", self.valid.len(), b * c),
             ("messages", self.messages.len(), b * c * n * dims.msg_dim()),
             ("listen", self.listen.len(), b * c * n * n),
@@ -97,7 +100,7 @@ pub(crate) struct Inputs {
     pub actions: Tensor<3, Int>,
     /// `[R]` Σ_i r_{t,i}
     pub team_reward: Tensor<1>,
-    /// `[R]` 1 − terminated
+    /// `[R]` 1 − terminated (and − truncated without truncation bootstrapping)
     pub not_terminal: Tensor<1>,
     /// `[R]` valid and past burn-in: the steps that carry loss
     pub step_mask: Tensor<1>,
@@ -124,6 +127,7 @@ impl Inputs {
         batch: &Batch,
         dims: &NetDims,
         burn_in: usize,
+        bootstrap_truncation: bool,
         device: &Device,
     ) -> Result<Self, Error> {
         batch.check(dims)?;
@@ -189,7 +193,12 @@ impl Inputs {
             for bi in 0..b {
                 let (r, s) = (t * b + bi, bi * c + t);
                 team_reward[r] = batch.rewards[s * n..(s + 1) * n].iter().sum();
-                not_terminal[r] = 1.0 - batch.terminated[s];
+                let ends = if bootstrap_truncation {
+                    batch.terminated[s]
+                } else {
+                    batch.terminated[s].max(batch.truncated[s])
+                };
+                not_terminal[r] = 1.0 - ends;
                 step_mask[r] = if t >= burn_in { batch.valid[s] } else { 0.0 };
                 let msgs = &batch.messages[s * n * p..(s + 1) * n * p];
                 table.extend_from_slice(msgs);

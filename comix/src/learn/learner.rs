@@ -19,7 +19,7 @@ use crate::model::{
 /// Salt that separates the mixer's init stream from the agent network's.
 const MIXER_SEED_SALT: u64 = 0x6d69_7865_725f_7365;
 const STATE_MAGIC: &[u8; 4] = b"CMXL";
-const STATE_VERSION: u32 = 1;
+const STATE_VERSION: u32 = 2;
 
 /// What one update measured.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -94,6 +94,12 @@ impl Learner {
         self.updates
     }
 
+    /// The online agent network on the plain device, sharing the learner's weight buffers (no
+    /// copy): what an in-process [`crate::model::Policy`] acts with (`Policy::set_net`).
+    pub fn online_net(&self) -> CoMixNet {
+        self.online.valid()
+    }
+
     /// The online agent network's weights, loadable by `Policy::from_bytes`.
     pub fn policy_bytes(&self) -> Result<Vec<u8>, Error> {
         model::encode_net(&self.online)
@@ -105,7 +111,13 @@ impl Learner {
     /// 3. TD targets from the target network's own unroll (fresh messages, argmax Coordinator);
     /// 4. losses, one backward, clipped steps of both optimisers, target update.
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
-        let inp = Inputs::new(batch, &self.dims, self.train.burn_in, &self.plain)?;
+        let inp = Inputs::new(
+            batch,
+            &self.dims,
+            self.train.burn_in,
+            self.train.bootstrap_truncation,
+            &self.plain,
+        )?;
         let d = self.dims;
         let (n, b, c) = (d.n_agents, inp.b, inp.c);
         let rows = c * b;

@@ -58,6 +58,7 @@ fn acted_batch(cfg: &Config, info: &EnvInfo, b: usize, c: usize, seed: u64) -> B
         rewards: Vec::new(),
         alive: vec![1.0; b * (c + 1) * n],
         terminated: vec![0.0; b * c],
+        truncated: vec![0.0; b * c],
         valid: vec![1.0; b * c],
         messages: Vec::new(),
         listen: Vec::new(),
@@ -190,7 +191,7 @@ fn truncation_keeps_the_agents_alive_for_the_bootstrap() {
     let cfg = config(true, Combine::Additive);
     let learner = Learner::new(&cfg, &info(3));
     let batch = flagged_batch(&cfg);
-    let inp = Inputs::new(&batch, &learner.dims(), 0, &default_device()).unwrap();
+    let inp = Inputs::new(&batch, &learner.dims(), 0, true, &default_device()).unwrap();
     // alive [n, (C+1)·B, 1], row t·B + b with B = 3.
     let alive: Vec<f32> = inp.alive.into_data().try_into_vec().unwrap();
     let at = |i: usize, t: usize, b: usize| alive[i * 9 + t * 3 + b];
@@ -206,18 +207,18 @@ fn truncation_keeps_the_agents_alive_for_the_bootstrap() {
     // Wrong shapes are an error, not a panic.
     let mut bad = batch.clone();
     bad.obs.pop();
-    assert!(Inputs::new(&bad, &learner.dims(), 0, &default_device()).is_err());
+    assert!(Inputs::new(&bad, &learner.dims(), 0, true, &default_device()).is_err());
     let mut bad = batch;
     bad.actions[0] = 7;
     assert!(matches!(
-        Inputs::new(&bad, &learner.dims(), 0, &default_device()),
+        Inputs::new(&bad, &learner.dims(), 0, true, &default_device()),
         Err(Error::Shape { .. })
     ));
 }
 
 /// p(listen) of every (receiver, sender) pair at the batch's first step, per row.
 fn listen_probability(learner: &Learner, batch: &Batch) -> Vec<f32> {
-    let inp = Inputs::new(batch, &learner.dims(), 0, &default_device()).unwrap();
+    let inp = Inputs::new(batch, &learner.dims(), 0, true, &default_device()).unwrap();
     let b = batch.b;
     let coord = learner.online().coord.as_ref().unwrap().valid();
     let (logits, _) = coord.forward(

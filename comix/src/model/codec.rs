@@ -1,18 +1,13 @@
 //! A tiny section container for weight and learner-state bytes: magic, version, named
-//! length-prefixed sections, and an FNV-1a checksum over everything before it, so truncated or
+//! length-prefixed sections, and an XXH3-64 checksum over everything before it, so truncated or
 //! corrupted input is rejected before any section reaches a decoder.
 //!
 //! Layout (little endian): `magic [4] | version u32 | count u32 | count × (name_len u16 | name |
-//! len u64 | bytes) | fnv1a64 u64`.
+//! len u64 | bytes) | xxh3_64 u64`.
 
-/// FNV-1a, 64 bit.
-pub(crate) fn fnv1a64(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
+/// XXH3, 64 bit (memory speed; FNV-1a byte by byte was 13 % of a training run).
+pub(crate) fn checksum64(bytes: &[u8]) -> u64 {
+    xxhash_rust::xxh3::xxh3_64(bytes)
 }
 
 pub(crate) fn encode(magic: &[u8; 4], version: u32, sections: &[(&str, &[u8])]) -> Vec<u8> {
@@ -30,7 +25,7 @@ pub(crate) fn encode(magic: &[u8; 4], version: u32, sections: &[(&str, &[u8])]) 
         out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
         out.extend_from_slice(bytes);
     }
-    let sum = fnv1a64(&out);
+    let sum = checksum64(&out);
     out.extend_from_slice(&sum.to_le_bytes());
     out
 }
@@ -81,7 +76,7 @@ pub(crate) fn decode<'a>(
     if &body[..4] != magic {
         return Err(format!("bad magic {:?}, expected {:?}", &body[..4], magic));
     }
-    if u64::from_le_bytes(sum) != fnv1a64(body) {
+    if u64::from_le_bytes(sum) != checksum64(body) {
         return Err("checksum mismatch (truncated or corrupted)".into());
     }
     let mut r = Reader {

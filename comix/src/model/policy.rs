@@ -21,7 +21,7 @@ use crate::config::AgentConfig;
 use crate::env::EnvInfo;
 
 const POLICY_MAGIC: &[u8; 4] = b"CMXP";
-const POLICY_VERSION: u32 = 1;
+const POLICY_VERSION: u32 = 2;
 
 /// Recurrent state of E env rows × n agents: per agent `hidden_len` floats, the GRU hidden h
 /// first, then the Coordinator's forward and backward states (when `comm`).
@@ -205,6 +205,19 @@ impl Policy {
     /// Hot-swap the weights; on error the current weights are kept.
     pub fn load_bytes(&mut self, bytes: &[u8]) -> Result<(), Error> {
         self.net = decode_net(self.net.clone(), bytes)?;
+        Ok(())
+    }
+
+    /// Hot-swap to `net` in the same process (e.g. [`crate::learn::Learner::online_net`]): no
+    /// serialisation. Refused, keeping the current weights, if its sizes differ.
+    pub fn set_net(&mut self, net: CoMixNet) -> Result<(), Error> {
+        if net.dims() != self.dims {
+            return Err(Error::Shape {
+                what: "policy network".into(),
+                message: format!("sizes {:?}, this policy {:?}", net.dims(), self.dims),
+            });
+        }
+        self.net = net;
         Ok(())
     }
 

@@ -142,9 +142,14 @@ fn bench_train(
     for _ in 0..n_updates {
         policy.load_bytes(&learner.policy_bytes()?)?;
     }
+    let bytes_s = start.elapsed().as_secs_f64() / n_updates as f64;
+    let start = Instant::now();
+    for _ in 0..n_updates {
+        policy.set_net(learner.online_net())?;
+    }
     let sync_s = start.elapsed().as_secs_f64() / n_updates as f64;
 
-    // Implied: per env step, acting / E plus ratio × (update + weight sync).
+    // Implied: per env step, acting / E plus ratio × (update + in-process weight hand-off).
     let per_env_step = act_s / e as f64 + t.replay_ratio * (upd_s + sync_s);
 
     // Measured: the loop of the trainer (act, store, update at the ratio, sync), no eval.
@@ -161,7 +166,7 @@ fn bench_train(
             credit -= 1.0;
             if let Some(b) = replay.sample(t.batch_size, t.chunk_len, &mut rng) {
                 learner.update(&b)?;
-                policy.load_bytes(&learner.policy_bytes()?)?;
+                policy.set_net(learner.online_net())?;
                 loop_updates += 1;
             }
         }
@@ -184,8 +189,9 @@ fn bench_train(
         t.chunk_len
     );
     println!(
-        "  weight sync   {:>9.2} ms (policy bytes out + in)",
-        sync_s * 1e3
+        "  weight sync   {:>9.3} ms in process (shared tensors); {:.2} ms as bytes out + in (actors)",
+        sync_s * 1e3,
+        bytes_s * 1e3
     );
     println!(
         "  implied       {:>9.0} env steps/s at the replay ratio",
