@@ -129,6 +129,7 @@ fn flagged_batch(cfg: &Config) -> Batch {
         0.5, 0.0, 0.0, /* c2 t1 */ 0.0, 0.0, 0.0, // chunk 2: both steps bootstrap
     ];
     b.terminated = vec![0.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+    b.truncated = vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0];
     b.valid = vec![1.0, 1.0, 1.0, 0.0, 1.0, 1.0];
     // alive [B, C+1, n]: chunk 0 dead after its terminal; chunk 1 everyone "done" at the horizon.
     b.alive = vec![1.0; 3 * 3 * n];
@@ -170,6 +171,21 @@ fn td_targets_terminal_truncation_padding_and_burn_in() {
             stats.td_loss
         );
     }
+    // Without truncation bootstrapping (release; t/T observed) c1t0 is y = 3: mean 12.5 / 5.
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.gamma = 0.5;
+    cfg.train.bootstrap_truncation = false;
+    let batch = flagged_batch(&cfg);
+    let mut learner = Learner::new(&cfg, &info(3));
+    let (online, target) = learner.mixers_mut();
+    *target = constant_mixer(target, 4.0);
+    *online = constant_mixer(online, 1.0);
+    let stats = learner.update(&batch).unwrap();
+    assert!(
+        (stats.target_mean - 12.5 / 5.0).abs() < 1e-5,
+        "no truncation bootstrap: target mean {}",
+        stats.target_mean
+    );
     // Burn-in 1: only the second steps carry loss (c0t1 = 2, c2t1 = 2; c1t1 is padding).
     let mut cfg = config(false, Combine::Additive);
     cfg.train.gamma = 0.5;

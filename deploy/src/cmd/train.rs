@@ -121,7 +121,12 @@ pub(crate) fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 pub(crate) fn print_eval(cfg: &Config, ev: &EvalSummary) {
-    println!("{}: greedy evaluation, {} episodes", cfg.name, ev.episodes);
+    let how = if cfg.eval.epsilon > 0.0 {
+        format!("ε-greedy (ε = {})", cfg.eval.epsilon)
+    } else {
+        "greedy".to_string()
+    };
+    println!("{}: {how} evaluation, {} episodes", cfg.name, ev.episodes);
     println!(
         "  team return   {:.3} ± {:.3}",
         ev.mean_team_return, ev.std_team_return
