@@ -191,11 +191,19 @@ pub struct TrainConfig {
     pub hard_target_every: u64,
     pub optimizer: Optimizer,
     pub lr_q: f64,
+    /// Both learning rates fall linearly from their value to `lr_final_frac ×` it over the
+    /// planned updates (`env_steps × replay_ratio`), then stay there; 1 = constant (thesis).
+    pub lr_final_frac: f64,
     pub weight_decay: f32,
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
     pub lr_coord: f64,
     pub coord_loss: CoordLoss,
+    /// Chunks of each batch the Coordinator loss is computed on (the first k of the random
+    /// sample); 0 = all B. Fewer cuts the update's most expensive part — the Coordinator's
+    /// BiGRU with gradient — at the price of a noisier L_C (the release trains the
+    /// Coordinator on one acting step at a time).
+    pub coord_batch: usize,
     /// Weight each agent's gain by w̄_i from the target mixer (`false` = "no weights" ablation).
     pub coord_weights: bool,
     /// C: steps per replayed sequence chunk.
@@ -234,10 +242,12 @@ impl Default for TrainConfig {
             hard_target_every: 200,
             optimizer: Optimizer::Adam,
             lr_q: 7e-4,
+            lr_final_frac: 1.0,
             weight_decay: 1e-4,
             grad_clip: 10.0,
             lr_coord: 8e-5,
             coord_loss: CoordLoss::Optout,
+            coord_batch: 0,
             coord_weights: true,
             chunk_len: 2,
             batch_size: 32,
@@ -453,6 +463,13 @@ impl Config {
         check(
             t.lr_coord >= 0.0 && t.lr_coord < 1.0,
             format!("train.lr_coord: must be in [0, 1), got {}", t.lr_coord),
+        );
+        check(
+            t.lr_final_frac > 0.0 && t.lr_final_frac <= 1.0,
+            format!(
+                "train.lr_final_frac: must be in (0, 1], got {}",
+                t.lr_final_frac
+            ),
         );
         check(
             t.weight_decay >= 0.0,

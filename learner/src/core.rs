@@ -13,7 +13,7 @@ use comix::model::Policy;
 use comix::replay::{Chunk, Replay};
 use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tracing::info;
 
 use crate::Error;
@@ -96,6 +96,14 @@ pub fn prepare_run_dir(cfg: &Config, run_dir: &Path, resume: bool) -> Result<(),
     crate::checkpoint::write_atomic(&path, cfg.to_toml().as_bytes())
 }
 
+/// Forget a previous run's outputs in `run_dir` (`--overwrite`): its metrics, summary and
+/// best policy; the checkpoint is replaced by the new run's first one.
+pub fn clear_run_outputs(run_dir: &Path) {
+    let _ = std::fs::remove_file(run_dir.join("metrics.jsonl"));
+    let _ = std::fs::remove_file(run_dir.join("summary.json"));
+    let _ = std::fs::remove_dir_all(run_dir.join(BEST_DIR));
+}
+
 /// Env seed of evaluation episodes, apart from every training seed.
 pub fn eval_seed(cfg: &Config) -> u64 {
     cfg.seed.wrapping_add(cfg.eval.seed_offset)
@@ -119,6 +127,8 @@ pub struct Core {
     next_eval: u64,
     pub last_return: Option<f64>,
     pub last_eval: Option<f64>,
+    /// Best evaluation return so far (its policy is in `run_dir/best/`).
+    pub best_eval: Option<f64>,
     tty: bool,
     pub progress: bool,
     /// Env steps when this process started (the progress line's rate is over this session).
@@ -175,6 +185,7 @@ impl Core {
             next_eval,
             last_return: None,
             last_eval: None,
+            best_eval: if resume { read_best(run_dir) } else { None },
             tty: std::io::stderr().is_terminal(),
             progress,
             steps_at_start: st_steps,
@@ -320,7 +331,31 @@ impl Core {
         let at = self.stamp();
         self.metrics.write("eval", at, &vals)?;
         self.metrics.flush()?;
+        if self.best_eval.is_none_or(|best| ev.mean_team_return > best) {
+            self.best_eval = Some(ev.mean_team_return);
+            self.save_best(&ev)?;
+        }
         Ok(ev)
+    }
+
+    /// Keep the evaluated policy as the run's best: `best/policy.bin` and `best/config.toml`
+    /// (what `comix eval --checkpoint runs/<name>/best` loads) and `best/best.json` saying
+    /// when and how well.
+    fn save_best(&self, ev: &EvalSummary) -> Result<(), Error> {
+        let dir = self.run_dir.join(BEST_DIR);
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io("creating", &dir, e))?;
+        crate::checkpoint::write_atomic(&dir.join("config.toml"), self.cfg.to_toml().as_bytes())?;
+        crate::checkpoint::write_atomic(
+            &dir.join(crate::checkpoint::POLICY_FILE),
+            &self.learner.policy_bytes()?,
+        )?;
+        let record = BestRecord {
+            env_steps: self.st.env_steps,
+            updates: self.st.updates,
+            eval: ev.clone(),
+        };
+        let text = serde_json::to_string_pretty(&record).unwrap_or_default();
+        crate::checkpoint::write_atomic(&dir.join(BEST_FILE), text.as_bytes())
     }
 
     /// Write a `system` metrics record (distributed mode: lag, drops, rates).
@@ -444,6 +479,25 @@ impl Core {
         crate::checkpoint::write_atomic(&path, text.as_bytes())?;
         Ok(summary)
     }
+}
+
+/// Sub-directory of a run holding the best-evaluated policy.
+pub const BEST_DIR: &str = "best";
+const BEST_FILE: &str = "best.json";
+
+/// `best/best.json`: the evaluation that made a policy the run's best.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct BestRecord {
+    pub env_steps: u64,
+    pub updates: u64,
+    pub eval: EvalSummary,
+}
+
+/// The best evaluation return recorded in `run_dir/best/best.json`, if readable.
+fn read_best(run_dir: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(run_dir.join(BEST_DIR).join(BEST_FILE)).ok()?;
+    let record: BestRecord = serde_json::from_str(&text).ok()?;
+    Some(record.eval.mean_team_return)
 }
 
 fn next_multiple(current: u64, every: u64) -> u64 {

@@ -10,12 +10,12 @@ use comix::model::{Policy, RecurrentState};
 use comix::runner::fill_present;
 use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::Error;
 
 /// What an evaluation measured.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
     pub episodes: usize,
     pub mean_team_return: f64,

@@ -105,3 +105,56 @@ fn training_resumes_where_it_stopped() {
         "{msg}"
     );
 }
+
+#[test]
+fn the_best_evaluated_policy_is_kept_and_reproduces_its_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("best");
+    let mut cfg = tiny(1500);
+    cfg.eval.every_episodes = 10;
+    cfg.eval.episodes = 3;
+    let stop = AtomicBool::new(false);
+    let opts = LocalOptions {
+        run_dir: run_dir.clone(),
+        resume: false,
+        progress: false,
+    };
+    train(&cfg, &opts, &stop).unwrap();
+
+    // Every evaluation of the run, from its metrics.
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let evals: Vec<f64> = metrics
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|r| r["kind"] == "eval")
+        .map(|r| r["eval/team_return"].as_f64().unwrap())
+        .collect();
+    assert!(evals.len() >= 3, "{evals:?}");
+    let best = evals.iter().copied().fold(f64::MIN, f64::max);
+
+    let best_dir = run_dir.join(learner::core::BEST_DIR);
+    let record: learner::core::BestRecord =
+        serde_json::from_str(&std::fs::read_to_string(best_dir.join("best.json")).unwrap())
+            .unwrap();
+    assert_eq!(record.eval.mean_team_return, best, "{evals:?}");
+
+    // The kept policy, evaluated again on the same seed, scores exactly that (greedy).
+    let best_cfg = Config::from_toml_str(
+        &std::fs::read_to_string(best_dir.join("config.toml")).unwrap(),
+        &best_dir.join("config.toml"),
+        &[],
+    )
+    .unwrap();
+    let info = best_cfg.env.info();
+    let bytes = learner::checkpoint::load_policy(&best_dir).unwrap();
+    let policy = comix::model::Policy::from_bytes(&best_cfg.agent, &info, &bytes).unwrap();
+    let again = learner::eval::evaluate(
+        &best_cfg,
+        &policy,
+        cfg.eval.episodes,
+        learner::core::eval_seed(&cfg),
+        None,
+    )
+    .unwrap();
+    assert_eq!(again.mean_team_return, best);
+}

@@ -94,6 +94,14 @@ impl Learner {
         self.updates
     }
 
+    /// Learning-rate multiplier at the current update: 1 → `lr_final_frac`, linearly over
+    /// the planned updates (`env_steps × replay_ratio`), then flat.
+    pub fn lr_scale(&self) -> f64 {
+        let planned = (self.train.env_steps as f64 * self.train.replay_ratio).max(1.0);
+        let progress = (self.updates as f64 / planned).min(1.0);
+        1.0 - (1.0 - self.train.lr_final_frac) * progress
+    }
+
     /// The online agent network on the plain device, sharing the learner's weight buffers (no
     /// copy): what an in-process [`crate::model::Policy`] acts with (`Policy::set_net`).
     pub fn online_net(&self) -> CoMixNet {
@@ -159,18 +167,36 @@ impl Learner {
             .forward(chosen_q.swap_dims(0, 1), states_now.clone()); // [R]
 
         // ---- 2. Coordinator over the stored messages (gradient) --------------------------
+        // L_C uses the first k chunks of the (randomly sampled) batch (`coord_batch`); the
+        // others only need the Coordinator's end state, for the double-Q step below.
+        let k = match self.train.coord_batch {
+            0 => b,
+            x => x.min(b),
+        };
         let present_now = inp.present.clone().narrow(1, 0, rows); // [n, R, n]
         let coord_pass = match (&self.online.coord, &inp.hc0) {
             (Some(coord), Some(hc0)) => {
-                // [n, R, n, 2] logits with gradient; the state after step C−1 (no gradient).
+                // [n, C·k, n, 2] logits with gradient; the state after step C−1 (no gradient).
                 let (logits, hc_end) = coord.forward_seq(
-                    inp.own.clone(),
-                    inp.table.clone(),
-                    present_now.clone(),
-                    hc0.clone(),
-                    b,
+                    chunk_rows(inp.own.clone(), c, b, 0, k),
+                    table_chunks(inp.table.clone(), c, b, 0, k),
+                    chunk_rows(present_now.clone(), c, b, 0, k),
+                    hc0.clone().narrow(1, 0, k),
+                    k,
                 );
-                Some((logits, hc_end.without_autodiff()))
+                let mut hc_end = hc_end.without_autodiff(); // [n, k, 2hc]
+                if k < b && self.train.double_q {
+                    let coord_plain = online_plain.coord.as_ref().expect("comm has a Coordinator");
+                    let (_, rest) = coord_plain.forward_seq(
+                        chunk_rows(inp.own.clone(), c, b, k, b - k),
+                        table_chunks(inp.table.clone(), c, b, k, b - k),
+                        chunk_rows(present_now.clone(), c, b, k, b - k),
+                        hc0.clone().narrow(1, k, b - k),
+                        b - k,
+                    );
+                    hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
+                }
+                Some((logits, hc_end))
             }
             _ => None,
         };
@@ -247,27 +273,47 @@ impl Learner {
             .sum()
             .mul_scalar(self.train.lambda_q / mask_sum);
 
-        // ---- 4b. Coordinator loss (thesis eq. 3.8, opt-out refinement) --------------------
-        // pair_mask: i ≠ k, both alive, at loss-carrying steps. // [n, R, n]
-        let pair_mask = present_now.clone() * inp.step_mask.clone().reshape([1, rows, 1]);
+        // ---- 4b. Coordinator loss (thesis eq. 3.8, opt-out refinement), on chunks 0..k ------
+        let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
+        let step_mask_k = inp
+            .step_mask
+            .clone()
+            .reshape([c, b])
+            .narrow(1, 0, k)
+            .reshape([c * k]); // [C·k]
+        let rows_k = c * k;
+        // pair_mask: i ≠ k, both alive, at loss-carrying steps. // [n, C·k, n]
+        let present_k = sub(present_now.clone());
+        let pair_mask = present_k.clone() * step_mask_k.clone().reshape([1, rows_k, 1]);
         let pair_count = pair_mask.clone().sum();
         let coord_terms = match (&coord_pass, &intents) {
             (Some((logits, _)), Some(u)) => {
-                let chosen = inp.listen.clone(); // [n, R, n] the option taken when acting
+                let chosen = sub(inp.listen.clone()); // [n, C·k, n] the option taken when acting
+                let [_, _, senders, hd] = u.dims();
+                let u_k = sub(u
+                    .clone()
+                    .without_autodiff()
+                    .reshape([n, rows, senders * hd]))
+                .reshape([n, rows_k, senders, hd]);
+                let states_k = states_now
+                    .clone()
+                    .reshape([c, b, d.state_dim])
+                    .narrow(1, 0, k)
+                    .reshape([rows_k, d.state_dim]);
                 let gain = self.coordination_gain(
                     &online_plain.q,
-                    u.clone().without_autodiff(),
-                    q_self.clone().without_autodiff(),
-                    h_seq.clone().without_autodiff(),
-                    q.clone().without_autodiff(),
+                    u_k,
+                    sub(q_self.clone().without_autodiff()),
+                    sub(h_seq.clone().without_autodiff()),
+                    sub(q.clone().without_autodiff()),
                     chosen.clone(),
-                    present_now.clone(),
-                    states_now.clone(),
-                ); // [n, R, n], no gradient
+                    present_k.clone(),
+                    states_k,
+                ); // [n, C·k, n], no gradient
                 // π_ik = softmax probability of the option chosen for pair (i, k).
                 let p_listen =
                     sigmoid(logits.clone().narrow(3, 1, 1) - logits.clone().narrow(3, 0, 1))
-                        .reshape([n, rows, n]);
+                        .reshape([n, rows_k, n]);
                 let pi = chosen.clone() * p_listen.clone()
                     + (chosen.clone().neg() + 1.0) * (p_listen.neg() + 1.0);
                 let weight = match self.train.coord_loss {
@@ -277,7 +323,8 @@ impl Learner {
                         pair_mask.clone() / pair_mask.clone().sum_dim(2).clamp_min(1.0)
                     }
                 };
-                let loss = (pi * (gain.clone() * weight)).sum().div_scalar(mask_sum);
+                // Mean over the loss-carrying steps of chunks 0..k.
+                let loss = (pi * (gain.clone() * weight)).sum() / step_mask_k.sum().clamp_min(1.0);
                 let listened = (chosen * pair_mask.clone()).sum();
                 let good = (gain.lower_equal_elem(0.0).float() * pair_mask.clone()).sum();
                 Some((loss, listened, good))
@@ -330,10 +377,13 @@ impl Learner {
         // Global-norm clip, agent network and mixer separately (release §3.4; `grad_clip` each).
         let (g_q, norm_q) = clip_global_norm(&self.online.q, g_q, self.train.grad_clip);
         let (g_m, norm_m) = clip_global_norm(&self.mixer, g_m, self.train.grad_clip);
-        self.online.q = self.opt_q.step(self.train.lr_q, self.online.q.clone(), g_q);
-        self.mixer = self.opt_q.step(self.train.lr_q, self.mixer.clone(), g_m);
+        let lr_scale = self.lr_scale();
+        let lr_q = self.train.lr_q * lr_scale;
+        self.online.q = self.opt_q.step(lr_q, self.online.q.clone(), g_q);
+        self.mixer = self.opt_q.step(lr_q, self.mixer.clone(), g_m);
         if let (Some(coord), Some(g)) = (self.online.coord.clone(), g_c) {
-            self.online.coord = Some(self.opt_c.step(self.train.lr_coord, coord, g));
+            let lr_c = self.train.lr_coord * lr_scale;
+            self.online.coord = Some(self.opt_c.step(lr_c, coord, g));
         }
 
         // ---- Targets -----------------------------------------------------------------------
@@ -603,4 +653,26 @@ fn greedy_unroll(
         any,
     )
     .q
+}
+
+/// Chunks `from..from + k` of a `[n, C·B, X]` tensor whose rows are `t·B + b` → `[n, C·k, X]`.
+fn chunk_rows(t: Tensor<3>, c: usize, b: usize, from: usize, k: usize) -> Tensor<3> {
+    if from == 0 && k == b {
+        return t;
+    }
+    let [n, _, x] = t.dims();
+    t.reshape([n, c, b, x])
+        .narrow(2, from, k)
+        .reshape([n, c * k, x])
+}
+
+/// The same for a message table `[C·B, n, P]` → `[C·k, n, P]`.
+fn table_chunks(t: Tensor<3>, c: usize, b: usize, from: usize, k: usize) -> Tensor<3> {
+    if from == 0 && k == b {
+        return t;
+    }
+    let [_, n, p] = t.dims();
+    t.reshape([c, b, n * p])
+        .narrow(1, from, k)
+        .reshape([c * k, n, p])
 }

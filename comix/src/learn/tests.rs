@@ -445,3 +445,118 @@ fn loss_decreases_on_a_fixed_batch() {
     assert!(last < 0.5 * first, "TD loss {first} → {last}: {losses:?}");
     assert_eq!(learner.updates(), 50);
 }
+
+#[test]
+fn learning_rate_decays_linearly_over_the_planned_updates() {
+    let mut cfg = config(false, Combine::Additive);
+    cfg.train.env_steps = 200;
+    cfg.train.replay_ratio = 0.02; // 4 planned updates
+    cfg.train.lr_final_frac = 0.25;
+    let inf = info(2);
+    let batch = acted_batch(&cfg, &inf, 2, 2, 3);
+    let mut learner = Learner::new(&cfg, &inf);
+    let mut scales = vec![learner.lr_scale()];
+    for _ in 0..6 {
+        learner.update(&batch).unwrap();
+        scales.push(learner.lr_scale());
+    }
+    let want = [1.0, 0.8125, 0.625, 0.4375, 0.25, 0.25, 0.25];
+    for (got, want) in scales.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{scales:?}");
+    }
+    // A constant schedule is the default.
+    let plain = Learner::new(&config(false, Combine::Additive), &inf);
+    assert_eq!(plain.lr_scale(), 1.0);
+}
+
+/// The first `k` chunks of `batch` (every array is chunk-major).
+fn first_chunks(batch: &Batch, k: usize) -> Batch {
+    fn head<T: Clone>(v: &[T], b: usize, k: usize) -> Vec<T> {
+        v[..v.len() / b * k].to_vec()
+    }
+    let b = batch.b;
+    Batch {
+        b: k,
+        c: batch.c,
+        obs: head(&batch.obs, b, k),
+        actions: head(&batch.actions, b, k),
+        rewards: head(&batch.rewards, b, k),
+        alive: head(&batch.alive, b, k),
+        terminated: head(&batch.terminated, b, k),
+        truncated: head(&batch.truncated, b, k),
+        valid: head(&batch.valid, b, k),
+        messages: head(&batch.messages, b, k),
+        listen: head(&batch.listen, b, k),
+        hidden0: head(&batch.hidden0, b, k),
+    }
+}
+
+/// Every Coordinator parameter value, in module order.
+fn coord_values(learner: &Learner) -> Vec<f32> {
+    struct Values(Vec<f32>);
+    impl burn::module::ModuleVisitor for Values {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0
+                .extend(param.val().into_data().try_into_vec::<f32>().unwrap());
+        }
+    }
+    let mut v = Values(Vec::new());
+    learner
+        .online()
+        .coord
+        .as_ref()
+        .unwrap()
+        .valid()
+        .visit(&mut v);
+    v.0
+}
+
+#[test]
+fn coordinator_loss_on_a_sub_batch_is_the_loss_of_those_chunks() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.lr_coord = 1e-2;
+    let inf = info(3);
+    let batch = acted_batch(&cfg, &inf, 6, 3, 21);
+    let head = first_chunks(&batch, 2);
+
+    // k = 2 of 6 chunks vs. a batch of just those 2 chunks with the loss over all of them.
+    let mut sub = cfg.clone();
+    sub.train.coord_batch = 2;
+    let mut on_sub = Learner::new(&sub, &inf);
+    let mut on_head = Learner::new(&cfg, &inf);
+    let mut on_all = Learner::new(&cfg, &inf);
+    let s_sub = on_sub.update(&batch).unwrap();
+    let s_head = on_head.update(&head).unwrap();
+    let s_all = on_all.update(&batch).unwrap();
+
+    assert!(s_head.coord_loss > 0.0, "{s_head:?}");
+    let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * (1.0 + a.abs().max(b.abs()));
+    assert!(
+        close(s_sub.coord_loss, s_head.coord_loss),
+        "{s_sub:?} vs {s_head:?}"
+    );
+    assert_eq!(s_sub.coord_rate, s_head.coord_rate);
+    assert_eq!(s_sub.good_ratio, s_head.good_ratio);
+    // The Coordinator learns only from L_C, so its step is the one of those 2 chunks ...
+    let (w_sub, w_head, w_all) = (
+        coord_values(&on_sub),
+        coord_values(&on_head),
+        coord_values(&on_all),
+    );
+    assert_ne!(
+        w_sub, w_all,
+        "a sub-batch loss must differ from the full one"
+    );
+    let max_diff = w_sub
+        .iter()
+        .zip(&w_head)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(max_diff < 1e-5, "Coordinator weights differ by {max_diff}");
+    // ... while the TD loss (and the double-Q step, whose Coordinator state now comes from a
+    // no-gradient pass for chunks 2..6) still covers the whole batch.
+    assert!(
+        close(s_sub.td_loss, s_all.td_loss),
+        "{s_sub:?} vs {s_all:?}"
+    );
+}

@@ -120,7 +120,7 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
         );
     }
     if args.overwrite {
-        let _ = std::fs::remove_file(run_dir.join("metrics.jsonl"));
+        learner::core::clear_run_outputs(&run_dir);
     }
     // Every process reads the same resolved config.
     let launch = run_dir.join("launch.toml");

@@ -60,7 +60,7 @@ pub(crate) fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         );
     }
     if !resume && args.overwrite {
-        let _ = std::fs::remove_file(run_dir.join("metrics.jsonl"));
+        learner::core::clear_run_outputs(&run_dir);
     }
     let stop = stop_flag()?;
     let opts = LocalOptions {
