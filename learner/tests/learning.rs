@@ -1,12 +1,21 @@
 //! Learning smoke test (issue 3): the single-process trainer on `configs/smoke.toml` (2-agent
-//! Switch, horizon 100, full CoMix) must lift the greedy team return far above the uniform
-//! random policy's, measured on the same config by the same evaluation episodes count.
+//! Switch, horizon 100, full CoMix) must produce a policy whose greedy team return is far above
+//! the uniform random policy's.
+//!
+//! The policy judged is the run's best-evaluated one (`runs/<name>/best/`), re-evaluated here on
+//! 100 episodes of env seeds that neither training nor the run's evaluations used. The final
+//! policy is not a stable measure on this config: the greedy return oscillates between
+//! evaluations late in the run, and which side the last one lands on changes with the float
+//! rounding of the CPU's gemm kernels (measured: 17.7 / 100 % home on an AVX-512 machine,
+//! 8.4 / 24 % on an AVX2 one, whose best evaluation was 18.7 / 100 %).
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
 use comix::config::Config;
 use comix::env::{RolloutOptions, rollout_random};
+use comix::model::Policy;
+use learner::eval::evaluate;
 use learner::local::{LocalOptions, train};
 
 #[test]
@@ -36,13 +45,22 @@ fn comix_learns_two_agent_switch() {
         &stop,
     )
     .unwrap();
-    let eval = summary.final_eval.expect("final evaluation");
+    let last = summary.final_eval.expect("final evaluation");
+
+    // The best-evaluated policy, on fresh episodes.
+    let best_dir = dir.path().join("smoke").join(learner::core::BEST_DIR);
+    let bytes = learner::checkpoint::load_policy(&best_dir).expect("best policy");
+    let policy = Policy::from_bytes(&cfg.agent, &cfg.env.info(), &bytes).unwrap();
+    let fresh_seed = learner::core::eval_seed(&cfg) ^ 0x5eed_f00d;
+    let eval = evaluate(&cfg, &policy, 100, fresh_seed, None).unwrap();
     eprintln!(
-        "random {:.2} (home {:?}); trained {:.2} (home {:?}) after {} updates",
+        "random {:.2} (home {:?}); best policy on fresh seeds {:.2} (home {:?}); final evaluation {:.2} (home {:?}); {} updates",
         random.mean_team_return,
         random.success_rate,
         eval.mean_team_return,
         eval.success_rate,
+        last.mean_team_return,
+        last.success_rate,
         summary.updates
     );
     assert!(

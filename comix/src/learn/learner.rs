@@ -324,7 +324,12 @@ impl Learner {
                     }
                 };
                 // Mean over the loss-carrying steps of chunks 0..k.
-                let loss = (pi * (gain.clone() * weight)).sum() / step_mask_k.sum().clamp_min(1.0);
+                let total = (pi * (gain.clone() * weight)).sum();
+                let loss = if k == b {
+                    total.div_scalar(mask_sum)
+                } else {
+                    total / step_mask_k.sum().clamp_min(1.0)
+                };
                 let listened = (chosen * pair_mask.clone()).sum();
                 let good = (gain.lower_equal_elem(0.0).float() * pair_mask.clone()).sum();
                 Some((loss, listened, good))
