@@ -115,7 +115,8 @@ impl Learner {
 
     /// One update on `batch` (SPEC §3). Steps:
     /// 1. online unroll over the stored chunk from `hidden0`, with the stored messages and masks;
-    /// 2. the Coordinator over the stored messages (with gradient), for L_C;
+    /// 2. the Coordinator over the stored messages (with gradient; on the first `coord_batch`
+    ///    chunks), for L_C;
     /// 3. TD targets from the target network's own unroll (fresh messages, argmax Coordinator);
     /// 4. losses, one backward, clipped steps of both optimisers, target update.
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
