@@ -98,6 +98,10 @@ pub struct AgentConfig {
     pub eps_anneal_frac: f32,
     /// Boltzmann temperature while training.
     pub boltzmann_tau: f32,
+    /// Per-env ε ladder (Ape-X, Horgan et al. 2018, α = 7 there): env slot e of E explores
+    /// with ε(t)^(1 + α·e/(E−1)) instead of ε(t), so some slots act nearly greedily while
+    /// others keep exploring. 0 = off: every slot uses ε(t) (the thesis).
+    pub eps_ladder: f32,
 }
 
 impl Default for AgentConfig {
@@ -117,6 +121,7 @@ impl Default for AgentConfig {
             eps_end: 0.05,
             eps_anneal_frac: 0.6,
             boltzmann_tau: 1.0,
+            eps_ladder: 0.0,
         }
     }
 }
@@ -173,6 +178,9 @@ pub struct TrainConfig {
     /// E: environment instances stepped together (batched inference).
     pub n_envs: usize,
     pub gamma: f32,
+    /// n of the n-step TD target (R2D2 uses 5): y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}),
+    /// m = min(n, steps left in the chunk), no bootstrap past an episode's end. 1 = the thesis.
+    pub n_step: usize,
     /// Double Q (thesis "as in standard DDQN"); `false` = target's own max (release).
     pub double_q: bool,
     /// Bootstrap from the final observation at a time-limit end (SPEC §3, default). `false`
@@ -232,6 +240,7 @@ impl Default for TrainConfig {
             env_steps: 1_000_000,
             n_envs: 8,
             gamma: 0.99,
+            n_step: 1,
             double_q: true,
             bootstrap_truncation: true,
             loss: TdLoss::L1,
@@ -427,6 +436,10 @@ impl Config {
             ),
         );
         check(
+            (0.0..=64.0).contains(&a.eps_ladder),
+            format!("agent.eps_ladder: must be in [0, 64], got {}", a.eps_ladder),
+        );
+        check(
             a.boltzmann_tau > 0.0,
             format!("agent.boltzmann_tau: must be > 0, got {}", a.boltzmann_tau),
         );
@@ -435,6 +448,13 @@ impl Config {
         check(
             (1..=4096).contains(&t.n_envs),
             format!("train.n_envs: must be in 1..=4096, got {}", t.n_envs),
+        );
+        check(
+            (1..=t.chunk_len.max(1)).contains(&t.n_step),
+            format!(
+                "train.n_step: must be in 1..=chunk_len ({}), got {}",
+                t.chunk_len, t.n_step
+            ),
         );
         check(
             (0.0..=1.0).contains(&t.gamma),

@@ -23,6 +23,8 @@ pub enum ActionSelection {
     Greedy,
     /// Uniform random action with probability ε, else greedy.
     EpsilonGreedy(f32),
+    /// ε-greedy with a per-env ε: slot e of E uses `eps^(1 + alpha·e/(E−1))` (Ape-X ladder).
+    EpsilonLadder { eps: f32, alpha: f32 },
     /// Sample softmax(Q / τ).
     Boltzmann(f32),
 }
@@ -31,10 +33,22 @@ impl ActionSelection {
     /// The training-time selection for the current schedule position.
     pub fn training(agent: &AgentConfig, env_steps: u64, budget: u64) -> Self {
         match agent.exploration {
+            Exploration::EpsilonGreedy if agent.eps_ladder > 0.0 => Self::EpsilonLadder {
+                eps: epsilon(agent, env_steps, budget),
+                alpha: agent.eps_ladder,
+            },
             Exploration::EpsilonGreedy => Self::EpsilonGreedy(epsilon(agent, env_steps, budget)),
             Exploration::Boltzmann => Self::Boltzmann(agent.boltzmann_tau),
         }
     }
+}
+
+/// ε of env slot `e` of `n_envs` under the ladder `eps^(1 + alpha·e/(E−1))`; slot 0 keeps `eps`.
+pub fn ladder_epsilon(eps: f32, alpha: f32, e: usize, n_envs: usize) -> f32 {
+    if n_envs <= 1 {
+        return eps;
+    }
+    eps.powf(1.0 + alpha * e as f32 / (n_envs - 1) as f32)
 }
 
 /// Index of the largest value, first on ties.
@@ -48,30 +62,42 @@ pub fn argmax(q: &[f32]) -> usize {
     best
 }
 
-/// Choose actions for every (row, agent): `q` is [rows, A], `alive` [rows]; writes `out` [rows].
+/// Choose actions for every (env, agent) row: `q` is [E·n, A], `alive` [E·n] with `n` =
+/// `agents_per_env` rows per env slot; writes `out` [E·n].
 pub fn select_actions<R: Rng>(
     q: &[f32],
     n_actions: usize,
+    agents_per_env: usize,
     alive: &[bool],
     how: ActionSelection,
     rng: &mut R,
     out: &mut [usize],
 ) {
+    let n_envs = out.len() / agents_per_env.max(1);
     for (row, (slot, &is_alive)) in out.iter_mut().zip(alive).enumerate() {
         let qa = &q[row * n_actions..(row + 1) * n_actions];
+        let eps = match how {
+            ActionSelection::EpsilonGreedy(eps) => Some(eps),
+            ActionSelection::EpsilonLadder { eps, alpha } => Some(ladder_epsilon(
+                eps,
+                alpha,
+                row / agents_per_env.max(1),
+                n_envs,
+            )),
+            _ => None,
+        };
         *slot = if !is_alive {
             STAY
+        } else if let Some(eps) = eps {
+            if rng.random::<f32>() < eps {
+                rng.random_range(0..n_actions)
+            } else {
+                argmax(qa)
+            }
         } else {
             match how {
-                ActionSelection::Greedy => argmax(qa),
-                ActionSelection::EpsilonGreedy(eps) => {
-                    if rng.random::<f32>() < eps {
-                        rng.random_range(0..n_actions)
-                    } else {
-                        argmax(qa)
-                    }
-                }
                 ActionSelection::Boltzmann(tau) => boltzmann(qa, tau, rng),
+                _ => argmax(qa),
             }
         };
     }
@@ -113,6 +139,7 @@ mod tests {
         select_actions(
             &q,
             5,
+            1,
             &[true, false],
             ActionSelection::Greedy,
             &mut rng,
@@ -131,6 +158,7 @@ mod tests {
             select_actions(
                 &q,
                 5,
+                1,
                 &[true],
                 ActionSelection::EpsilonGreedy(1.0),
                 &mut rng,
@@ -147,6 +175,7 @@ mod tests {
             select_actions(
                 &q,
                 5,
+                1,
                 &[true],
                 ActionSelection::Boltzmann(1.0),
                 &mut rng,
@@ -156,5 +185,49 @@ mod tests {
         }
         // softmax([0,0,0,0,5]) puts e^5/(4+e^5) ≈ 0.974 on action 4.
         assert!((1900..2000).contains(&high), "{high}");
+    }
+
+    #[test]
+    fn the_ladder_keeps_slot_zero_at_eps_and_makes_the_last_slot_nearly_greedy() {
+        assert_eq!(ladder_epsilon(0.4, 7.0, 0, 8), 0.4);
+        assert!((ladder_epsilon(0.4, 7.0, 7, 8) - 0.4f32.powi(8)).abs() < 1e-7);
+        assert_eq!(ladder_epsilon(0.4, 7.0, 0, 1), 0.4);
+        let a = AgentConfig {
+            eps_ladder: 7.0,
+            ..AgentConfig::default()
+        };
+        assert_eq!(
+            ActionSelection::training(&a, 0, 1000),
+            ActionSelection::EpsilonLadder {
+                eps: 0.9,
+                alpha: 7.0
+            }
+        );
+        // Two env slots of 3 agents each at ε = 1 with α = 7: slot 0 explores every step,
+        // slot 1 (ε = 1^8 = 1) too; at ε = 0.5 slot 1 explores with 0.5^8 ≈ 0.004.
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
+        let q = [[0.0, 0.0, 0.0, 0.0, 1.0]; 6].concat();
+        let mut out = [0; 6];
+        let mut off_greedy = [0usize; 2];
+        for _ in 0..4000 {
+            select_actions(
+                &q,
+                5,
+                3,
+                &[true; 6],
+                ActionSelection::EpsilonLadder {
+                    eps: 0.5,
+                    alpha: 7.0,
+                },
+                &mut rng,
+                &mut out,
+            );
+            for (row, &a) in out.iter().enumerate() {
+                off_greedy[row / 3] += usize::from(a != 4);
+            }
+        }
+        // Slot 0: 12 000 draws × 0.5 × 4/5 ≈ 4 800 non-greedy; slot 1: ≈ 12 000 × 0.0039 × 0.8 ≈ 37.
+        assert!((4500..5100).contains(&off_greedy[0]), "{off_greedy:?}");
+        assert!((10..90).contains(&off_greedy[1]), "{off_greedy:?}");
     }
 }

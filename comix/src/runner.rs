@@ -192,6 +192,7 @@ impl Runner {
         select_actions(
             acted.q(),
             self.n_actions,
+            n,
             &self.alive_before,
             how,
             &mut self.rng,

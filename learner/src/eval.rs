@@ -73,6 +73,7 @@ pub fn evaluate(
             select_actions(
                 acted.q(),
                 info.n_actions,
+                n,
                 &alive,
                 how,
                 &mut rng,

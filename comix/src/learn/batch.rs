@@ -100,12 +100,15 @@ pub(crate) struct Inputs {
     pub actions: Tensor<3, Int>,
     /// `[R]` Σ_i r_{t,i}
     pub team_reward: Tensor<1>,
-    /// `[R]` 1 − terminated (and − truncated without truncation bootstrapping)
-    pub not_terminal: Tensor<1>,
     /// `[R]` valid and past burn-in: the steps that carry loss
     pub step_mask: Tensor<1>,
     /// Σ step_mask (> 0)
     pub mask_sum: f32,
+    /// Host copies of `[R]` team reward, 1 − terminal (terminated, and truncated without
+    /// truncation bootstrapping) and `valid` (time-major), for the n-step targets.
+    pub host_reward: Vec<f32>,
+    pub host_not_terminal: Vec<f32>,
+    pub host_valid: Vec<f32>,
     /// `[n, (C+1)·B, 1]` alive (with the truncation rule of [`Batch`])
     pub alive: Tensor<3>,
     /// `[n, (C+1)·B, n]` 1 = i ≠ j and both alive: the peers in i's Coordinator sequence
@@ -186,6 +189,7 @@ impl Inputs {
         let mut team_reward = vec![0.0f32; rows];
         let mut not_terminal = vec![0.0f32; rows];
         let mut step_mask = vec![0.0f32; rows];
+        let mut valid = vec![0.0f32; rows];
         let mut table = Vec::with_capacity(rows * n * p);
         let mut own = vec![0.0f32; n * rows * p];
         let mut listen = vec![0.0f32; n * rows * n];
@@ -199,6 +203,7 @@ impl Inputs {
                     batch.terminated[s].max(batch.truncated[s])
                 };
                 not_terminal[r] = 1.0 - ends;
+                valid[r] = batch.valid[s];
                 step_mask[r] = if t >= burn_in { batch.valid[s] } else { 0.0 };
                 let msgs = &batch.messages[s * n * p..(s + 1) * n * p];
                 table.extend_from_slice(msgs);
@@ -243,8 +248,10 @@ impl Inputs {
             states: Tensor::from_data(TensorData::new(obs.clone(), [rows1, n * d]), device),
             obs: f3(obs, [rows1, n, d]),
             actions: Tensor::from_data(TensorData::new(actions, [n, rows, 1]), device),
+            host_reward: team_reward.clone(),
+            host_not_terminal: not_terminal.clone(),
+            host_valid: valid,
             team_reward: f1(team_reward),
-            not_terminal: f1(not_terminal),
             step_mask: f1(step_mask),
             mask_sum,
             alive: f3(alive_am, [n, rows1, 1]),
@@ -256,4 +263,41 @@ impl Inputs {
             hc0: dims.comm.then(|| f3(hc0, [n, b, 2 * hc])),
         })
     }
+}
+
+/// n-step TD targets over time-major `[C·B]` rows (row = t·B + chunk):
+/// `y_t = Σ_{k<m} γ^k r_{t+k} + γ^m · boot_{t+m−1}`, where `boot_s` is the one-step bootstrap
+/// value `Q'_tot(s_{s+1})` of step s and m ≤ n stops at the chunk's end or its last valid step.
+/// A step with `not_terminal = 0` ends the sum without a bootstrap. With n = 1 this is
+/// `r_t + γ · not_terminal_t · boot_t`.
+pub(crate) fn n_step_targets(
+    reward: &[f32],
+    not_terminal: &[f32],
+    valid: &[f32],
+    boot: &[f32],
+    (c, b): (usize, usize),
+    gamma: f32,
+    n: usize,
+) -> Vec<f32> {
+    let mut y = vec![0.0f32; c * b];
+    for j in 0..b {
+        for t in 0..c {
+            let (mut g, mut disc) = (0.0f32, 1.0f32);
+            for k in 0..n.max(1) {
+                let s = (t + k) * b + j;
+                g += disc * reward[s];
+                if not_terminal[s] == 0.0 {
+                    break;
+                }
+                disc *= gamma;
+                let next_usable = k + 1 < n && t + k + 1 < c && valid[s + b] > 0.0;
+                if !next_usable {
+                    g += disc * boot[s];
+                    break;
+                }
+            }
+            y[t * b + j] = g;
+        }
+    }
+    y
 }

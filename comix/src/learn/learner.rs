@@ -4,9 +4,9 @@ use burn::module::Module;
 use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::activation::{relu, sigmoid};
-use burn::tensor::{Bytes, Device, Int, Tensor};
+use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
-use super::batch::{Batch, Inputs};
+use super::batch::{Batch, Inputs, n_step_targets};
 use super::optim::{clip_global_norm, coord_optimizer, q_optimizer, soft_update};
 use crate::Error;
 use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
@@ -202,7 +202,7 @@ impl Learner {
             _ => None,
         };
 
-        // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) ----------------
+        // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) (n = 1) ----------
         let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
         let present_next = inp.present.clone().narrow(1, b, rows);
         let coord_plain = online_plain.coord.as_ref();
@@ -254,8 +254,24 @@ impl Learner {
         let target_q_tot = self
             .target_mixer
             .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
-        let y = inp.team_reward.clone()
-            + inp.not_terminal.clone() * target_q_tot.mul_scalar(self.train.gamma); // [R]
+        // n-step: y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}) (host side, [R] values).
+        let boot: Vec<f32> = target_q_tot
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Shape {
+                what: "target Q_tot".into(),
+                message: format!("{e:?}"),
+            })?;
+        let y = n_step_targets(
+            &inp.host_reward,
+            &inp.host_not_terminal,
+            &inp.host_valid,
+            &boot,
+            (c, b),
+            self.train.gamma,
+            self.train.n_step,
+        );
+        let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
 
         // ---- 4a. TD loss (thesis eq. 3.7), masked to loss-carrying steps ------------------
         let td = q_tot.clone() - y.clone();

@@ -7,7 +7,7 @@ use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use super::batch::Inputs;
+use super::batch::{Inputs, n_step_targets};
 use super::*;
 use crate::Error;
 use crate::config::{AgentConfig, Combine, Config, CoordLoss, TargetUpdate, TdLoss};
@@ -559,4 +559,35 @@ fn coordinator_loss_on_a_sub_batch_is_the_loss_of_those_chunks() {
         close(s_sub.td_loss, s_all.td_loss),
         "{s_sub:?} vs {s_all:?}"
     );
+}
+
+#[test]
+fn n_step_targets_sum_discounted_rewards_and_stop_at_the_chunk_and_the_episode_end() {
+    // Two chunks (B = 2) of C = 4 steps, time-major rows t·2 + j. γ = 0.5.
+    // Chunk 0: rewards 1, 2, 3, 4, no end. Chunk 1: rewards 1, 1, 8 and a terminal at t = 2,
+    // then one padding step.
+    let reward = [1.0, 1.0, 2.0, 1.0, 3.0, 8.0, 4.0, 0.0];
+    let not_terminal = [1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0];
+    let valid = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0];
+    let boot = [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0];
+    let g = 0.5f32;
+    let one = n_step_targets(&reward, &not_terminal, &valid, &boot, (4, 2), g, 1);
+    for r in 0..8 {
+        assert_eq!(one[r], reward[r] + g * not_terminal[r] * boot[r], "row {r}");
+    }
+    let three = n_step_targets(&reward, &not_terminal, &valid, &boot, (4, 2), g, 3);
+    // Chunk 0, t = 0: 1 + ½·2 + ¼·3 + ⅛·boot(t=2) = 2.75 + 6.25.
+    assert_eq!(three[0], 1.0 + 0.5 * 2.0 + 0.25 * 3.0 + 0.125 * 50.0);
+    // t = 2: only two steps left in the chunk: 3 + ½·4 + ¼·boot(t=3).
+    assert_eq!(three[4], 3.0 + 0.5 * 4.0 + 0.25 * 70.0);
+    // t = 3: the last step bootstraps after one step.
+    assert_eq!(three[6], 4.0 + 0.5 * 70.0);
+    // Chunk 1, t = 0: 1 + ½·1 + ¼·8 and no bootstrap (the terminal at t = 2).
+    assert_eq!(three[1], 1.0 + 0.5 + 0.25 * 8.0);
+    // t = 2: the terminal step itself.
+    assert_eq!(three[5], 8.0);
+    // Truncation without a terminal: the last valid step bootstraps, padding is never read.
+    let nt_trunc = [1.0; 8];
+    let y = n_step_targets(&reward, &nt_trunc, &valid, &boot, (4, 2), g, 4);
+    assert_eq!(y[3], 1.0 + 0.5 * 8.0 + 0.25 * 60.0);
 }
