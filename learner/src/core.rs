@@ -60,11 +60,19 @@ struct Window {
     grad: f64,
     q_tot: f64,
     target: f64,
+    /// Updates made (the replay ratio counts them all) …
     updates: u64,
+    /// … of which applied (the means are over these); the rest had a non-finite loss.
+    applied: u64,
 }
 
 impl Window {
     fn add(&mut self, s: &UpdateStats) {
+        self.updates += 1;
+        if !s.applied {
+            return;
+        }
+        self.applied += 1;
         self.td += f64::from(s.td_loss);
         self.coord += f64::from(s.coord_loss);
         self.rate += f64::from(s.coord_rate);
@@ -74,7 +82,6 @@ impl Window {
         self.grad += f64::from(s.grad_norm);
         self.q_tot += f64::from(s.q_tot_mean);
         self.target += f64::from(s.target_mean);
-        self.updates += 1;
     }
 }
 
@@ -122,6 +129,8 @@ pub struct Core {
     started: Instant,
     wall0: f64,
     window: Window,
+    /// Updates skipped since this process started: non-finite loss or gradient.
+    nonfinite_skipped: u64,
     clock: (Instant, u64, u64),
     last_print: Instant,
     next_eval: u64,
@@ -181,6 +190,7 @@ impl Core {
             metrics,
             started: Instant::now(),
             window: Window::default(),
+            nonfinite_skipped: 0,
             last_print: Instant::now(),
             next_eval,
             last_return: None,
@@ -243,6 +253,17 @@ impl Core {
         let stats = self.learner.update(&batch)?;
         self.st.updates += 1;
         self.window.add(&stats);
+        if !stats.applied {
+            self.nonfinite_skipped += 1;
+            tracing::warn!(
+                update = self.st.updates,
+                td_loss = stats.td_loss,
+                coord_loss = stats.coord_loss,
+                grad_norm = stats.grad_norm,
+                coord_grad_norm = stats.coord_grad_norm,
+                "non-finite loss or gradient: update skipped, weights unchanged"
+            );
+        }
         if self.st.updates.is_multiple_of(self.cfg.train.log_every) {
             self.log_train()?;
         }
@@ -367,7 +388,7 @@ impl Core {
 
     fn log_train(&mut self) -> Result<(), Error> {
         let w = &self.window;
-        let k = w.updates.max(1) as f64;
+        let k = w.applied.max(1) as f64;
         let dt = self.clock.0.elapsed().as_secs_f64().max(1e-9);
         let window_steps = (self.st.env_steps - self.clock.1).max(1) as f64;
         let vals = [
@@ -390,6 +411,7 @@ impl Core {
             ),
             ("perf/replay_ratio", w.updates as f64 / window_steps),
             ("replay/steps", self.replay.steps() as f64),
+            ("losses/nonfinite_skipped", self.nonfinite_skipped as f64),
         ];
         let at = self.stamp();
         self.metrics.write("train", at, &vals)?;

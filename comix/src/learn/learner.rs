@@ -42,6 +42,11 @@ pub struct UpdateStats {
     pub q_self_norm: f32,
     /// Mean ‖Q_i − Q_self_i‖₂ (the coordinated part).
     pub q_coord_norm: f32,
+    /// Global L2 norm of the Coordinator's gradient (not clipped).
+    pub coord_grad_norm: f32,
+    /// False when a loss or a gradient was not finite: then no optimiser stepped and the
+    /// targets did not move (the weights are exactly as before), and the update is only counted.
+    pub applied: bool,
 }
 
 /// The learner: online CoMix network and mixer (autodiff), their targets (plain device),
@@ -399,6 +404,36 @@ impl Learner {
         // Global-norm clip, agent network and mixer separately (release §3.4; `grad_clip` each).
         let (g_q, norm_q) = clip_global_norm(&self.online.q, g_q, self.train.grad_clip);
         let (g_m, norm_m) = clip_global_norm(&self.mixer, g_m, self.train.grad_clip);
+        // The Coordinator is not clipped (release §3.6); its norm only guards the step.
+        let (g_c, norm_c) = match (&self.online.coord, g_c) {
+            (Some(coord), Some(g)) => {
+                let (g, norm) = clip_global_norm(coord, g, f32::INFINITY);
+                (Some(g), norm)
+            }
+            _ => (None, 0.0),
+        };
+        self.updates += 1;
+        let stats = |applied| UpdateStats {
+            td_loss: s[0],
+            coord_loss: s[1],
+            q_tot_mean: s[2],
+            target_mean: s[3],
+            grad_norm: (norm_q * norm_q + norm_m * norm_m).sqrt(),
+            coord_grad_norm: norm_c,
+            coord_rate: s[4] / s[6].max(1.0),
+            good_ratio: if s[6] > 0.0 { s[5] / s[6] } else { 1.0 },
+            q_self_norm: s[7],
+            q_coord_norm: s[8],
+            applied,
+        };
+        // A non-finite loss or gradient (an overflow, or NaN in the batch) would poison the
+        // weights and both Adam states for good: skip the step instead.
+        if ![s[0], s[1], norm_q, norm_m, norm_c]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            return Ok(stats(false));
+        }
         let lr_scale = self.lr_scale();
         let lr_q = self.train.lr_q * lr_scale;
         self.online.q = self.opt_q.step(lr_q, self.online.q.clone(), g_q);
@@ -409,7 +444,6 @@ impl Learner {
         }
 
         // ---- Targets -----------------------------------------------------------------------
-        self.updates += 1;
         match self.train.target_update {
             TargetUpdate::Soft => {
                 let tau = self.train.target_tau;
@@ -425,18 +459,7 @@ impl Learner {
             }
         }
 
-        let pairs = s[6].max(1.0);
-        Ok(UpdateStats {
-            td_loss: s[0],
-            coord_loss: s[1],
-            q_tot_mean: s[2],
-            target_mean: s[3],
-            grad_norm: (norm_q * norm_q + norm_m * norm_m).sqrt(),
-            coord_rate: s[4] / pairs,
-            good_ratio: if s[6] > 0.0 { s[5] / pairs } else { 1.0 },
-            q_self_norm: s[7],
-            q_coord_norm: s[8],
-        })
+        Ok(stats(true))
     }
 
     /// gain_ik = max(0, w̄_i · (maxQ_i(mask with (i, k) flipped) − maxQ_i(mask as chosen))),

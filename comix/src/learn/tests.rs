@@ -591,3 +591,25 @@ fn n_step_targets_sum_discounted_rewards_and_stop_at_the_chunk_and_the_episode_e
     let y = n_step_targets(&reward, &nt_trunc, &valid, &boot, (4, 2), g, 4);
     assert_eq!(y[3], 1.0 + 0.5 * 8.0 + 0.25 * 60.0);
 }
+
+#[test]
+fn a_non_finite_loss_skips_the_step_and_leaves_every_weight_as_it_was() {
+    let cfg = config(true, Combine::Additive);
+    let inf = info(3);
+    let good = acted_batch(&cfg, &inf, 3, 2, 6);
+    let mut poisoned = good.clone();
+    poisoned.rewards[1] = f32::NAN;
+    let mut a = Learner::new(&cfg, &inf);
+    let mut b = Learner::new(&cfg, &inf);
+    let before = a.policy_bytes().unwrap();
+    let s = a.update(&poisoned).unwrap();
+    assert!(!s.applied && s.td_loss.is_nan(), "{s:?}");
+    assert_eq!(a.updates(), 1, "the skipped update is counted");
+    assert_eq!(a.policy_bytes().unwrap(), before, "no weight moved");
+    // The next good update is exactly the one a fresh learner makes: the optimiser states and
+    // the targets were not touched either.
+    let (sa, sb) = (a.update(&good).unwrap(), b.update(&good).unwrap());
+    assert!(sa.applied && sb.applied);
+    assert_eq!(sa, sb);
+    assert_eq!(a.policy_bytes().unwrap(), b.policy_bytes().unwrap());
+}
