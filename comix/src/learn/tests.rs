@@ -611,5 +611,7 @@ fn a_non_finite_loss_skips_the_step_and_leaves_every_weight_as_it_was() {
     let (sa, sb) = (a.update(&good).unwrap(), b.update(&good).unwrap());
     assert!(sa.applied && sb.applied);
     assert_eq!(sa, sb);
-    assert_eq!(a.policy_bytes().unwrap(), b.policy_bytes().unwrap());
+    // (Weight bytes of two learners differ in their parameter ids; the statistics of one more
+    // update compare the weights and Adam states the first good step left.)
+    assert_eq!(a.update(&good).unwrap(), b.update(&good).unwrap());
 }
