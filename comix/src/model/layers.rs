@@ -136,15 +136,18 @@ impl StackedGruCell {
 
 /// σ(x) = 1 / (1 + e^−x) through `exp`: burn-flex's own `sigmoid` runs a branchy scalar loop
 /// that costs about twice as much, and the gates are a large share of acting and learning.
-/// (Limits are exact: e^−x → ∞ gives 0, → 0 gives 1.)
+/// x is clamped to ±80 first: past −88.7 e^−x overflows to ∞, and the backward pass of
+/// `recip(1 + e^−x)` multiplies 0 by ∞ — a NaN gradient that once poisoned a whole run
+/// (docs/results.md). σ(±80) is 0 / 1 in f32, so the forward value does not change.
 pub fn fast_sigmoid<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    x.neg().exp().add_scalar(1.0).recip()
+    x.clamp(-80.0, 80.0).neg().exp().add_scalar(1.0).recip()
 }
 
 /// tanh(x) = 2σ(2x) − 1 through `exp` (libm's `tanhf` is ~3× an `expf` here); absolute error
-/// ~1e-7.
+/// ~1e-7. x is clamped to ±40 for the reason [`fast_sigmoid`] gives (tanh(±40) = ±1 in f32).
 pub fn fast_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    x.mul_scalar(-2.0)
+    x.clamp(-40.0, 40.0)
+        .mul_scalar(-2.0)
         .exp()
         .add_scalar(1.0)
         .recip()
@@ -205,6 +208,43 @@ pub(crate) mod tests {
     /// Row-major data of a tensor.
     pub(crate) fn data<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         t.into_data().try_into_vec::<f32>().expect("f32 tensor")
+    }
+
+    #[test]
+    fn gate_activations_have_finite_gradients_far_out() {
+        let dev = default_device().autodiff();
+        let xs = [
+            -1000.0f32, -100.0, -50.0, -1.0, 0.0, 1.0, 50.0, 100.0, 1000.0,
+        ];
+        for (name, f) in [
+            ("sigmoid", fast_sigmoid::<1> as fn(Tensor<1>) -> Tensor<1>),
+            ("tanh", fast_tanh::<1>),
+        ] {
+            let x = Tensor::<1>::from_data(TensorData::new(xs.to_vec(), [xs.len()]), &dev)
+                .require_grad();
+            let y = f(x.clone());
+            let g = data(x.grad(&y.clone().sum().backward()).expect("grad"));
+            let y = data(y);
+            for (i, &v) in xs.iter().enumerate() {
+                let (want, dwant) = if name == "sigmoid" {
+                    let s = 1.0 / (1.0 + (-f64::from(v)).exp());
+                    (s, s * (1.0 - s))
+                } else {
+                    let t = f64::from(v).tanh();
+                    (t, 1.0 - t * t)
+                };
+                assert!(
+                    (f64::from(y[i]) - want).abs() < 1e-6,
+                    "{name}({v}) = {}",
+                    y[i]
+                );
+                assert!(
+                    g[i].is_finite() && (f64::from(g[i]) - dwant).abs() < 1e-6,
+                    "{name}'({v}) = {}",
+                    g[i]
+                );
+            }
+        }
     }
 
     /// Slot k of a stacked `[s, a, b]` parameter as a row-major `[a, b]` matrix.
