@@ -10,11 +10,13 @@
 //! weights, and never splices a sequence across the restart.
 //!
 //! Start reading at [`node::run`] (the process loop), then [`agent`] (the agent's boundary:
-//! observation rows in, intent out, peers' intents in, action out).
+//! observation rows in, intent out, peers' intents in, action out) and [`pace`] (how an actor
+//! keeps to its share of what the learner consumes).
 
 pub mod agent;
 mod error;
 pub mod node;
+pub mod pace;
 
 pub use error::Error;
 

@@ -11,10 +11,10 @@ use comix::model::Policy;
 use comix::replay::Chunk;
 use comix::runner::{FinishedEpisode, Runner};
 use proto::bus::SessionSettings;
-use proto::{Control, EpisodeStats, Role, RunId, TransitionChunk, Weights, keys};
+use proto::{Control, EpisodeStats, Role, RunId, Status, TransitionChunk, Weights, keys};
 use tracing::{info, warn};
 use zenoh::Wait;
-use zenoh::handlers::{FifoChannel, FifoChannelHandler};
+use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::qos::CongestionControl;
@@ -22,6 +22,7 @@ use zenoh::sample::{Sample, SampleKind};
 
 use crate::Error;
 use crate::agent::{Agent, Inbox, InboxCounters, StepId};
+use crate::pace::Pacer;
 
 /// How this actor joins the run.
 #[derive(Clone, Debug)]
@@ -47,6 +48,14 @@ pub struct ActorSummary {
     pub weights_applied: u64,
     pub weights_rejected: u64,
     pub control_decode_errors: u64,
+    /// Times this actor had sent its share of a weights version and waited (see [`Pacer`]).
+    pub pace_waits: u64,
+    /// Of those, waits that ran out (`cluster.pace_wait_ms`) before newer weights came.
+    pub pace_timeouts: u64,
+    /// Seconds spent in those waits.
+    pub pace_wait_s: f64,
+    /// Status messages from the learner that failed to decode.
+    pub status_decode_errors: u64,
     pub inbox: InboxCounters,
     pub stop_reason: String,
 }
@@ -73,6 +82,8 @@ struct Bus {
     weights: Subscriber<FifoChannelHandler<Sample>>,
     control: Subscriber<FifoChannelHandler<Sample>>,
     learners: Subscriber<FifoChannelHandler<Sample>>,
+    /// The learner's status (actors alive, waiting for data); only the latest matter.
+    status: Subscriber<RingChannelHandler<Sample>>,
     token: Option<LivelinessToken>,
 }
 
@@ -113,6 +124,11 @@ impl Bus {
             .with(FifoChannel::new(256))
             .wait()
             .map_err(bus_err("subscribing to liveliness"))?;
+        let status = session
+            .declare_subscriber(keys::status(run))
+            .with(RingChannel::new(4))
+            .wait()
+            .map_err(bus_err("subscribing to status"))?;
         Ok(Self {
             session,
             run: run.clone(),
@@ -122,6 +138,7 @@ impl Bus {
             weights,
             control,
             learners,
+            status,
             token: None,
         })
     }
@@ -189,6 +206,39 @@ impl LearnerWatch {
     }
 }
 
+/// What the actor knows of the learner from its status messages.
+#[derive(Default)]
+struct LearnerView {
+    /// Actors alive as the learner counts them (0 until the first status).
+    actors: u32,
+    /// When a status last said the learner was waiting for data.
+    hungry_at: Option<Instant>,
+    decode_errors: u64,
+}
+
+impl LearnerView {
+    /// Read the statuses that arrived; returns the learner's latest intake, if any came.
+    fn poll(&mut self, sub: &Subscriber<RingChannelHandler<Sample>>) -> Option<u64> {
+        let mut ingested = None;
+        while let Ok(Some(s)) = sub.try_recv() {
+            match proto::decode::<Status>(&s.payload().to_bytes()) {
+                Ok(st) => {
+                    self.actors = st.actors;
+                    ingested = Some(st.env_steps);
+                    if st.waiting_for_data {
+                        self.hungry_at = Some(Instant::now());
+                    }
+                }
+                Err(e) => {
+                    self.decode_errors += 1;
+                    warn!(error = %e, "dropped a bad status message");
+                }
+            }
+        }
+        ingested
+    }
+}
+
 /// Run an actor until Stop, Ctrl-C (`stop`) or a join timeout.
 pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, Error> {
     let run = RunId::new(cfg.name.clone())?;
@@ -235,6 +285,11 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
     let mut seq = 0u64;
     let mut step = 0u64;
     let mut episodes_per_slot = vec![0u64; e_count];
+    let mut pacer = Pacer::new(cfg);
+    pacer.learner_ingested(first.env_steps);
+    pacer.reopen();
+    let mut learner_view = LearnerView::default();
+    let mut paused_since: Option<Instant> = None;
 
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -253,6 +308,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
                         version = w.version;
                         learner_env_steps = w.env_steps;
                         summary.weights_applied += 1;
+                        pacer.learner_ingested(w.env_steps);
                     }
                     Err(e) => {
                         summary.weights_rejected += 1;
@@ -296,7 +352,34 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
             }
             version = w.version;
             learner_env_steps = w.env_steps;
+            pacer.learner_ingested(w.env_steps);
+            pacer.reopen();
             info!(actor = opts.id, epoch, version, "rejoined the learner");
+        }
+
+        // Pacing: once this actor's share of the version is sent, wait (bounded) for newer
+        // weights or for a learner that says it waits for data; the loop's top polls both.
+        if let Some(ingested) = learner_view.poll(&bus.status) {
+            pacer.learner_ingested(ingested);
+        }
+        if pacer.must_wait(learner_view.actors) {
+            let since = *paused_since.get_or_insert_with(|| {
+                summary.pace_waits += 1;
+                Instant::now()
+            });
+            let hungry = learner_view.hungry_at.is_some_and(|t| t > since);
+            let timed_out = since.elapsed() >= Duration::from_millis(cfg.cluster.pace_wait_ms);
+            if !(hungry || timed_out) {
+                std::thread::sleep(Duration::from_millis(2));
+                continue;
+            }
+            if !hungry {
+                summary.pace_timeouts += 1;
+            }
+            pacer.reopen();
+        }
+        if let Some(since) = paused_since.take() {
+            summary.pace_wait_s += since.elapsed().as_secs_f64();
         }
 
         // One step: phase 1 → intents out over the bus → peers' intents in → phase 2 → env.
@@ -338,6 +421,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         );
         step += 1;
         summary.env_steps += e_count as u64;
+        pacer.sent(e_count as u64);
 
         for (slot, chunk) in report.chunks {
             let msg = to_wire(
@@ -375,8 +459,18 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         }
     }
     summary.inbox = inbox.counters;
+    summary.status_decode_errors = learner_view.decode_errors;
     summary.weights_version = version;
-    info!(actor = opts.id, env_steps = summary.env_steps, chunks = summary.chunks_sent, reason = %summary.stop_reason, "actor stopped");
+    info!(
+        actor = opts.id,
+        env_steps = summary.env_steps,
+        chunks = summary.chunks_sent,
+        pace_waits = summary.pace_waits,
+        pace_timeouts = summary.pace_timeouts,
+        pace_wait_s = format!("{:.1}", summary.pace_wait_s),
+        reason = %summary.stop_reason,
+        "actor stopped"
+    );
     drop(bus.token.take());
     let _ = bus.session.close().wait();
     Ok(summary)

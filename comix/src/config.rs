@@ -309,6 +309,15 @@ pub struct ClusterConfig {
     pub learner_endpoint: String,
     /// The learner writes a `system` metrics record (lag, drops, per-actor steps) this often.
     pub system_log_ms: u64,
+    /// Actors keep at most their share of `pace_slack · weights_every / replay_ratio` env
+    /// steps sent but not yet taken in by the learner, then wait for its intake to catch up,
+    /// for a learner waiting for data, or `pace_wait_ms` (actor `pace` module).
+    pub pace: bool,
+    /// The window in weights versions' worth of the learner's intake (≥ 1): how much data
+    /// may wait in the learner's staging queue.
+    pub pace_slack: f64,
+    /// Longest an actor waits before it sends another share anyway, in milliseconds.
+    pub pace_wait_ms: u64,
 }
 
 impl Default for ClusterConfig {
@@ -319,6 +328,9 @@ impl Default for ClusterConfig {
             weights_every: 10,
             learner_endpoint: "tcp/127.0.0.1:7447".into(),
             system_log_ms: 5_000,
+            pace: true,
+            pace_slack: 2.0,
+            pace_wait_ms: 2_000,
         }
     }
 }
@@ -576,6 +588,20 @@ impl Config {
             format!(
                 "cluster.learner_endpoint: must be a Zenoh TCP endpoint like tcp/127.0.0.1:7447, got {:?}",
                 c.learner_endpoint
+            ),
+        );
+        check(
+            c.pace_slack.is_finite() && (1.0..=1000.0).contains(&c.pace_slack),
+            format!(
+                "cluster.pace_slack: must be in [1, 1000], got {}",
+                c.pace_slack
+            ),
+        );
+        check(
+            (1..=600_000).contains(&c.pace_wait_ms),
+            format!(
+                "cluster.pace_wait_ms: must be in 1..=600000, got {}",
+                c.pace_wait_ms
             ),
         );
         check(

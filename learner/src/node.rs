@@ -343,7 +343,7 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
 
         if last_status.elapsed() >= Duration::from_millis(500) {
             last_status = Instant::now();
-            let status = status_of(&core, version, &live, &lags, &counters);
+            let status = status_of(&core, version, &live, &lags, &counters, staged.is_empty());
             if let Ok(bytes) = proto::encode(&status) {
                 let _ = bus.status.put(bytes).wait();
             }
@@ -360,7 +360,15 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
         }
         if last_system.elapsed() >= Duration::from_millis(cfg.cluster.system_log_ms) {
             last_system = Instant::now();
-            log_system(&mut core, version, &live, &mut lags, &counters, &actors)?;
+            log_system(
+                &mut core,
+                version,
+                &live,
+                &mut lags,
+                &counters,
+                &actors,
+                staged.len(),
+            )?;
         }
     };
 
@@ -370,7 +378,15 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
     }) {
         let _ = bus.control.put(bytes).wait();
     }
-    log_system(&mut core, version, &live, &mut lags, &counters, &actors)?;
+    log_system(
+        &mut core,
+        version,
+        &live,
+        &mut lags,
+        &counters,
+        &actors,
+        staged.len(),
+    )?;
     let counters_path = opts.run_dir.join("ingest.json");
     let text = serde_json::to_string_pretty(&counters).unwrap_or_default();
     crate::checkpoint::write_atomic(&counters_path, text.as_bytes())?;
@@ -498,6 +514,7 @@ fn status_of(
     live: &HashSet<(u32, u64)>,
     lags: &[u64],
     c: &IngestCounters,
+    nothing_staged: bool,
 ) -> Status {
     let (lag_min, lag_max) = (
         lags.iter().copied().min().unwrap_or(0),
@@ -522,7 +539,8 @@ fn status_of(
         last_return: core.last_return.map(|r| r as f32),
         chunks_dropped: c.too_old + c.unknown_epoch + c.shape_errors,
         decode_errors: c.decode_errors,
-        waiting_for_data: !core.update_due(),
+        // Owed no update and nothing staged to take in: the next data is wanted now.
+        waiting_for_data: !core.update_due() && nothing_staged,
     }
 }
 
@@ -533,8 +551,9 @@ fn log_system(
     lags: &mut Vec<u64>,
     c: &IngestCounters,
     actors: &BTreeMap<u32, ActorInfo>,
+    staged: usize,
 ) -> Result<(), Error> {
-    let s = status_of(core, version, live, lags, c);
+    let s = status_of(core, version, live, lags, c, staged == 0);
     let mut vals: Vec<(String, f64)> = vec![
         ("system/weights_version".into(), version as f64),
         ("system/actors".into(), f64::from(s.actors)),
@@ -554,6 +573,7 @@ fn log_system(
             c.episode_decode_errors as f64,
         ),
         ("system/backlog_dropped".into(), c.backlog_dropped as f64),
+        ("system/staged_chunks".into(), staged as f64),
     ];
     for (a, info) in actors {
         vals.push((format!("system/actor_{a}_env_steps"), info.env_steps as f64));

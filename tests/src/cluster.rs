@@ -254,6 +254,16 @@ pub fn open_session(endpoint: &str) -> zenoh::Session {
     zenoh::open(c).wait().expect("open zenoh session")
 }
 
+/// A router session listening on `endpoint`, where a test stands in for the learner.
+pub fn open_router(endpoint: &str) -> zenoh::Session {
+    use zenoh::Wait;
+    let mut c = zenoh::Config::default();
+    for (k, v) in proto::bus::SessionSettings::learner(endpoint).json5_pairs() {
+        c.insert_json5(k, &v).expect("zenoh config");
+    }
+    zenoh::open(c).wait().expect("open zenoh router session")
+}
+
 /// Parse `key=value` numbers out of an actor's final summary line ("weights v7", …).
 pub fn number_after(text: &str, marker: &str) -> Option<u64> {
     let pos = text.rfind(marker)? + marker.len();

@@ -196,6 +196,7 @@ fn garbage_on_every_topic_is_counted_and_ignored() {
                 keys::episodes(&run, 0),
                 keys::weights(&run),
                 keys::a2a(&run, 0, 0),
+                keys::status(&run),
             ] {
                 s.put(key, g.clone()).wait().unwrap();
             }
@@ -250,4 +251,142 @@ fn garbage_on_every_topic_is_counted_and_ignored() {
         number_after(log, "bad control ").unwrap_or(0) >= 1,
         "bad control not counted:\n{log}"
     );
+    let control = &log[log.rfind("bad control ").unwrap()..];
+    assert!(
+        number_after(control, " status ").unwrap_or(0) >= 4,
+        "bad status messages not counted:\n{log}"
+    );
+}
+
+/// The test is the learner: it serves weights v1, says one actor is alive and that it is not
+/// waiting for data, and counts the env steps that arrive. A paced actor sends its window
+/// (`pace_slack · weights_every / replay_ratio` = 1 · 1 / 0.05 = 20 env steps) and waits; when
+/// the learner reports those 20 taken in, it sends 20 more; a status saying the learner waits
+/// for data opens the window once more.
+#[test]
+fn a_paced_actor_keeps_to_its_window_and_goes_on_as_the_learner_takes_data_in() {
+    use comix::config::Config;
+    use comix::model::Policy;
+    use comix_tests::cluster::open_router;
+    use proto::{Status, Weights};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::time::Instant;
+
+    let _serial = serial();
+    let text = format!("{TINY}pace_slack = 1.0\npace_wait_ms = 600000\n");
+    let mut h = Harness::new(std::path::Path::new(EXE), &text);
+    let cfg = Config::from_toml_str(&text, std::path::Path::new("tiny.toml"), &[]).unwrap();
+    let run = RunId::new("e2e").unwrap();
+    let router = open_router(&h.endpoint);
+    let record = Policy::new(&cfg.agent, &cfg.env.info(), 7)
+        .to_bytes()
+        .unwrap();
+    let v1 = proto::encode(&Weights::new(1, 0, 0, record.clone())).unwrap();
+    let _queryable = router
+        .declare_queryable(keys::weights_latest(&run))
+        .callback(move |q| {
+            let _ = q.reply(q.key_expr().clone(), v1.clone()).wait();
+        })
+        .wait()
+        .unwrap();
+    let received = Arc::new(AtomicU64::new(0));
+    let counter = received.clone();
+    let _chunks = router
+        .declare_subscriber(keys::transitions_all(&run))
+        .callback(move |s| {
+            if let Ok(c) = proto::decode::<TransitionChunk>(&s.payload().to_bytes()) {
+                counter.fetch_add(u64::from(c.len), Ordering::SeqCst);
+            }
+        })
+        .wait()
+        .unwrap();
+    let status = |waiting: bool, taken_in: u64| {
+        let st = Status {
+            updates: 0,
+            env_steps: taken_in,
+            weights_version: 1,
+            actors: 1,
+            lag_min: 0,
+            lag_mean: 0.0,
+            lag_max: 0,
+            env_steps_per_s: 0.0,
+            updates_per_s: 0.0,
+            last_return: None,
+            chunks_dropped: 0,
+            decode_errors: 0,
+            waiting_for_data: waiting,
+        };
+        router
+            .put(keys::status(&run), proto::encode(&st).unwrap())
+            .wait()
+            .unwrap();
+    };
+    // Wait until arrivals have stopped for `quiet`, then return the count.
+    let settle = |quiet: Duration, taken_in: u64| -> u64 {
+        let start = Instant::now();
+        let mut last = received.load(Ordering::SeqCst);
+        let mut since = Instant::now();
+        while start.elapsed() < WAIT {
+            status(false, taken_in);
+            std::thread::sleep(Duration::from_millis(100));
+            let now = received.load(Ordering::SeqCst);
+            if now != last {
+                (last, since) = (now, Instant::now());
+            } else if now > 0 && since.elapsed() >= quiet {
+                return now;
+            }
+        }
+        panic!("arrivals did not settle within {WAIT:?}: {last} env steps");
+    };
+
+    h.start_actor(0);
+    // One share per version; a chunk still open when the actor stops may hold back up to
+    // one step per env slot (2 here).
+    let first = settle(Duration::from_secs(2), 0);
+    assert!(
+        (18..=20).contains(&first),
+        "first window: {first} env steps"
+    );
+    // The learner took in the 20 and made an update.
+    let v2 = Weights::new(2, 1, 20, record.clone());
+    router
+        .put(keys::weights(&run), proto::encode(&v2).unwrap())
+        .wait()
+        .unwrap();
+    let second = settle(Duration::from_secs(2), 20);
+    assert!(
+        (38..=40).contains(&second),
+        "after the learner took in 20: {second} env steps"
+    );
+    status(true, 20);
+    let third = settle(Duration::from_secs(2), 20);
+    assert!(
+        (58..=60).contains(&third),
+        "after a status asking for data: {third} env steps"
+    );
+
+    let stop_bytes = proto::encode(&Control::Stop {
+        reason: "test over".into(),
+    })
+    .unwrap();
+    for _ in 0..5 {
+        router
+            .put(keys::control(&run), stop_bytes.clone())
+            .wait()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (_, logs) = h.wait_all(Duration::from_secs(60));
+    let log = &logs[&0];
+    assert!(
+        number_after(log, "paced ").unwrap_or(0) >= 3,
+        "the actor did not report its waits:\n{log}"
+    );
+    assert_eq!(
+        number_after(log, "times ("),
+        Some(0),
+        "no wait ran out:\n{log}"
+    );
+    let _ = router.close().wait();
 }

@@ -58,7 +58,7 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     };
     let s = actor::node::run(&config, &opts, &stop)?;
     println!(
-        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {}, bad control {}; {}",
+        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {}, bad control {} status {}, paced {} times ({} ran out, {:.1} s); {}",
         args.id,
         s.env_steps,
         s.episodes,
@@ -71,6 +71,10 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
         s.inbox.missing,
         s.inbox.decode_errors,
         s.control_decode_errors,
+        s.status_decode_errors,
+        s.pace_waits,
+        s.pace_timeouts,
+        s.pace_wait_s,
         s.stop_reason
     );
     Ok(())
