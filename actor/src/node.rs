@@ -285,7 +285,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
     let mut seq = 0u64;
     let mut step = 0u64;
     let mut episodes_per_slot = vec![0u64; e_count];
-    let mut pacer = Pacer::new(cfg);
+    let mut pacer = Pacer::new(cfg, e_count);
     pacer.learner_ingested(first.env_steps);
     pacer.reopen();
     let mut learner_view = LearnerView::default();
@@ -373,10 +373,12 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
                 std::thread::sleep(Duration::from_millis(2));
                 continue;
             }
-            if !hungry {
+            if hungry {
+                pacer.reopen();
+            } else {
                 summary.pace_timeouts += 1;
+                pacer.grant(learner_view.actors);
             }
-            pacer.reopen();
         }
         if let Some(since) = paused_since.take() {
             summary.pace_wait_s += since.elapsed().as_secs_f64();

@@ -5,10 +5,13 @@
 //! from all actors together. An actor that steps faster only fills the learner's staging queue
 //! with chunks that grow too old and get dropped, and on a small machine it takes the cores
 //! the learner needs. So an actor keeps at most its share (`1 / actors`) of a window of
-//! `slack · K / ρ` env steps sent but not yet taken in (the learner reports its intake with
-//! every weights publication and status message), and waits once it has that much out — until
-//! the learner's intake catches up, the learner says it waits for data (warm-up, a lost
-//! actor), or `pace_wait_ms` runs out.
+//! `slack · K / ρ` env steps stepped but not yet taken in (the learner reports its intake with
+//! every weights publication and status message), plus the steps its own open chunks can hold
+//! (`E · chunk_len`: stepped, not yet sent), and waits once it has that much out — until the
+//! learner's intake catches up, or the learner says it waits for data (warm-up, a lost actor:
+//! the window opens afresh). If neither comes within `pace_wait_ms` the actor steps one more
+//! share and waits again; what it has out still counts, so a backlog drains once the learner
+//! is back.
 
 use comix::config::Config;
 
@@ -18,36 +21,43 @@ pub struct Pacer {
     /// `slack · K / ρ`: env steps all actors together may have sent beyond what the learner
     /// has taken in; `None` when pacing is off.
     window: Option<f64>,
-    /// Env steps this actor has sent, all told.
+    /// Env steps this actor's open chunks hold at most: stepped, not yet sent.
+    open: u64,
+    /// Env steps this actor has stepped, all told.
     sent: u64,
     /// Env steps the learner had taken in, all actors together, as last reported.
     ingested: u64,
     /// `(sent, ingested)` when the window was last opened afresh.
     base: (u64, u64),
+    /// After a wait ran out, the actor may step on until `sent` reaches this.
+    granted_until: u64,
 }
 
 impl Pacer {
-    pub fn new(cfg: &Config) -> Self {
+    /// Pacing for an actor with `n_envs` env instances under `cfg`.
+    pub fn new(cfg: &Config, n_envs: usize) -> Self {
         let c = &cfg.cluster;
         let window = c
             .pace
             .then(|| c.pace_slack * c.weights_every as f64 / cfg.train.replay_ratio);
         Self {
             window,
+            open: (n_envs * cfg.train.chunk_len) as u64,
             sent: 0,
             ingested: 0,
             base: (0, 0),
+            granted_until: 0,
         }
     }
 
-    /// This actor's share of the window when `actors` actors are alive (at least 1 env step,
-    /// so that an actor always makes progress; 0 actors = not yet known, counted as 1).
+    /// This actor's share of the window when `actors` actors are alive (0 = not yet known,
+    /// counted as 1), plus what its open chunks hold.
     pub fn share(&self, actors: u32) -> Option<u64> {
         self.window
-            .map(|w| (w / f64::from(actors.max(1))).ceil().max(1.0) as u64)
+            .map(|w| (w / f64::from(actors.max(1))).ceil() as u64 + self.open.max(1))
     }
 
-    /// `steps` env steps were sent.
+    /// `steps` env steps were stepped (their transitions are sent as their chunks close).
     pub fn sent(&mut self, steps: u64) {
         self.sent += steps;
     }
@@ -73,14 +83,22 @@ impl Pacer {
 
     /// True when this actor has its share of the window outstanding and should wait.
     pub fn must_wait(&self, actors: u32) -> bool {
-        self.share(actors)
-            .is_some_and(|s| self.outstanding(actors) >= s as f64)
+        self.sent >= self.granted_until
+            && self
+                .share(actors)
+                .is_some_and(|s| self.outstanding(actors) >= s as f64)
     }
 
-    /// Open the window afresh: the learner asked for data, the wait ran out, or the actor
-    /// (re)joined.
+    /// Open the window afresh: the learner asked for data (so nothing of this actor's waits
+    /// there), or the actor (re)joined.
     pub fn reopen(&mut self) {
         self.base = (self.sent, self.ingested);
+    }
+
+    /// The wait ran out without word from the learner: step one more share, keeping count
+    /// of what is out.
+    pub fn grant(&mut self, actors: u32) {
+        self.granted_until = self.sent + self.share(actors).unwrap_or(0);
     }
 }
 
@@ -88,55 +106,60 @@ impl Pacer {
 mod tests {
     use super::*;
 
+    /// A config with chunk_len 1, so a test's actor with 1 env holds 1 open step.
     fn cfg(pace: bool, every: u64, ratio: f64, slack: f64) -> Config {
         let mut c = Config::default();
         c.cluster.pace = pace;
         c.cluster.weights_every = every;
         c.cluster.pace_slack = slack;
         c.train.replay_ratio = ratio;
+        c.train.chunk_len = 1;
         c
     }
 
     #[test]
-    fn the_share_is_the_window_split_between_actors() {
+    fn the_share_is_the_window_split_between_actors_plus_the_open_chunks() {
         // K = 10 updates per version at ρ = 0.02: the learner takes 500 env steps per
-        // version; slack 2 lets two versions' worth be in flight.
-        let p = Pacer::new(&cfg(true, 10, 0.02, 2.0));
-        assert_eq!(p.share(1), Some(1000));
-        assert_eq!(p.share(2), Some(500));
-        assert_eq!(p.share(3), Some(334));
+        // version; slack 2 lets two versions' worth be out. 4 envs × chunk_len 20 on top.
+        let mut c = cfg(true, 10, 0.02, 2.0);
+        c.train.chunk_len = 20;
+        let p = Pacer::new(&c, 4);
+        assert_eq!(p.share(1), Some(1000 + 80));
+        assert_eq!(p.share(2), Some(500 + 80));
+        assert_eq!(p.share(3), Some(334 + 80));
         assert_eq!(
             p.share(0),
-            Some(1000),
+            Some(1080),
             "unknown actor count = this one alone"
         );
     }
 
     #[test]
     fn an_actor_waits_with_its_share_outstanding_and_goes_on_as_the_learner_takes_it_in() {
-        let mut p = Pacer::new(&cfg(true, 2, 0.5, 1.0)); // window 4, share 2 of 2 actors
-        p.sent(1);
+        // Window 4; of 2 actors, share 2 + 1 open step.
+        let mut p = Pacer::new(&cfg(true, 2, 0.5, 1.0), 1);
+        p.sent(2);
         assert!(!p.must_wait(2));
         p.sent(1);
-        assert!(p.must_wait(2), "2 outstanding of a share of 2");
-        assert!(!p.must_wait(1), "alone, its share is 4");
+        assert!(p.must_wait(2), "3 outstanding of a share of 3");
+        assert!(!p.must_wait(1), "alone, its share is 5");
         // The learner took in 2 env steps from the two actors: 1 is this one's.
         p.learner_ingested(2);
-        assert_eq!(p.outstanding(2), 1.0);
+        assert_eq!(p.outstanding(2), 2.0);
         assert!(!p.must_wait(2));
         p.sent(1);
         assert!(p.must_wait(2));
-        // Sending in step with the intake never has to wait: sent 2k, learner took 4k.
+        // Stepping in step with the intake keeps the same amount out.
         for k in 2..50u64 {
             p.learner_ingested(2 * k);
             p.sent(1);
-            assert!(p.outstanding(2) <= 2.0);
+            assert_eq!(p.outstanding(2), 3.0);
         }
     }
 
     #[test]
     fn reopening_forgives_what_is_outstanding_and_a_restarted_learner_reopens() {
-        let mut p = Pacer::new(&cfg(true, 2, 0.5, 1.0));
+        let mut p = Pacer::new(&cfg(true, 2, 0.5, 1.0), 1); // share 4 + 1, alone
         // Joining a learner that has taken in 100 env steps already (the actor reopens).
         p.learner_ingested(100);
         p.reopen();
@@ -144,7 +167,7 @@ mod tests {
         assert!(p.must_wait(1));
         p.reopen();
         assert!(!p.must_wait(1));
-        p.sent(4);
+        p.sent(5);
         assert!(p.must_wait(1));
         // The learner came back from an older checkpoint: its count went back.
         p.learner_ingested(10);
@@ -153,8 +176,27 @@ mod tests {
     }
 
     #[test]
+    fn a_wait_that_runs_out_lets_one_share_out_and_keeps_count_of_it() {
+        let mut p = Pacer::new(&cfg(true, 2, 0.5, 1.0), 1); // share 5, alone
+        p.sent(5);
+        assert!(p.must_wait(1));
+        p.grant(1);
+        for _ in 0..5 {
+            assert!(!p.must_wait(1));
+            p.sent(1);
+        }
+        assert!(p.must_wait(1), "one share granted, no more");
+        assert_eq!(p.outstanding(1), 10.0);
+        // The learner is back and takes in 4: 6 still out, so it waits for more intake.
+        p.learner_ingested(4);
+        assert!(p.must_wait(1));
+        p.learner_ingested(6);
+        assert!(!p.must_wait(1));
+    }
+
+    #[test]
     fn pacing_off_never_waits() {
-        let mut p = Pacer::new(&cfg(false, 10, 0.02, 2.0));
+        let mut p = Pacer::new(&cfg(false, 10, 0.02, 2.0), 8);
         p.sent(1 << 40);
         assert_eq!(p.share(2), None);
         assert!(!p.must_wait(2));

@@ -310,13 +310,15 @@ pub struct ClusterConfig {
     /// The learner writes a `system` metrics record (lag, drops, per-actor steps) this often.
     pub system_log_ms: u64,
     /// Actors keep at most their share of `pace_slack · weights_every / replay_ratio` env
-    /// steps sent but not yet taken in by the learner, then wait for its intake to catch up,
-    /// for a learner waiting for data, or `pace_wait_ms` (actor `pace` module).
+    /// steps (plus what their open chunks hold) stepped but not yet taken in by the learner,
+    /// then wait for its intake to catch up or for a learner waiting for data; after
+    /// `pace_wait_ms` without either they step one more share (actor `pace` module).
     pub pace: bool,
     /// The window in weights versions' worth of the learner's intake (≥ 1): how much data
     /// may wait in the learner's staging queue.
     pub pace_slack: f64,
-    /// Longest an actor waits before it sends another share anyway, in milliseconds.
+    /// Longest an actor waits before it steps one more share anyway, in milliseconds (a safety
+    /// valve: a learner busy evaluating is simply waited for).
     pub pace_wait_ms: u64,
 }
 
@@ -330,7 +332,7 @@ impl Default for ClusterConfig {
             system_log_ms: 5_000,
             pace: true,
             pace_slack: 2.0,
-            pace_wait_ms: 2_000,
+            pace_wait_ms: 10_000,
         }
     }
 }

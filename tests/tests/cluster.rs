@@ -259,10 +259,10 @@ fn garbage_on_every_topic_is_counted_and_ignored() {
 }
 
 /// The test is the learner: it serves weights v1, says one actor is alive and that it is not
-/// waiting for data, and counts the env steps that arrive. A paced actor sends its window
-/// (`pace_slack · weights_every / replay_ratio` = 1 · 1 / 0.05 = 20 env steps) and waits; when
-/// the learner reports those 20 taken in, it sends 20 more; a status saying the learner waits
-/// for data opens the window once more.
+/// waiting for data, and counts the env steps that arrive. A paced actor steps its window
+/// (`pace_slack · weights_every / replay_ratio` = 1 · 1 / 0.05 = 20 env steps, plus the 2 × 2
+/// its open chunks hold) and waits; when the learner reports 20 taken in, it steps 20 more; a
+/// status saying the learner waits for data opens the window once more.
 #[test]
 fn a_paced_actor_keeps_to_its_window_and_goes_on_as_the_learner_takes_data_in() {
     use comix::config::Config;
@@ -341,11 +341,10 @@ fn a_paced_actor_keeps_to_its_window_and_goes_on_as_the_learner_takes_data_in() 
     };
 
     h.start_actor(0);
-    // One share per version; a chunk still open when the actor stops may hold back up to
-    // one step per env slot (2 here).
+    // A chunk still open when the actor waits may hold back one step per env slot (2 here).
     let first = settle(Duration::from_secs(2), 0);
     assert!(
-        (18..=20).contains(&first),
+        (22..=24).contains(&first),
         "first window: {first} env steps"
     );
     // The learner took in the 20 and made an update.
@@ -356,13 +355,13 @@ fn a_paced_actor_keeps_to_its_window_and_goes_on_as_the_learner_takes_data_in() 
         .unwrap();
     let second = settle(Duration::from_secs(2), 20);
     assert!(
-        (38..=40).contains(&second),
+        (42..=44).contains(&second),
         "after the learner took in 20: {second} env steps"
     );
     status(true, 20);
     let third = settle(Duration::from_secs(2), 20);
     assert!(
-        (58..=60).contains(&third),
+        (66..=68).contains(&third),
         "after a status asking for data: {third} env steps"
     );
 
