@@ -238,7 +238,8 @@ poll
 u_cut=$(j .updates) a1_cut=$(j .a1)
 t_reconnect=$(now)
 timeout 30 docker network connect --alias actor0 "$NET" "$ACTOR0" || die "network connect"
-log "   reconnected; during the cut: updates $u0 -> $u_cut, actor 1 $a1_c -> $a1_cut env steps"
+t_connected=$(now)
+log "   reconnected (docker network connect took $(secs "$t_reconnect" "$t_connected") s); during the cut: updates $u0 -> $u_cut, actor 1 $a1_c -> $a1_cut env steps"
 end=$(($(date +%s) + 120))
 until [ "$(count "$ACTOR0" "rejoined the learner actor=0")" -gt "$rejoined0" ]; do
   [ "$(date +%s)" -lt "$end" ] || die "actor 0 did not rejoin after the cut"
@@ -266,7 +267,7 @@ awk -v g="$gap" 'BEGIN { exit !(g <= 5.0) }' && [ "$u_cut" -ge $((u0 + 3)) ] && 
 check $ok "3: the learner went on during the cut: updates $u0 -> $u_cut in ${CUT_S} s, longest pause between its system records ${gap} s (bound 5 s)"
 [ "$(d decode_errors)" = 0 ] && [ "$(docker inspect -f '{{.RestartCount}}' "$LEARNER" "$ACTOR0" "$ACTOR1" | sort -u)" = 0 ] && ok=1 || ok=0
 check $ok "3: nothing crashed (restart counts 0) and no decode errors"
-FIGURES+=("network cut ${CUT_S} s -> reconnect -> rejoined: ${t_rejoin_cut} s (data at the learner after ${t_stream_cut} s; learner's longest pause ${gap} s)")
+FIGURES+=("network cut ${CUT_S} s -> reconnect -> rejoined: ${t_rejoin_cut} s, of which docker network connect $(secs "$t_reconnect" "$t_connected") s (data at the learner after ${t_stream_cut} s; learner's longest pause ${gap} s)")
 
 # ---- 4. kill the learner, restart it from its checkpoint
 log "4. docker kill learner"

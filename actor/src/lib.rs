@@ -26,6 +26,16 @@ pub const ROLE: &str = "actor";
 /// Open a Zenoh session from bus settings (the one place this crate configures Zenoh).
 pub fn open_session(settings: &proto::bus::SessionSettings) -> Result<zenoh::Session, Error> {
     use zenoh::Wait;
+    zenoh::open(zenoh_config(settings)?)
+        .wait()
+        .map_err(|e| Error::Bus {
+            what: "opening the session",
+            message: e.to_string(),
+        })
+}
+
+/// The Zenoh configuration for bus settings.
+fn zenoh_config(settings: &proto::bus::SessionSettings) -> Result<zenoh::Config, Error> {
     let mut config = zenoh::Config::default();
     for (key, value) in settings.json5_pairs() {
         config.insert_json5(key, &value).map_err(|e| Error::Bus {
@@ -33,8 +43,28 @@ pub fn open_session(settings: &proto::bus::SessionSettings) -> Result<zenoh::Ses
             message: format!("{key} = {value}: {e}"),
         })?;
     }
-    zenoh::open(config).wait().map_err(|e| Error::Bus {
-        what: "opening the session",
-        message: e.to_string(),
-    })
+    Ok(config)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::bus::{CONNECT_RETRY_INIT_MS, CONNECT_RETRY_MAX_MS, SessionSettings};
+
+    #[test]
+    fn zenoh_takes_every_setting_and_the_client_retries_within_a_second() {
+        for s in [
+            SessionSettings::member("tcp/127.0.0.1:7447"),
+            SessionSettings::learner("tcp/127.0.0.1:7447"),
+        ] {
+            let config = zenoh_config(&s).expect("zenoh accepts the bus settings");
+            let retry = config.get_json("connect/retry").unwrap();
+            assert!(
+                retry.contains(&format!("\"period_init_ms\":{CONNECT_RETRY_INIT_MS}"))
+                    && retry.contains(&format!("\"period_max_ms\":{CONNECT_RETRY_MAX_MS}")),
+                "{retry}"
+            );
+            assert_eq!(config.get_json("transport/link/tx/lease").unwrap(), "2000");
+        }
+    }
 }

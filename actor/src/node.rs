@@ -286,9 +286,9 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
     let mut step = 0u64;
     let mut episodes_per_slot = vec![0u64; e_count];
     let mut pacer = Pacer::new(cfg, e_count);
-    pacer.learner_ingested(first.env_steps);
-    pacer.reopen();
     let mut learner_view = LearnerView::default();
+    pacer.learner_ingested(first.env_steps, learner_view.actors);
+    pacer.reopen();
     let mut paused_since: Option<Instant> = None;
 
     loop {
@@ -308,7 +308,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
                         version = w.version;
                         learner_env_steps = w.env_steps;
                         summary.weights_applied += 1;
-                        pacer.learner_ingested(w.env_steps);
+                        pacer.learner_ingested(w.env_steps, learner_view.actors);
                     }
                     Err(e) => {
                         summary.weights_rejected += 1;
@@ -352,7 +352,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
             }
             version = w.version;
             learner_env_steps = w.env_steps;
-            pacer.learner_ingested(w.env_steps);
+            pacer.learner_ingested(w.env_steps, learner_view.actors);
             pacer.reopen();
             info!(actor = opts.id, epoch, version, "rejoined the learner");
         }
@@ -360,7 +360,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         // Pacing: once this actor's share of the version is sent, wait (bounded) for newer
         // weights or for a learner that says it waits for data; the loop's top polls both.
         if let Some(ingested) = learner_view.poll(&bus.status) {
-            pacer.learner_ingested(ingested);
+            pacer.learner_ingested(ingested, learner_view.actors);
         }
         if pacer.must_wait(learner_view.actors) {
             let since = *paused_since.get_or_insert_with(|| {
@@ -507,7 +507,9 @@ fn wait_for_weights(bus: &Bus, opts: &ActorOptions, stop: &AtomicBool) -> Option
             return None;
         }
         std::thread::sleep(backoff);
-        backoff = (backoff * 2).min(Duration::from_secs(2));
+        // Capped at 500 ms: a learner that comes back is seen within half a second (the
+        // query itself returns at once while no route to the learner exists).
+        backoff = (backoff * 2).min(Duration::from_millis(500));
     }
 }
 

@@ -11,7 +11,9 @@
 //! learner's intake catches up, or the learner says it waits for data (warm-up, a lost actor:
 //! the window opens afresh). If neither comes within `pace_wait_ms` the actor steps one more
 //! share and waits again; what it has out still counts, so a backlog drains once the learner
-//! is back.
+//! is back. The learner's intake is credited to this actor as it comes in, an equal share of
+//! each increment between the actors alive at that moment, so a peer that leaves or joins
+//! changes how later intake is split, never what was already credited.
 
 use comix::config::Config;
 
@@ -27,8 +29,10 @@ pub struct Pacer {
     sent: u64,
     /// Env steps the learner had taken in, all actors together, as last reported.
     ingested: u64,
-    /// `(sent, ingested)` when the window was last opened afresh.
-    base: (u64, u64),
+    /// `sent` when the window was last opened afresh.
+    base_sent: u64,
+    /// This actor's share of what the learner took in since then.
+    taken: f64,
     /// After a wait ran out, the actor may step on until `sent` reaches this.
     granted_until: u64,
 }
@@ -45,7 +49,8 @@ impl Pacer {
             open: (n_envs * cfg.train.chunk_len) as u64,
             sent: 0,
             ingested: 0,
-            base: (0, 0),
+            base_sent: 0,
+            taken: 0.0,
             granted_until: 0,
         }
     }
@@ -62,23 +67,23 @@ impl Pacer {
         self.sent += steps;
     }
 
-    /// The learner reports `ingested` env steps taken in (from weights or a status). A count
-    /// that went back means a restarted learner: the window opens afresh.
-    pub fn learner_ingested(&mut self, ingested: u64) {
+    /// The learner reports `ingested` env steps taken in (from weights or a status), with
+    /// `actors` alive (0 = not yet known, counted as 1): this actor is credited an equal share
+    /// of what came in since the last report. A count that went back means a restarted
+    /// learner: the window opens afresh.
+    pub fn learner_ingested(&mut self, ingested: u64, actors: u32) {
         if ingested < self.ingested {
             self.ingested = ingested;
             self.reopen();
         } else {
+            self.taken += (ingested - self.ingested) as f64 / f64::from(actors.max(1));
             self.ingested = ingested;
         }
     }
 
-    /// Env steps this actor has sent that the learner has not yet taken in, counting this
-    /// actor's part of the learner's intake as an equal share between `actors`.
-    pub fn outstanding(&self, actors: u32) -> f64 {
-        let sent = (self.sent - self.base.0) as f64;
-        let taken = (self.ingested - self.base.1) as f64 / f64::from(actors.max(1));
-        sent - taken
+    /// Env steps this actor has sent that the learner has not yet taken in (by its share).
+    pub fn outstanding(&self) -> f64 {
+        (self.sent - self.base_sent) as f64 - self.taken
     }
 
     /// True when this actor has its share of the window outstanding and should wait.
@@ -86,13 +91,14 @@ impl Pacer {
         self.sent >= self.granted_until
             && self
                 .share(actors)
-                .is_some_and(|s| self.outstanding(actors) >= s as f64)
+                .is_some_and(|s| self.outstanding() >= s as f64)
     }
 
     /// Open the window afresh: the learner asked for data (so nothing of this actor's waits
     /// there), or the actor (re)joined.
     pub fn reopen(&mut self) {
-        self.base = (self.sent, self.ingested);
+        self.base_sent = self.sent;
+        self.taken = 0.0;
     }
 
     /// The wait ran out without word from the learner: step one more share, keeping count
@@ -144,16 +150,16 @@ mod tests {
         assert!(p.must_wait(2), "3 outstanding of a share of 3");
         assert!(!p.must_wait(1), "alone, its share is 5");
         // The learner took in 2 env steps from the two actors: 1 is this one's.
-        p.learner_ingested(2);
-        assert_eq!(p.outstanding(2), 2.0);
+        p.learner_ingested(2, 2);
+        assert_eq!(p.outstanding(), 2.0);
         assert!(!p.must_wait(2));
         p.sent(1);
         assert!(p.must_wait(2));
         // Stepping in step with the intake keeps the same amount out.
         for k in 2..50u64 {
-            p.learner_ingested(2 * k);
+            p.learner_ingested(2 * k, 2);
             p.sent(1);
-            assert_eq!(p.outstanding(2), 3.0);
+            assert_eq!(p.outstanding(), 3.0);
         }
     }
 
@@ -161,7 +167,7 @@ mod tests {
     fn reopening_forgives_what_is_outstanding_and_a_restarted_learner_reopens() {
         let mut p = Pacer::new(&cfg(true, 2, 0.5, 1.0), 1); // share 4 + 1, alone
         // Joining a learner that has taken in 100 env steps already (the actor reopens).
-        p.learner_ingested(100);
+        p.learner_ingested(100, 1);
         p.reopen();
         p.sent(5);
         assert!(p.must_wait(1));
@@ -170,9 +176,9 @@ mod tests {
         p.sent(5);
         assert!(p.must_wait(1));
         // The learner came back from an older checkpoint: its count went back.
-        p.learner_ingested(10);
+        p.learner_ingested(10, 1);
         assert!(!p.must_wait(1));
-        assert_eq!(p.outstanding(1), 0.0);
+        assert_eq!(p.outstanding(), 0.0);
     }
 
     #[test]
@@ -186,11 +192,32 @@ mod tests {
             p.sent(1);
         }
         assert!(p.must_wait(1), "one share granted, no more");
-        assert_eq!(p.outstanding(1), 10.0);
+        assert_eq!(p.outstanding(), 10.0);
         // The learner is back and takes in 4: 6 still out, so it waits for more intake.
-        p.learner_ingested(4);
+        p.learner_ingested(4, 1);
         assert!(p.must_wait(1));
-        p.learner_ingested(6);
+        p.learner_ingested(6, 1);
+        assert!(!p.must_wait(1));
+    }
+
+    #[test]
+    fn a_peer_that_leaves_changes_how_later_intake_is_split_not_what_was_credited() {
+        // Window 40; of 2 actors, share 20 + 1 open step.
+        let mut p = Pacer::new(&cfg(true, 10, 0.5, 2.0), 1);
+        // A long run in step with a peer: 1 000 env steps each, 1 960 taken in all told.
+        p.sent(1000);
+        p.learner_ingested(1960, 2);
+        assert_eq!(p.outstanding(), 20.0);
+        assert!(!p.must_wait(2));
+        // The peer is gone. Its 20 still queued do not count as this actor's...
+        assert_eq!(p.outstanding(), 20.0);
+        // ... so alone (share 41) it may step 21 more, not the 980 that splitting the whole
+        // intake since it joined between 1 actor instead of 2 would have freed.
+        p.sent(21);
+        assert!(p.must_wait(1));
+        // From now on the whole intake is its own.
+        p.learner_ingested(1970, 1);
+        assert_eq!(p.outstanding(), 31.0);
         assert!(!p.must_wait(1));
     }
 

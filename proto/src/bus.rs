@@ -24,6 +24,11 @@ impl Mode {
     }
 }
 
+/// First wait (ms) before a client retries a learner it cannot reach; it doubles per try…
+pub const CONNECT_RETRY_INIT_MS: u64 = 200;
+/// … up to this (ms).
+pub const CONNECT_RETRY_MAX_MS: u64 = 1_000;
+
 /// What a process needs to join the bus.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SessionSettings {
@@ -83,6 +88,17 @@ impl SessionSettings {
             // Keep retrying, in the background, a learner that is not up yet or went away.
             ("connect/exit_on_failure", "false".to_string()),
             ("connect/timeout_ms", "-1".to_string()),
+            // ... and retry often: Zenoh's default backoff grows to 4 s between tries, so an
+            // actor whose link came back (a network cut, a restarted learner) sat up to 4 s
+            // more before it saw the learner again. 200 ms doubling to 1 s costs a few
+            // refused TCP connects per second while the learner is away.
+            (
+                "connect/retry",
+                format!(
+                    "{{period_init_ms: {}, period_max_ms: {}, period_increase_factor: 2}}",
+                    CONNECT_RETRY_INIT_MS, CONNECT_RETRY_MAX_MS
+                ),
+            ),
         ];
         if self.mode == Mode::Router {
             out.push(("timestamping/enabled", "true".to_string()));
@@ -119,6 +135,8 @@ mod tests {
         assert!(pairs.contains(&("connect/endpoints", "[\"tcp/127.0.0.1:7447\"]".to_string())));
         assert!(pairs.contains(&("listen/endpoints", "[]".to_string())));
         assert!(pairs.contains(&("scouting/multicast/enabled", "false".to_string())));
+        let retry = pairs.iter().find(|(k, _)| *k == "connect/retry").unwrap();
+        assert!(retry.1.contains("period_max_ms: 1000"), "{}", retry.1);
     }
 
     #[test]
