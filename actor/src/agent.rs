@@ -62,7 +62,9 @@ impl Agent {
     }
 
     /// Publish m_i for every env row: `messages [E, n, P]`, `greedy [E, n]`, `alive [E, n]`
-    /// are the whole step's tables; this agent sends its own rows (nothing where it is done).
+    /// are the whole step's tables; this agent sends its own rows (zeros where it is done).
+    /// An agent done in every env sends nothing (SPEC §2: a done agent sends nothing; no
+    /// peer waits for it) and this returns `false`.
     pub fn publish_intent(
         &mut self,
         at: StepId,
@@ -71,9 +73,12 @@ impl Agent {
         messages: &[f32],
         greedy: &[usize],
         alive: &[bool],
-    ) -> Result<(), Error> {
+    ) -> Result<bool, Error> {
         let i = self.index();
         let n_envs = alive.len() / n_agents;
+        if !(0..n_envs).any(|e| alive[e * n_agents + i]) {
+            return Ok(false);
+        }
         let p = messages.len() / (n_envs * n_agents);
         let mut rows = Vec::with_capacity(n_envs * p);
         let mut present = Vec::with_capacity(n_envs);
@@ -107,14 +112,14 @@ impl Agent {
             message: e.to_string(),
         })?;
         self.sent += 1;
-        Ok(())
+        Ok(true)
     }
 }
 
 /// Counters of the A2A exchange.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct InboxCounters {
-    /// Intents received for a step already finished (arrived after the deadline).
+    /// Intents received for a step already finished (they arrived after the deadline).
     pub late: u64,
     /// (step, sender) intents that had not arrived by the deadline.
     pub missing: u64,
@@ -228,5 +233,85 @@ impl Inbox {
             arrived,
             waited: start.elapsed(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A session on its own (peer mode, nothing to connect to): Zenoh routes its publications
+    /// to its own subscribers, which is all an actor's agents and inbox need here.
+    fn session() -> zenoh::Session {
+        let mut c = zenoh::Config::default();
+        for (k, v) in [
+            ("mode", "\"peer\""),
+            ("scouting/multicast/enabled", "false"),
+            ("listen/endpoints", "[]"),
+        ] {
+            c.insert_json5(k, v).unwrap();
+        }
+        zenoh::open(c).wait().unwrap()
+    }
+
+    #[test]
+    fn a_done_agent_sends_nothing_and_only_intents_past_their_step_count_as_late() {
+        let s = session();
+        let run = RunId::new("agent-test").unwrap();
+        let (n, e, p) = (2, 2, 3);
+        let mut agents: Vec<Agent> = (0..n)
+            .map(|i| Agent::new(&s, &run, 7, i as u16).unwrap())
+            .collect();
+        let mut inbox = Inbox::new(&s, &run, 7).unwrap();
+        let messages: Vec<f32> = (0..e * n * p).map(|x| x as f32).collect();
+        let greedy = vec![0usize; e * n];
+        // Agent 1 is done in both envs: only agent 0 is expected, and only it publishes.
+        let alive = vec![true, false, true, false];
+        let expect = [true, false];
+        let deadline = Duration::from_secs(5);
+        let mut table = vec![0.0f32; e * n * p];
+        for step in 0..3 {
+            let at = StepId {
+                actor: 7,
+                epoch: 1,
+                step,
+            };
+            let sent: Vec<bool> = agents
+                .iter_mut()
+                .map(|a| {
+                    a.publish_intent(at, 1, n, &messages, &greedy, &alive)
+                        .unwrap()
+                })
+                .collect();
+            assert_eq!(sent, [true, false]);
+            let got = inbox.collect(at, &expect, e, p, deadline, &mut table);
+            assert_eq!(got.arrived, [true, false]);
+            assert_eq!(&table[..p], &messages[..p], "env 0, agent 0's row");
+        }
+        assert_eq!(
+            inbox.counters,
+            InboxCounters::default(),
+            "nothing late or missing"
+        );
+        // An intent for step 3 published after step 3's wait ran out arrives late at step 4.
+        let at3 = StepId {
+            actor: 7,
+            epoch: 1,
+            step: 3,
+        };
+        let got = inbox.collect(at3, &expect, e, p, Duration::from_millis(20), &mut table);
+        assert_eq!(got.arrived, [false, false]);
+        assert_eq!(inbox.counters.missing, 1);
+        agents[0]
+            .publish_intent(at3, 1, n, &messages, &greedy, &alive)
+            .unwrap();
+        let at4 = StepId { step: 4, ..at3 };
+        agents[0]
+            .publish_intent(at4, 1, n, &messages, &greedy, &alive)
+            .unwrap();
+        let got = inbox.collect(at4, &expect, e, p, deadline, &mut table);
+        assert_eq!(got.arrived, [true, false]);
+        assert_eq!(inbox.counters.late, 1);
+        assert_eq!(inbox.counters.missing, 1);
     }
 }

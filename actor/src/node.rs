@@ -393,6 +393,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
         let own = runner.begin_step(&policy);
         let alive = runner.alive_before().to_vec();
         for agent in &mut agents {
+            // An agent done in every env publishes nothing, and nobody waits for it.
             agent.publish_intent(at, version, n, own.messages(), own.greedy(), &alive)?;
         }
         let expect: Vec<bool> = (0..n)
