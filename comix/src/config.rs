@@ -181,6 +181,11 @@ pub struct TrainConfig {
     /// n of the n-step TD target (R2D2 uses 5): y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}),
     /// m = min(n, steps left in the chunk), no bootstrap past an episode's end. 1 = the thesis.
     pub n_step: usize,
+    /// Cut the n-step sum before a step where an alive agent's stored action is not the online
+    /// network's argmax there (Watkins's Q(λ) cut): the target then values the greedy policy,
+    /// not the ε-greedy one that made the data ("push and wait for the blocker's random move").
+    /// Needs `double_q` (the argmax is the double-Q step's). `false` = uncorrected (R2D2).
+    pub n_step_cut: bool,
     /// Double Q (thesis "as in standard DDQN"); `false` = target's own max (release).
     pub double_q: bool,
     /// Bootstrap from the final observation at a time-limit end (SPEC §3, default). `false`
@@ -241,6 +246,7 @@ impl Default for TrainConfig {
             n_envs: 8,
             gamma: 0.99,
             n_step: 1,
+            n_step_cut: false,
             double_q: true,
             bootstrap_truncation: true,
             loss: TdLoss::L1,
@@ -469,6 +475,11 @@ impl Config {
                 "train.n_step: must be in 1..=chunk_len ({}), got {}",
                 t.chunk_len, t.n_step
             ),
+        );
+        check(
+            !t.n_step_cut || t.double_q,
+            "train.n_step_cut: needs train.double_q = true (the cut compares with its argmax)"
+                .into(),
         );
         check(
             (0.0..=1.0).contains(&t.gamma),

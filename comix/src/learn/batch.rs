@@ -109,6 +109,10 @@ pub(crate) struct Inputs {
     pub host_reward: Vec<f32>,
     pub host_not_terminal: Vec<f32>,
     pub host_valid: Vec<f32>,
+    /// Host copies of the stored actions `[n, R]` and of `alive` `[n, (C+1)·B]` (agent-major),
+    /// for the n-step cut at non-greedy steps.
+    pub host_actions: Vec<i64>,
+    pub host_alive: Vec<f32>,
     /// `[n, (C+1)·B, 1]` alive (with the truncation rule of [`Batch`])
     pub alive: Tensor<3>,
     /// `[n, (C+1)·B, n]` 1 = i ≠ j and both alive: the peers in i's Coordinator sequence
@@ -247,6 +251,8 @@ impl Inputs {
             c,
             states: Tensor::from_data(TensorData::new(obs.clone(), [rows1, n * d]), device),
             obs: f3(obs, [rows1, n, d]),
+            host_actions: actions.clone(),
+            host_alive: alive_am.clone(),
             actions: Tensor::from_data(TensorData::new(actions, [n, rows, 1]), device),
             host_reward: team_reward.clone(),
             host_not_terminal: not_terminal.clone(),
@@ -269,15 +275,17 @@ impl Inputs {
 /// `y_t = Σ_{k<m} γ^k r_{t+k} + γ^m · boot_{t+m−1}`, where `boot_s` is the one-step bootstrap
 /// value `Q'_tot(s_{s+1})` of step s and m ≤ n stops at the chunk's end or its last valid step.
 /// A step with `not_terminal = 0` ends the sum without a bootstrap. With n = 1 this is
-/// `r_t + γ · not_terminal_t · boot_t`.
+/// `r_t + γ · not_terminal_t · boot_t`. With `greedy` (`[R]`, 1 = every alive agent's stored
+/// action at that step is the online argmax) the sum also stops before a step t+k, k ≥ 1, that
+/// is not greedy, bootstrapping from `boot_{t+k−1}` (Watkins's cut; step t's own action is free).
 pub(crate) fn n_step_targets(
     reward: &[f32],
     not_terminal: &[f32],
     valid: &[f32],
     boot: &[f32],
+    greedy: Option<&[f32]>,
     (c, b): (usize, usize),
-    gamma: f32,
-    n: usize,
+    (gamma, n): (f32, usize),
 ) -> Vec<f32> {
     let mut y = vec![0.0f32; c * b];
     for j in 0..b {
@@ -290,7 +298,10 @@ pub(crate) fn n_step_targets(
                     break;
                 }
                 disc *= gamma;
-                let next_usable = k + 1 < n && t + k + 1 < c && valid[s + b] > 0.0;
+                let next_usable = k + 1 < n
+                    && t + k + 1 < c
+                    && valid[s + b] > 0.0
+                    && greedy.is_none_or(|g| g[s + b] > 0.0);
                 if !next_usable {
                     g += disc * boot[s];
                     break;
@@ -300,4 +311,27 @@ pub(crate) fn n_step_targets(
         }
     }
     y
+}
+
+/// Which steps are greedy, for the n-step cut of [`n_step_targets`]: `greedy[r] = 1` (row
+/// r = t·B + j, t ≥ 1) when every agent alive at step t took the online argmax there.
+/// `a_star [n, R]` holds step t+1's argmax in row t·B + j (the double-Q layout), `actions
+/// [n, R]` the stored actions, `alive [n, (C+1)·B]` the alive flags before each step. Rows of
+/// step 0 are never a "next" step and read 1.
+pub(crate) fn greedy_steps(
+    a_star: &[i64],
+    actions: &[i64],
+    alive: &[f32],
+    (n, c, b): (usize, usize, usize),
+) -> Vec<f32> {
+    let (rows, rows1) = (c * b, (c + 1) * b);
+    (0..rows)
+        .map(|r| {
+            let greedy = r < b
+                || (0..n).all(|i| {
+                    alive[i * rows1 + r] == 0.0 || actions[i * rows + r] == a_star[i * rows + r - b]
+                });
+            f32::from(u8::from(greedy))
+        })
+        .collect()
 }

@@ -6,7 +6,7 @@ use burn::store::ModuleRecord;
 use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
-use super::batch::{Batch, Inputs, n_step_targets};
+use super::batch::{Batch, Inputs, greedy_steps, n_step_targets};
 use super::optim::{clip_global_norm, coord_optimizer, q_optimizer, soft_update};
 use crate::Error;
 use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
@@ -250,6 +250,20 @@ impl Learner {
             b,
             1,
         );
+        // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took the
+        // online argmax there (a_star row t·B + j is step t+1's). // [R]
+        let greedy = match (
+            &online_next_action,
+            self.train.n_step_cut && self.train.n_step > 1,
+        ) {
+            (Some(a_star), true) => Some(greedy_steps(
+                &host_ints(a_star.clone())?,
+                &inp.host_actions,
+                &inp.host_alive,
+                (n, c, b),
+            )),
+            _ => None,
+        };
         let target_chosen = match online_next_action {
             Some(a_star) => target_q_next.gather(2, a_star),
             None => target_q_next.max_dim(2),
@@ -272,9 +286,9 @@ impl Learner {
             &inp.host_not_terminal,
             &inp.host_valid,
             &boot,
+            greedy.as_deref(),
             (c, b),
-            self.train.gamma,
-            self.train.n_step,
+            (self.train.gamma, self.train.n_step),
         );
         let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
 
@@ -701,6 +715,16 @@ fn greedy_unroll(
 }
 
 /// Chunks `from..from + k` of a `[n, C·B, X]` tensor whose rows are `t·B + b` → `[n, C·k, X]`.
+/// A host copy of an int tensor's values (row-major).
+fn host_ints<const D: usize>(t: Tensor<D, Int>) -> Result<Vec<i64>, Error> {
+    t.into_data()
+        .try_into_vec_as::<i64>()
+        .map_err(|e| Error::Shape {
+            what: "online argmax".into(),
+            message: format!("{e:?}"),
+        })
+}
+
 fn chunk_rows(t: Tensor<3>, c: usize, b: usize, from: usize, k: usize) -> Tensor<3> {
     if from == 0 && k == b {
         return t;

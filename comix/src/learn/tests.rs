@@ -7,7 +7,7 @@ use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use super::batch::{Inputs, n_step_targets};
+use super::batch::{Inputs, greedy_steps, n_step_targets};
 use super::*;
 use crate::Error;
 use crate::config::{AgentConfig, Combine, Config, CoordLoss, TargetUpdate, TdLoss};
@@ -571,11 +571,11 @@ fn n_step_targets_sum_discounted_rewards_and_stop_at_the_chunk_and_the_episode_e
     let valid = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0];
     let boot = [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0];
     let g = 0.5f32;
-    let one = n_step_targets(&reward, &not_terminal, &valid, &boot, (4, 2), g, 1);
+    let one = n_step_targets(&reward, &not_terminal, &valid, &boot, None, (4, 2), (g, 1));
     for r in 0..8 {
         assert_eq!(one[r], reward[r] + g * not_terminal[r] * boot[r], "row {r}");
     }
-    let three = n_step_targets(&reward, &not_terminal, &valid, &boot, (4, 2), g, 3);
+    let three = n_step_targets(&reward, &not_terminal, &valid, &boot, None, (4, 2), (g, 3));
     // Chunk 0, t = 0: 1 + ½·2 + ¼·3 + ⅛·boot(t=2) = 2.75 + 6.25.
     assert_eq!(three[0], 1.0 + 0.5 * 2.0 + 0.25 * 3.0 + 0.125 * 50.0);
     // t = 2: only two steps left in the chunk: 3 + ½·4 + ¼·boot(t=3).
@@ -588,8 +588,91 @@ fn n_step_targets_sum_discounted_rewards_and_stop_at_the_chunk_and_the_episode_e
     assert_eq!(three[5], 8.0);
     // Truncation without a terminal: the last valid step bootstraps, padding is never read.
     let nt_trunc = [1.0; 8];
-    let y = n_step_targets(&reward, &nt_trunc, &valid, &boot, (4, 2), g, 4);
+    let y = n_step_targets(&reward, &nt_trunc, &valid, &boot, None, (4, 2), (g, 4));
     assert_eq!(y[3], 1.0 + 0.5 * 8.0 + 0.25 * 60.0);
+}
+
+#[test]
+fn the_n_step_cut_stops_before_a_non_greedy_step_and_bootstraps_there() {
+    // One chunk (B = 1) of C = 4 steps, γ = ½, no episode end.
+    let reward = [1.0, 2.0, 3.0, 4.0];
+    let ones = [1.0; 4];
+    let boot = [10.0, 20.0, 30.0, 40.0];
+    let g = 0.5f32;
+    let all_greedy = n_step_targets(&reward, &ones, &ones, &boot, Some(&ones), (4, 1), (g, 4));
+    let uncut = n_step_targets(&reward, &ones, &ones, &boot, None, (4, 1), (g, 4));
+    assert_eq!(all_greedy, uncut, "all steps greedy: the same as no cut");
+    // Step 2 explored: from t = 0 the sum takes r0, r1 and bootstraps from boot(t=1);
+    // t = 1 likewise stops after one step; t = 2's own action is free (the sum runs on).
+    let greedy = [1.0, 1.0, 0.0, 1.0];
+    let y = n_step_targets(&reward, &ones, &ones, &boot, Some(&greedy), (4, 1), (g, 4));
+    assert_eq!(y[0], 1.0 + 0.5 * 2.0 + 0.25 * 20.0);
+    assert_eq!(y[1], 2.0 + 0.5 * 20.0);
+    assert_eq!(y[2], uncut[2]);
+    assert_eq!(y[2], 3.0 + 0.5 * 4.0 + 0.25 * 40.0);
+    assert_eq!(y[3], 4.0 + 0.5 * 40.0);
+}
+
+#[test]
+fn a_step_is_greedy_when_every_alive_agent_took_the_argmax() {
+    // n = 2 agents, C = 3, B = 2: rows t·2 + j. a_star row t·2 + j is step t+1's argmax.
+    let (n, c, b) = (2, 3, 2);
+    let actions = [
+        0, 0, 1, 2, 3, 3, // agent 0, rows 0..6
+        4, 4, 1, 1, 0, 2, // agent 1
+    ];
+    let a_star = [
+        1, 9, 3, 3, 0, 0, // agent 0: steps 1..3 of chunk 0 want 1, 3, –; chunk 1: 9, 3, –
+        1, 1, 0, 0, 0, 0, // agent 1
+    ];
+    let mut alive = vec![1.0f32; n * (c + 1) * b];
+    // Agent 1 is done from step 2 on in chunk 1 (row 5): its action there does not count.
+    alive[(c + 1) * b + 5] = 0.0;
+    let g = greedy_steps(&a_star, &actions, &alive, (n, c, b));
+    // Row 2 (t=1, j=0): agent 0 took 1 = argmax 1, agent 1 took 1 = 1 → greedy.
+    // Row 3 (t=1, j=1): agent 0 took 2 ≠ 9 → not. Row 4 (t=2, j=0): 3 = 3 and 0 = 0 → greedy.
+    // Row 5 (t=2, j=1): agent 0 took 3 = 3, agent 1 is done → greedy.
+    assert_eq!(g, vec![1.0, 1.0, 1.0, 0.0, 1.0, 1.0]);
+}
+
+#[test]
+fn the_n_step_cut_changes_the_update_only_when_data_is_not_greedy() {
+    let mut cfg = config(true, Combine::Additive);
+    (cfg.train.chunk_len, cfg.train.n_step) = (4, 3);
+    let inf = info(3);
+    // Acted greedily by the learner's own initial weights with the stored masks: every step is
+    // the online argmax, so the cut changes nothing.
+    let greedy = acted_batch(&cfg, &inf, 3, 4, 6);
+    let mut cut_cfg = cfg.clone();
+    cut_cfg.train.n_step_cut = true;
+    assert!(cut_cfg.validate().is_empty(), "{:?}", cut_cfg.validate());
+    let loss = |c: &Config, batch: &Batch| {
+        let s = Learner::new(c, &inf).update(batch).unwrap();
+        assert!(s.applied);
+        s.td_loss
+    };
+    assert_eq!(loss(&cfg, &greedy), loss(&cut_cfg, &greedy));
+    // One agent explored at step 1 of every chunk: sums from step 0 stop there.
+    let mut explored = greedy.clone();
+    let n = inf.n_agents;
+    for chunk in 0..3 {
+        let a = &mut explored.actions[(chunk * 4 + 1) * n];
+        *a = (*a + 1) % 5;
+    }
+    assert_ne!(
+        loss(&cfg, &explored),
+        loss(&cut_cfg, &explored),
+        "the cut shortened the sums that crossed an exploratory step"
+    );
+    let mut no_double = cut_cfg.clone();
+    no_double.train.double_q = false;
+    assert!(
+        no_double
+            .validate()
+            .iter()
+            .any(|p| p.contains("train.n_step_cut")),
+        "the cut needs double Q"
+    );
 }
 
 #[test]
