@@ -60,6 +60,7 @@ struct Window {
     grad: f64,
     q_tot: f64,
     target: f64,
+    n_step_len: f64,
     /// Updates made (the replay ratio counts them all) …
     updates: u64,
     /// … of which applied (the means are over these); the rest had a non-finite loss.
@@ -82,6 +83,7 @@ impl Window {
         self.grad += f64::from(s.grad_norm);
         self.q_tot += f64::from(s.q_tot_mean);
         self.target += f64::from(s.target_mean);
+        self.n_step_len += f64::from(s.n_step_len);
     }
 }
 
@@ -401,6 +403,7 @@ impl Core {
             ("losses/grad_norm", w.grad / k),
             ("q/q_tot_mean", w.q_tot / k),
             ("q/target_mean", w.target / k),
+            ("losses/n_step_len", w.n_step_len / k),
             (
                 "perf/env_steps_per_s",
                 (self.st.env_steps - self.clock.1) as f64 / dt,

@@ -278,6 +278,7 @@ impl Inputs {
 /// `r_t + γ · not_terminal_t · boot_t`. With `greedy` (`[R]`, 1 = every alive agent's stored
 /// action at that step is the online argmax) the sum also stops before a step t+k, k ≥ 1, that
 /// is not greedy, bootstrapping from `boot_{t+k−1}` (Watkins's cut; step t's own action is free).
+/// Also returns the mean m over valid rows (how far the targets look, after the cuts).
 pub(crate) fn n_step_targets(
     reward: &[f32],
     not_terminal: &[f32],
@@ -286,14 +287,21 @@ pub(crate) fn n_step_targets(
     greedy: Option<&[f32]>,
     (c, b): (usize, usize),
     (gamma, n): (f32, usize),
-) -> Vec<f32> {
+) -> (Vec<f32>, f32) {
     let mut y = vec![0.0f32; c * b];
+    let (mut m_sum, mut m_rows) = (0usize, 0usize);
     for j in 0..b {
         for t in 0..c {
             let (mut g, mut disc) = (0.0f32, 1.0f32);
+            if valid[t * b + j] > 0.0 {
+                m_rows += 1;
+            }
             for k in 0..n.max(1) {
                 let s = (t + k) * b + j;
                 g += disc * reward[s];
+                if valid[t * b + j] > 0.0 {
+                    m_sum += 1;
+                }
                 if not_terminal[s] == 0.0 {
                     break;
                 }
@@ -310,7 +318,7 @@ pub(crate) fn n_step_targets(
             y[t * b + j] = g;
         }
     }
-    y
+    (y, m_sum as f32 / m_rows.max(1) as f32)
 }
 
 /// Which steps are greedy, for the n-step cut of [`n_step_targets`]: `greedy[r] = 1` (row

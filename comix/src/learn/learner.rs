@@ -44,6 +44,9 @@ pub struct UpdateStats {
     pub q_coord_norm: f32,
     /// Global L2 norm of the Coordinator's gradient (not clipped).
     pub coord_grad_norm: f32,
+    /// Mean number of rewards the TD targets sum (1 for one-step targets; below `n_step`
+    /// near a chunk's end, an episode's end and, with `n_step_cut`, an explored step).
+    pub n_step_len: f32,
     /// False when a loss or a gradient was not finite: then no optimiser stepped and the
     /// targets did not move (the weights are exactly as before), and the update is only counted.
     pub applied: bool,
@@ -281,7 +284,7 @@ impl Learner {
                 what: "target Q_tot".into(),
                 message: format!("{e:?}"),
             })?;
-        let y = n_step_targets(
+        let (y, n_step_len) = n_step_targets(
             &inp.host_reward,
             &inp.host_not_terminal,
             &inp.host_valid,
@@ -434,6 +437,7 @@ impl Learner {
             target_mean: s[3],
             grad_norm: (norm_q * norm_q + norm_m * norm_m).sqrt(),
             coord_grad_norm: norm_c,
+            n_step_len,
             coord_rate: s[4] / s[6].max(1.0),
             good_ratio: if s[6] > 0.0 { s[5] / s[6] } else { 1.0 },
             q_self_norm: s[7],

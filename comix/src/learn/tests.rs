@@ -571,11 +571,14 @@ fn n_step_targets_sum_discounted_rewards_and_stop_at_the_chunk_and_the_episode_e
     let valid = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0];
     let boot = [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0];
     let g = 0.5f32;
-    let one = n_step_targets(&reward, &not_terminal, &valid, &boot, None, (4, 2), (g, 1));
+    let (one, m1) = n_step_targets(&reward, &not_terminal, &valid, &boot, None, (4, 2), (g, 1));
+    assert_eq!(m1, 1.0, "n = 1 sums one reward per target");
     for r in 0..8 {
         assert_eq!(one[r], reward[r] + g * not_terminal[r] * boot[r], "row {r}");
     }
-    let three = n_step_targets(&reward, &not_terminal, &valid, &boot, None, (4, 2), (g, 3));
+    let (three, m3) = n_step_targets(&reward, &not_terminal, &valid, &boot, None, (4, 2), (g, 3));
+    // Lengths over the 7 valid rows: chunk 0 sums 3, 3, 2, 1; chunk 1 (terminal at t = 2) 3, 2, 1.
+    assert_eq!(m3, 15.0 / 7.0);
     // Chunk 0, t = 0: 1 + ½·2 + ¼·3 + ⅛·boot(t=2) = 2.75 + 6.25.
     assert_eq!(three[0], 1.0 + 0.5 * 2.0 + 0.25 * 3.0 + 0.125 * 50.0);
     // t = 2: only two steps left in the chunk: 3 + ½·4 + ¼·boot(t=3).
@@ -588,7 +591,7 @@ fn n_step_targets_sum_discounted_rewards_and_stop_at_the_chunk_and_the_episode_e
     assert_eq!(three[5], 8.0);
     // Truncation without a terminal: the last valid step bootstraps, padding is never read.
     let nt_trunc = [1.0; 8];
-    let y = n_step_targets(&reward, &nt_trunc, &valid, &boot, None, (4, 2), (g, 4));
+    let (y, _) = n_step_targets(&reward, &nt_trunc, &valid, &boot, None, (4, 2), (g, 4));
     assert_eq!(y[3], 1.0 + 0.5 * 8.0 + 0.25 * 60.0);
 }
 
@@ -599,13 +602,16 @@ fn the_n_step_cut_stops_before_a_non_greedy_step_and_bootstraps_there() {
     let ones = [1.0; 4];
     let boot = [10.0, 20.0, 30.0, 40.0];
     let g = 0.5f32;
-    let all_greedy = n_step_targets(&reward, &ones, &ones, &boot, Some(&ones), (4, 1), (g, 4));
-    let uncut = n_step_targets(&reward, &ones, &ones, &boot, None, (4, 1), (g, 4));
+    let (all_greedy, m_all) =
+        n_step_targets(&reward, &ones, &ones, &boot, Some(&ones), (4, 1), (g, 4));
+    let (uncut, m_uncut) = n_step_targets(&reward, &ones, &ones, &boot, None, (4, 1), (g, 4));
     assert_eq!(all_greedy, uncut, "all steps greedy: the same as no cut");
+    assert_eq!((m_all, m_uncut), (2.5, 2.5), "4, 3, 2, 1 steps");
     // Step 2 explored: from t = 0 the sum takes r0, r1 and bootstraps from boot(t=1);
     // t = 1 likewise stops after one step; t = 2's own action is free (the sum runs on).
     let greedy = [1.0, 1.0, 0.0, 1.0];
-    let y = n_step_targets(&reward, &ones, &ones, &boot, Some(&greedy), (4, 1), (g, 4));
+    let (y, m_cut) = n_step_targets(&reward, &ones, &ones, &boot, Some(&greedy), (4, 1), (g, 4));
+    assert_eq!(m_cut, 6.0 / 4.0, "2, 1, 2, 1 steps after the cut");
     assert_eq!(y[0], 1.0 + 0.5 * 2.0 + 0.25 * 20.0);
     assert_eq!(y[1], 2.0 + 0.5 * 20.0);
     assert_eq!(y[2], uncut[2]);
