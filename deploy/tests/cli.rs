@@ -24,6 +24,7 @@ fn text(o: &Output) -> (String, String) {
 
 const PRESETS: &[&str] = &[
     "configs/switch.toml",
+    "configs/switch-tuned.toml",
     "configs/predator_prey_4.toml",
     "configs/predator_prey_8.toml",
     "configs/predator_prey_16.toml",
@@ -53,6 +54,46 @@ fn every_preset_resolves_and_round_trips() {
         let again = comix(&["config", "show", "--config", path.to_str().unwrap()]);
         assert_eq!(text(&again).0, out, "{preset}");
     }
+}
+
+/// configs/switch-tuned.toml is the thesis preset (configs/switch.toml, the embedded default)
+/// with the `--set` list docs/results.md records for the 450 k runs: same environment and
+/// networks, those training values, nothing else.
+#[test]
+fn the_tuned_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
+    let show = |args: &[&str]| -> toml::Table {
+        let o = comix(args);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{args:?}: {err}");
+        out.parse().unwrap()
+    };
+    let recorded = [
+        "train.loss=mse",
+        "train.bootstrap_truncation=false",
+        "train.chunk_len=20",
+        "train.batch_size=16",
+        "agent.eps_end=0.0",
+        "agent.eps_anneal_frac=0.4",
+        "train.env_steps=450000",
+        "train.n_step=5",
+        "train.n_step_cut=true",
+        "train.coord_batch=4",
+        "agent.coord_sampling=argmax",
+        "train.n_envs=4",
+        "cluster.weights_every=2",
+        "cluster.step_deadline_ms=200",
+        "name=switch-tuned",
+    ];
+    let mut args = vec!["config", "show", "--config", "configs/switch.toml"];
+    for kv in &recorded {
+        args.extend(["--set", kv]);
+    }
+    let tuned = show(&["config", "show", "--config", "configs/switch-tuned.toml"]);
+    assert_eq!(tuned, show(&args));
+    let thesis = show(&["config", "show", "--config", "configs/switch.toml"]);
+    assert_eq!(thesis, show(&["config", "show"]), "the embedded default");
+    assert_eq!(tuned["env"], thesis["env"]);
+    assert_eq!(thesis["train"]["loss"].as_str(), Some("l1"));
 }
 
 #[test]
