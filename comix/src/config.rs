@@ -207,6 +207,9 @@ pub struct TrainConfig {
     /// Both learning rates fall linearly from their value to `lr_final_frac ×` it over the
     /// planned updates (`env_steps × replay_ratio`), then stay there; 1 = constant (thesis).
     pub lr_final_frac: f64,
+    /// Fraction of the planned updates after which that fall starts (0 = from the first
+    /// update): the rates stay at their value before it.
+    pub lr_decay_start: f64,
     pub weight_decay: f32,
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
@@ -258,6 +261,7 @@ impl Default for TrainConfig {
             optimizer: Optimizer::Adam,
             lr_q: 7e-4,
             lr_final_frac: 1.0,
+            lr_decay_start: 0.0,
             weight_decay: 1e-4,
             grad_clip: 10.0,
             lr_coord: 8e-5,
@@ -514,6 +518,13 @@ impl Config {
             format!(
                 "train.lr_final_frac: must be in (0, 1], got {}",
                 t.lr_final_frac
+            ),
+        );
+        check(
+            (0.0..1.0).contains(&t.lr_decay_start),
+            format!(
+                "train.lr_decay_start: must be in [0, 1), got {}",
+                t.lr_decay_start
             ),
         );
         check(

@@ -102,11 +102,14 @@ impl Learner {
         self.updates
     }
 
-    /// Learning-rate multiplier at the current update: 1 → `lr_final_frac`, linearly over
-    /// the planned updates (`env_steps × replay_ratio`), then flat.
+    /// Learning-rate multiplier at the current update: 1 until `lr_decay_start` of the
+    /// planned updates (`env_steps × replay_ratio`), then linearly to `lr_final_frac` at the
+    /// last planned update, then flat.
     pub fn lr_scale(&self) -> f64 {
         let planned = (self.train.env_steps as f64 * self.train.replay_ratio).max(1.0);
-        let progress = (self.updates as f64 / planned).min(1.0);
+        let start = self.train.lr_decay_start * planned;
+        let span = (planned - start).max(1.0);
+        let progress = ((self.updates as f64 - start) / span).clamp(0.0, 1.0);
         1.0 - (1.0 - self.train.lr_final_frac) * progress
     }
 

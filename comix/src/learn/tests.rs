@@ -464,6 +464,18 @@ fn learning_rate_decays_linearly_over_the_planned_updates() {
     for (got, want) in scales.iter().zip(want) {
         assert!((got - want).abs() < 1e-12, "{scales:?}");
     }
+    // A late start holds the rates until that fraction of the planned updates.
+    cfg.train.lr_decay_start = 0.5; // flat for 2 updates, then 0.25 at the 4th
+    let mut late = Learner::new(&cfg, &inf);
+    let mut scales = vec![late.lr_scale()];
+    for _ in 0..5 {
+        late.update(&batch).unwrap();
+        scales.push(late.lr_scale());
+    }
+    let want = [1.0, 1.0, 1.0, 0.625, 0.25, 0.25];
+    for (got, want) in scales.iter().zip(want) {
+        assert!((got - want).abs() < 1e-12, "{scales:?}");
+    }
     // A constant schedule is the default.
     let plain = Learner::new(&config(false, Combine::Additive), &inf);
     assert_eq!(plain.lr_scale(), 1.0);
