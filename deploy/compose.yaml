@@ -1,5 +1,5 @@
 # The comix cluster in containers: one learner (a Zenoh router) and two actors (Zenoh clients),
-# each its own host on a private network, training the thesis Switch preset.
+# each its own host on a private network, training Switch.
 #
 #   bash deploy/build-image.sh                                  # the image (comix:local)
 #   docker-compose -f deploy/compose.yaml -p comix up -d        # or `docker compose …`
@@ -11,7 +11,9 @@
 # or an .env file next to this file); nothing is hard-coded in the binary:
 #
 #   COMIX_IMAGE        image                                 comix:local
-#   COMIX_CONFIG       config file inside the image           /configs/switch.toml
+#   COMIX_CONFIG       config file inside the image           /configs/switch-thesis.toml
+#                      (the thesis values: a light update for the bounded demo; /configs/switch.toml
+#                      is the default preset, which reaches the Switch target in 450 k env steps)
 #   COMIX_RUN          run name (the bus namespace and runs/<name>; same for every service)
 #                                                             switch-compose
 #   COMIX_LISTEN       the learner's listen endpoint         tcp/0.0.0.0:7447
@@ -36,7 +38,7 @@
 
 x-comix-config: &config
   - --config
-  - ${COMIX_CONFIG:-/configs/switch.toml}
+  - ${COMIX_CONFIG:-/configs/switch-thesis.toml}
   - --set
   - name=${COMIX_RUN:-switch-compose}
   - --set

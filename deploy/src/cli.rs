@@ -176,7 +176,7 @@ pub struct PlotArgs {
 #[derive(Debug, Args, Clone)]
 pub struct ConfigArgs {
     /// Experiment config (TOML), e.g. configs/predator_prey_4.toml. Default: the embedded
-    /// thesis Switch preset (configs/switch.toml, compiled into the binary).
+    /// Switch preset (configs/switch.toml, compiled into the binary).
     #[arg(long, short = 'c')]
     pub config: Option<PathBuf>,
     /// Override a config value, e.g. `--set env.horizon=100` (repeatable).

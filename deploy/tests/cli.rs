@@ -24,7 +24,7 @@ fn text(o: &Output) -> (String, String) {
 
 const PRESETS: &[&str] = &[
     "configs/switch.toml",
-    "configs/switch-tuned.toml",
+    "configs/switch-thesis.toml",
     "configs/predator_prey_4.toml",
     "configs/predator_prey_8.toml",
     "configs/predator_prey_16.toml",
@@ -56,11 +56,11 @@ fn every_preset_resolves_and_round_trips() {
     }
 }
 
-/// configs/switch-tuned.toml is the thesis preset (configs/switch.toml, the embedded default)
+/// configs/switch.toml (the embedded default) is the thesis preset (configs/switch-thesis.toml)
 /// with the `--set` list docs/results.md records for the 450 k runs: same environment and
 /// networks, those training values, nothing else.
 #[test]
-fn the_tuned_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
+fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
     let show = |args: &[&str]| -> toml::Table {
         let o = comix(args);
         let (out, err) = text(&o);
@@ -82,18 +82,20 @@ fn the_tuned_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
         "train.n_envs=4",
         "cluster.weights_every=2",
         "cluster.step_deadline_ms=200",
-        "name=switch-tuned",
+        "name=switch",
     ];
-    let mut args = vec!["config", "show", "--config", "configs/switch.toml"];
+    let mut args = vec!["config", "show", "--config", "configs/switch-thesis.toml"];
     for kv in &recorded {
         args.extend(["--set", kv]);
     }
-    let tuned = show(&["config", "show", "--config", "configs/switch-tuned.toml"]);
+    let tuned = show(&["config", "show", "--config", "configs/switch.toml"]);
     assert_eq!(tuned, show(&args));
-    let thesis = show(&["config", "show", "--config", "configs/switch.toml"]);
-    assert_eq!(thesis, show(&["config", "show"]), "the embedded default");
+    assert_eq!(tuned, show(&["config", "show"]), "the embedded default");
+    let thesis = show(&["config", "show", "--config", "configs/switch-thesis.toml"]);
     assert_eq!(tuned["env"], thesis["env"]);
+    assert_eq!(tuned["agent"]["hidden"], thesis["agent"]["hidden"]);
     assert_eq!(thesis["train"]["loss"].as_str(), Some("l1"));
+    assert_eq!(tuned["train"]["loss"].as_str(), Some("mse"));
 }
 
 #[test]

@@ -63,7 +63,7 @@ pub struct SwitchConfig {
 }
 
 impl Default for SwitchConfig {
-    /// The thesis preset (`configs/switch.toml`).
+    /// The thesis preset (`configs/switch-thesis.toml`).
     fn default() -> Self {
         Self {
             n_agents: 4,
