@@ -292,6 +292,24 @@ pub struct EvalConfig {
     pub epsilon: f32,
     /// Env seeds for evaluation are derived from `seed + seed_offset`, apart from training's.
     pub seed_offset: u64,
+    /// Whom agents listen to in evaluation. `coordinator` (the default) is the evaluation SPEC §5
+    /// measures; `all` and `none` override the Coordinator's decisions, as a diagnostic of what
+    /// those decisions are worth (`comix eval --checkpoint runs/<name> --set eval.listen=all`).
+    pub listen: EvalListen,
+}
+
+/// Whom agents listen to in evaluation ([`EvalConfig::listen`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalListen {
+    /// The Coordinator's argmax decisions (thesis §3.2.2).
+    #[default]
+    Coordinator,
+    /// Every present peer, whatever the Coordinator's logits.
+    All,
+    /// No peer: Q_i = Q_self_i.
+    #[serde(rename = "none")]
+    Nobody,
 }
 
 impl Default for EvalConfig {
@@ -301,6 +319,7 @@ impl Default for EvalConfig {
             episodes: 100,
             epsilon: 0.0,
             seed_offset: 1_000_003,
+            listen: EvalListen::Coordinator,
         }
     }
 }

@@ -1,9 +1,10 @@
 //! Greedy evaluation (SPEC §5): a fixed number of episodes on env seeds apart from training's,
-//! argmax actions (ε = `eval.epsilon`, 0 by default) and argmax Coordinator decisions.
+//! argmax actions (ε = `eval.epsilon`, 0 by default) and argmax Coordinator decisions
+//! (`eval.listen = all | none` overrides them, as a diagnostic).
 
 use std::io::Write;
 
-use comix::config::Config;
+use comix::config::{Config, EvalListen};
 use comix::env::{MultiAgentEnv, make_env};
 use comix::explore::{ActionSelection, select_actions};
 use comix::model::{Policy, RecurrentState};
@@ -47,6 +48,7 @@ pub fn evaluate(
     } else {
         ActionSelection::Greedy
     };
+    let bias = listen_bias(cfg.eval.listen, n);
     let mut state = RecurrentState::zeros(1, n, policy.hidden_len());
     let mut present = vec![false; n * n];
     let mut actions = vec![0usize; n];
@@ -69,7 +71,8 @@ pub fn evaluate(
             }
             fill_present(&alive, n, &mut present);
             let own = policy.self_step(&obs, &mut state);
-            let acted = policy.coordinate(&own, own.messages(), &present, &mut state, None);
+            let acted =
+                policy.coordinate(&own, own.messages(), &present, &mut state, bias.as_deref());
             select_actions(
                 acted.q(),
                 info.n_actions,
@@ -113,6 +116,18 @@ pub fn evaluate(
     })
 }
 
+/// The fixed perturbation of the Coordinator's two logits `[1, n, n, 2]` that overrides its
+/// argmax (`coordinate` adds it, as it adds Gumbel noise while training): +10³⁰ on "listen"
+/// listens to every present peer, +10³⁰ on "ignore" to none; `None` keeps the argmax.
+fn listen_bias(listen: EvalListen, n: usize) -> Option<Vec<f32>> {
+    let pair: [f32; 2] = match listen {
+        EvalListen::Coordinator => return None,
+        EvalListen::All => [0.0, 1e30],
+        EvalListen::Nobody => [1e30, 0.0],
+    };
+    Some(pair.repeat(n * n))
+}
+
 /// Mean and population standard deviation.
 pub fn mean_std(xs: &[f64]) -> (f64, f64) {
     if xs.is_empty() {
@@ -121,4 +136,51 @@ pub fn mean_std(xs: &[f64]) -> (f64, f64) {
     let m = xs.iter().sum::<f64>() / xs.len() as f64;
     let v = xs.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / xs.len() as f64;
     (m, v.sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use super::*;
+
+    fn policy_and_config(listen: &str) -> (Config, Policy) {
+        let text = format!(
+            "name = \"listen\"\nseed = 5\n[env]\nkind = \"switch\"\nn_agents = 3\nhorizon = 12\n\
+             [agent]\nhidden = 8\ncoord_hidden = 8\nmixer_hidden = 4\n\
+             [eval]\nepisodes = 4\nlisten = \"{listen}\"\n"
+        );
+        let cfg = Config::from_toml_str(&text, Path::new("listen.toml"), &[]).unwrap();
+        let policy = Policy::new(&cfg.agent, &cfg.env.info(), 17);
+        (cfg, policy)
+    }
+
+    #[test]
+    fn listen_overrides_the_coordinators_decisions() {
+        let rate = |listen: &str| {
+            let (cfg, policy) = policy_and_config(listen);
+            evaluate(&cfg, &policy, cfg.eval.episodes, 9, None).unwrap()
+        };
+        let (all, none, coord) = (rate("all"), rate("none"), rate("coordinator"));
+        assert_eq!(all.coord_rate, 1.0, "{all:?}");
+        assert_eq!(none.coord_rate, 0.0, "{none:?}");
+        // The default is the plain argmax: the same as passing no bias at all.
+        let (cfg, policy) = policy_and_config("coordinator");
+        assert_eq!(cfg.eval.listen, EvalListen::Coordinator);
+        assert_eq!(listen_bias(cfg.eval.listen, 3), None);
+        assert_eq!(
+            evaluate(&cfg, &policy, 4, 9, None).unwrap(),
+            coord,
+            "deterministic per seed"
+        );
+    }
+
+    #[test]
+    fn an_unknown_listen_value_is_a_config_error_naming_the_key() {
+        let text = "[eval]\nlisten = \"sometimes\"\n";
+        let err = Config::from_toml_str(text, Path::new("bad.toml"), &[])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("listen") && err.contains("bad.toml"), "{err}");
+    }
 }
