@@ -279,6 +279,15 @@ impl Core {
         Ok(Some(stats))
     }
 
+    /// Every update the replay ratio owes now; whether any was made.
+    pub fn run_due_updates(&mut self) -> Result<bool, Error> {
+        let mut updated = false;
+        while self.update_due() {
+            updated |= self.update_once()?.is_some();
+        }
+        Ok(updated)
+    }
+
     /// Copy the learner's online weights into the evaluation/acting policy.
     pub fn sync_policy(&mut self) -> Result<(), Error> {
         self.policy.set_net(self.learner.online_net())?;

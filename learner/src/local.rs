@@ -35,24 +35,30 @@ pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<Tra
     let e_count = runner.n_envs() as u64;
 
     while !core.budget_spent() && !stop.load(Ordering::Relaxed) {
-        // 1. Act in all E envs (ε-greedy / Boltzmann over Q; Gumbel or argmax Coordinator).
+        // 1. Act in all E envs (ε-greedy / Boltzmann over Q; Gumbel or argmax Coordinator),
+        //    while 3. the updates owed by the steps so far run beside it, at the replay ratio.
+        //    The step acts on the policy of the previous iteration, at most one iteration's
+        //    updates behind (one update per 50 env steps at the default ratio); the order is
+        //    fixed, so a run is as reproducible as a sequential one.
         let how = ActionSelection::training(&cfg.agent, core.st.env_steps, cfg.train.env_steps);
-        let report = runner.step(&core.policy, how, cfg.agent.coord_sampling);
+        let acting = core.policy.clone();
+        let (report, updated) = std::thread::scope(|s| {
+            let step = s.spawn(|| runner.step(&acting, how, cfg.agent.coord_sampling));
+            let updated = core.run_due_updates();
+            let report = step
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            (report, updated)
+        });
+        if updated? {
+            core.sync_policy()?;
+        }
 
         // 2. Store the finished chunks; count the steps (they earn updates after warm-up).
         for (_, chunk) in report.chunks {
             core.push_chunk(chunk);
         }
         core.add_env_steps(e_count);
-
-        // 3. Updates at the replay ratio; the acting policy follows every update.
-        let mut updated = false;
-        while core.update_due() {
-            updated |= core.update_once()?.is_some();
-        }
-        if updated {
-            core.sync_policy()?;
-        }
 
         // 4. Finished episodes → metrics (and evaluation on its schedule).
         for ep in report.finished {
@@ -72,6 +78,10 @@ pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<Tra
             core.record_episode(&rec, &[("charts/epsilon", eps)])?;
         }
         core.maybe_progress("");
+    }
+    // The updates the last step earned, so the replay ratio holds exactly at the end.
+    if core.run_due_updates()? {
+        core.sync_policy()?;
     }
     let interrupted = !core.budget_spent();
     core.finish(interrupted)

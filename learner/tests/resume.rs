@@ -158,3 +158,36 @@ fn the_best_evaluated_policy_is_kept_and_reproduces_its_score() {
     .unwrap();
     assert_eq!(again.mean_team_return, best);
 }
+
+/// Acting and updates overlap in the trainer's loop; the updates it owes are still made, all
+/// of them, by the end: one per 1 / replay_ratio env steps after warm-up (2 envs × 0.05 = 0.1
+/// update earned per vectorised step).
+#[test]
+fn the_trainer_holds_the_replay_ratio_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("ratio");
+    let cfg = tiny(600);
+    let done = train(
+        &cfg,
+        &LocalOptions {
+            run_dir: run_dir.clone(),
+            resume: false,
+            progress: false,
+        },
+        &AtomicBool::new(false),
+    )
+    .unwrap();
+    let st = Checkpoint::load(&run_dir).unwrap().trainer;
+    let since = st.learning_since.expect("learning began");
+    // The step that ended the warm-up earns its own updates too.
+    let earned = (st.env_steps - since + cfg.train.n_envs as u64) as f64 * cfg.train.replay_ratio;
+    assert!(st.update_credit < 1.0, "updates left owed: {st:?}");
+    assert!(
+        (st.updates as f64 + st.update_credit - earned).abs() < 1e-6,
+        "{} updates + {} owed vs {earned} earned",
+        st.updates,
+        st.update_credit
+    );
+    assert_eq!(done.updates, st.updates);
+    assert!(st.updates >= 10, "{st:?}");
+}

@@ -142,6 +142,16 @@ impl Learner {
         let (n, b, c) = (d.n_agents, inp.b, inp.c);
         let rows = c * b;
         let online_plain = self.online.valid(); // the same weights, no gradient
+        let k = match self.train.coord_batch {
+            0 => b,
+            x => x.min(b),
+        };
+        let present_now = inp.present.clone().narrow(1, 0, rows); // [n, R, n]
+
+        // ---- 0. The no-gradient passes, on a second thread -------------------------------
+        // They depend only on the batch and the weights before this step, and on these small
+        // shapes most of the online pass is single-threaded op overhead, so they run beside it.
+        let side = self.spawn_side_passes(&inp, &online_plain, &present_now, k);
 
         // ---- 1. Online unroll (gradient) -------------------------------------------------
         // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
@@ -180,12 +190,8 @@ impl Learner {
 
         // ---- 2. Coordinator over the stored messages (gradient) --------------------------
         // L_C uses the first k chunks of the (randomly sampled) batch (`coord_batch`); the
-        // others only need the Coordinator's end state, for the double-Q step below.
-        let k = match self.train.coord_batch {
-            0 => b,
-            x => x.min(b),
-        };
-        let present_now = inp.present.clone().narrow(1, 0, rows); // [n, R, n]
+        // others only need the Coordinator's end state, for the double-Q step below (that
+        // state comes from the second thread, step 0).
         let coord_pass = match (&self.online.coord, &inp.hc0) {
             (Some(coord), Some(hc0)) => {
                 // [n, C·k, n, 2] logits with gradient; the state after step C−1 (no gradient).
@@ -197,15 +203,7 @@ impl Learner {
                     k,
                 );
                 let mut hc_end = hc_end.without_autodiff(); // [n, k, 2hc]
-                if k < b && self.train.double_q {
-                    let coord_plain = online_plain.coord.as_ref().expect("comm has a Coordinator");
-                    let (_, rest) = coord_plain.forward_seq(
-                        chunk_rows(inp.own.clone(), c, b, k, b - k),
-                        table_chunks(inp.table.clone(), c, b, k, b - k),
-                        chunk_rows(present_now.clone(), c, b, k, b - k),
-                        hc0.clone().narrow(1, k, b - k),
-                        b - k,
-                    );
+                if let Some(rest) = side.rest.recv().map_err(|_| side_failed())? {
                     hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
                 }
                 Some((logits, hc_end))
@@ -245,17 +243,7 @@ impl Learner {
         });
         // The target network's own unroll over obs[0..=C] from hidden0, with its own messages
         // and the shared (target-less) Coordinator in argmax mode. // [n, R, A] for steps 1..=C
-        let target_q_next = greedy_unroll(
-            &self.target_q,
-            coord_plain,
-            self.target_q.features(inp.obs.clone()),
-            inp.h0.clone(),
-            inp.hc0.clone(),
-            inp.alive.clone(),
-            inp.present.clone(),
-            b,
-            1,
-        );
+        let target_q_next = side.target.join().map_err(|_| side_failed())?;
         // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took the
         // online argmax there (a_star row t·B + j is step t+1's). // [R]
         let greedy = match (
@@ -483,6 +471,48 @@ impl Learner {
         Ok(stats(true))
     }
 
+    /// Start the update's no-gradient passes on a thread of their own: first the
+    /// Coordinator's end state for the chunks `k..B` outside L_C (double Q only), sent as soon
+    /// as it is ready, then the target network's greedy unroll over steps `0..=C`
+    /// (`[n, C·B, A]` for steps `1..=C`), returned by the join. Every input is an owned,
+    /// reference-counted clone, so the thread borrows nothing from `self`.
+    fn spawn_side_passes(
+        &self,
+        inp: &Inputs,
+        online_plain: &CoMixNet,
+        present_now: &Tensor<3>,
+        k: usize,
+    ) -> SidePasses {
+        let (c, b) = (inp.c, inp.b);
+        let coord = online_plain.coord.clone();
+        let rest_inputs = match (&coord, &inp.hc0) {
+            (Some(_), Some(hc0)) if k < b && self.train.double_q => Some((
+                chunk_rows(inp.own.clone(), c, b, k, b - k),
+                table_chunks(inp.table.clone(), c, b, k, b - k),
+                chunk_rows(present_now.clone(), c, b, k, b - k),
+                hc0.clone().narrow(1, k, b - k),
+            )),
+            _ => None,
+        };
+        let target_q = self.target_q.clone();
+        let (obs, h0, hc0) = (inp.obs.clone(), inp.h0.clone(), inp.hc0.clone());
+        let (alive, present) = (inp.alive.clone(), inp.present.clone());
+        let (send, rest) = std::sync::mpsc::sync_channel(1);
+        let target = std::thread::spawn(move || {
+            let rest_end = match (&coord, rest_inputs) {
+                (Some(coord), Some((own, table, present, hc0))) => {
+                    Some(coord.forward_seq(own, table, present, hc0, b - k).1) // [n, B − k, 2hc]
+                }
+                _ => None,
+            };
+            // The receiver may have returned early (an error); nothing then waits for it.
+            let _ = send.send(rest_end);
+            let x = target_q.features(obs);
+            greedy_unroll(&target_q, coord.as_ref(), x, h0, hc0, alive, present, b, 1)
+        });
+        SidePasses { rest, target }
+    }
+
     /// gain_ik = max(0, w̄_i · (maxQ_i(mask with (i, k) flipped) − maxQ_i(mask as chosen))),
     /// re-running only the combination step with the alternative masks; no gradient.
     /// `coord_loss = inverse / true`: one alternative per receiver (full inversion / listen to
@@ -658,6 +688,22 @@ impl Learner {
     #[cfg(test)]
     pub(crate) fn device(&self) -> Device {
         self.plain.clone().autodiff()
+    }
+}
+
+/// The update's no-gradient passes running beside it ([`Learner::spawn_side_passes`]).
+struct SidePasses {
+    /// The Coordinator's state after step C − 1 for chunks `k..B` (`None`: not needed).
+    rest: std::sync::mpsc::Receiver<Option<Tensor<3>>>,
+    /// The target network's Q values at steps `1..=C`.
+    target: std::thread::JoinHandle<Tensor<3>>,
+}
+
+/// A side pass that panicked (a bug: its inputs are the update's own, already checked).
+fn side_failed() -> Error {
+    Error::Shape {
+        what: "the update's no-gradient passes".into(),
+        message: "their thread panicked".into(),
     }
 }
 

@@ -149,27 +149,40 @@ fn bench_train(
     }
     let sync_s = start.elapsed().as_secs_f64() / n_updates as f64;
 
-    // Implied: per env step, acting / E plus ratio × (update + in-process weight hand-off).
+    // Implied: per env step, acting / E plus ratio × (update + in-process weight hand-off), as
+    // if nothing overlapped.
     let per_env_step = act_s / e as f64 + t.replay_ratio * (upd_s + sync_s);
 
-    // Measured: the loop of the trainer (act, store, update at the ratio, sync), no eval.
+    // Measured: the loop of the trainer (act while the updates owed so far run, store,
+    // sync; see `learner::local::train`), no eval.
     let mut credit = 0.0;
     let mut loop_updates = 0;
     let loop_steps = n_steps;
     let start = Instant::now();
     for _ in 0..loop_steps {
-        for (_, c) in runner.step(&policy, how, CoordSampling::Gumbel).chunks {
+        let acting = policy.clone();
+        let (report, updated) = std::thread::scope(|s| {
+            let step = s.spawn(|| runner.step(&acting, how, CoordSampling::Gumbel));
+            let mut updated = Ok(false);
+            while credit >= 1.0 && updated.is_ok() {
+                credit -= 1.0;
+                if let Some(b) = replay.sample(t.batch_size, t.chunk_len, &mut rng) {
+                    updated = learner.update(&b).map(|_| true);
+                    loop_updates += 1;
+                }
+            }
+            let report = step
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            (report, updated)
+        });
+        if updated? {
+            policy.set_net(learner.online_net())?;
+        }
+        for (_, c) in report.chunks {
             replay.push(c);
         }
         credit += e as f64 * t.replay_ratio;
-        while credit >= 1.0 {
-            credit -= 1.0;
-            if let Some(b) = replay.sample(t.batch_size, t.chunk_len, &mut rng) {
-                learner.update(&b)?;
-                policy.set_net(learner.online_net())?;
-                loop_updates += 1;
-            }
-        }
     }
     let loop_s = start.elapsed().as_secs_f64();
 
@@ -194,7 +207,7 @@ fn bench_train(
         bytes_s * 1e3
     );
     println!(
-        "  implied       {:>9.0} env steps/s at the replay ratio",
+        "  implied       {:>9.0} env steps/s at the replay ratio (acting and updates in turn)",
         1.0 / per_env_step
     );
     println!(
