@@ -4,6 +4,8 @@ use burn::module::Module;
 use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::activation::{relu, sigmoid};
+use std::sync::mpsc::{Receiver, SyncSender};
+
 use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
 use super::batch::{Batch, Inputs, greedy_steps, n_step_targets};
@@ -153,291 +155,255 @@ impl Learner {
         // shapes most of the online pass is single-threaded op overhead, so they run beside it.
         let side = self.spawn_side_passes(&inp, &online_plain, &present_now, k);
 
-        // ---- 1. Online unroll (gradient) -------------------------------------------------
-        // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
-        let x_all = self.online.q.features(inp.obs.clone());
-        // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
-        let mut h_t = inp.h0.clone();
-        let mut hs = Vec::with_capacity(c);
-        for t in 0..c {
-            h_t = self.online.q.recur(x_all.clone().narrow(1, t * b, b), h_t);
-            hs.push(h_t.clone());
-        }
-        let h_seq = Tensor::cat(hs, 1); // [n, R, h]
-        let q_self = self.online.q.q_self(h_seq.clone()); // [n, R, A]
-        // Stored messages and masks: intents of the peers listened to when acting.
-        let intents = self.online.q.intents(inp.table.clone()); // [n, R, n, h]
-        let (q, q_coord) = match &intents {
-            Some(u) => {
-                let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
-                let comb = self
-                    .online
-                    .q
-                    .combine(q_self.clone(), h_seq.clone(), mean, any);
-                (comb.q, comb.q_coord)
-            }
-            None => (q_self.clone(), q_self.zeros_like()),
-        };
-        // chosen_q = Q_i(a_i), 0 where agent i is not alive. // [n, R]
-        let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
-        let chosen_q =
-            q.clone().gather(2, inp.actions.clone()).reshape([n, rows]) * alive_now.clone();
-        let states_now = inp.states.clone().narrow(0, 0, rows); // [R, S]
-        let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
-        let q_tot = self
-            .mixer
-            .forward(chosen_q.swap_dims(0, 1), states_now.clone()); // [R]
+        // The Coordinator's branch (its replay with gradient, L_C, its backward) touches no
+        // parameter of the Q branch, so the two graphs are disjoint and run on two threads:
+        // the Q branch here, the Coordinator's on a scoped thread of its own.
+        let this = &*self;
+        let (inp, present_now, online_plain) = (&inp, &present_now, &online_plain);
+        let grads = std::thread::scope(|scope| -> Result<Grads, Error> {
+            let (to_coord, from_main) = std::sync::mpsc::sync_channel::<Option<OnlinePlain>>(1);
+            let (to_main, from_coord) = std::sync::mpsc::sync_channel::<Tensor<3>>(1);
+            let coord_branch = match (&this.online.coord, &inp.hc0) {
+                (Some(coord), Some(hc0)) => Some(scope.spawn(move || {
+                    this.coord_branch(
+                        coord,
+                        hc0,
+                        inp,
+                        present_now,
+                        online_plain,
+                        k,
+                        (from_main, to_main),
+                    )
+                })),
+                _ => None,
+            };
 
-        // ---- 2. Coordinator over the stored messages (gradient) --------------------------
-        // L_C uses the first k chunks of the (randomly sampled) batch (`coord_batch`); the
-        // others only need the Coordinator's end state, for the double-Q step below (that
-        // state comes from the second thread, step 0).
-        let coord_pass = match (&self.online.coord, &inp.hc0) {
-            (Some(coord), Some(hc0)) => {
-                // [n, C·k, n, 2] logits with gradient; the state after step C−1 (no gradient).
-                let (logits, hc_end) = coord.forward_seq(
-                    chunk_rows(inp.own.clone(), c, b, 0, k),
-                    table_chunks(inp.table.clone(), c, b, 0, k),
-                    chunk_rows(present_now.clone(), c, b, 0, k),
-                    hc0.clone().narrow(1, 0, k),
-                    k,
-                );
-                let mut hc_end = hc_end.without_autodiff(); // [n, k, 2hc]
-                if let Some(rest) = side.rest.recv().map_err(|_| side_failed())? {
-                    hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
+            // ---- 1. Online unroll (gradient) ---------------------------------------------
+            // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
+            let x_all = this.online.q.features(inp.obs.clone());
+            // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
+            let mut h_t = inp.h0.clone();
+            let mut hs = Vec::with_capacity(c);
+            for t in 0..c {
+                h_t = this.online.q.recur(x_all.clone().narrow(1, t * b, b), h_t);
+                hs.push(h_t.clone());
+            }
+            let h_seq = Tensor::cat(hs, 1); // [n, R, h]
+            let q_self = this.online.q.q_self(h_seq.clone()); // [n, R, A]
+            // Stored messages and masks: intents of the peers listened to when acting.
+            let intents = this.online.q.intents(inp.table.clone()); // [n, R, n, h]
+            let (q, q_coord) = match &intents {
+                Some(u) => {
+                    let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
+                    let comb = this
+                        .online
+                        .q
+                        .combine(q_self.clone(), h_seq.clone(), mean, any);
+                    (comb.q, comb.q_coord)
                 }
-                Some((logits, hc_end))
-            }
-            _ => None,
-        };
+                None => (q_self.clone(), q_self.zeros_like()),
+            };
+            // What L_C's gains re-run the combination from (no gradient).
+            let _ = to_coord.send(intents.map(|u| OnlinePlain {
+                u: u.without_autodiff(),
+                q_self: q_self.clone().without_autodiff(),
+                h: h_seq.clone().without_autodiff(),
+                q: q.clone().without_autodiff(),
+            }));
+            // chosen_q = Q_i(a_i), 0 where agent i is not alive. // [n, R]
+            let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
+            let chosen_q =
+                q.clone().gather(2, inp.actions.clone()).reshape([n, rows]) * alive_now.clone();
+            let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
+            let q_tot = this.mixer.forward(
+                chosen_q.swap_dims(0, 1),
+                inp.states.clone().narrow(0, 0, rows),
+            ); // [R]
 
-        // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) (n = 1) ----------
-        let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
-        let present_next = inp.present.clone().narrow(1, b, rows);
-        let coord_plain = online_plain.coord.as_ref();
-        // Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the unroll
-        // (stored masks); step C needs one more online step with a fresh argmax Coordinator.
-        let online_next_action: Option<Tensor<3, Int>> = self.train.double_q.then(|| {
-            let x_c = x_all.clone().narrow(1, c * b, b).without_autodiff();
-            let hc_c = coord_pass.as_ref().map(|(_, hc)| hc.clone());
-            let q_c = greedy_unroll(
-                &online_plain.q,
-                coord_plain,
-                x_c,
-                h_t.clone().without_autodiff(),
-                hc_c,
-                alive_next.clone().narrow(1, (c - 1) * b, b),
-                present_next.clone().narrow(1, (c - 1) * b, b),
-                b,
-                0,
-            ); // [n, B, A]
-            let q_online_next = if c > 1 {
-                Tensor::cat(
-                    vec![q.clone().without_autodiff().narrow(1, b, (c - 1) * b), q_c],
-                    1,
-                )
-            } else {
-                q_c
-            }; // [n, R, A]
-            q_online_next.argmax(2) // [n, R, 1]
-        });
-        // The target network's own unroll over obs[0..=C] from hidden0, with its own messages
-        // and the shared (target-less) Coordinator in argmax mode. // [n, R, A] for steps 1..=C
-        let target_q_next = side.target.join().map_err(|_| side_failed())?;
-        // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took the
-        // online argmax there (a_star row t·B + j is step t+1's). // [R]
-        let greedy = match (
-            &online_next_action,
-            self.train.n_step_cut && self.train.n_step > 1,
-        ) {
-            (Some(a_star), true) => Some(greedy_steps(
-                &host_ints(a_star.clone())?,
-                &inp.host_actions,
-                &inp.host_alive,
-                (n, c, b),
-            )),
-            _ => None,
-        };
-        let target_chosen = match online_next_action {
-            Some(a_star) => target_q_next.gather(2, a_star),
-            None => target_q_next.max_dim(2),
-        }
-        .reshape([n, rows])
-            * alive_next.clone().reshape([n, rows]); // [n, R]
-        let target_q_tot = self
-            .target_mixer
-            .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
-        // n-step: y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}) (host side, [R] values).
-        let boot: Vec<f32> = target_q_tot
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| Error::Shape {
-                what: "target Q_tot".into(),
-                message: format!("{e:?}"),
-            })?;
-        let (y, n_step_len) = n_step_targets(
-            &inp.host_reward,
-            &inp.host_not_terminal,
-            &inp.host_valid,
-            &boot,
-            greedy.as_deref(),
-            (c, b),
-            (self.train.gamma, self.train.n_step),
-        );
-        let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
-
-        // ---- 4a. TD loss (thesis eq. 3.7), masked to loss-carrying steps ------------------
-        let td = q_tot.clone() - y.clone();
-        let err = match self.train.loss {
-            TdLoss::L1 => td.abs(),
-            TdLoss::Mse => td.square(),
-            TdLoss::Huber => {
-                let delta = self.train.huber_delta;
-                let abs = td.abs();
-                let quad = abs.clone().clamp_max(delta);
-                quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
-            }
-        };
-        let mask_sum = inp.mask_sum;
-        let td_loss = (err * inp.step_mask.clone())
-            .sum()
-            .mul_scalar(self.train.lambda_q / mask_sum);
-
-        // ---- 4b. Coordinator loss (thesis eq. 3.8, opt-out refinement), on chunks 0..k ------
-        let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
-        let step_mask_k = inp
-            .step_mask
-            .clone()
-            .reshape([c, b])
-            .narrow(1, 0, k)
-            .reshape([c * k]); // [C·k]
-        let rows_k = c * k;
-        // pair_mask: i ≠ k, both alive, at loss-carrying steps. // [n, C·k, n]
-        let present_k = sub(present_now.clone());
-        let pair_mask = present_k.clone() * step_mask_k.clone().reshape([1, rows_k, 1]);
-        let pair_count = pair_mask.clone().sum();
-        let coord_terms = match (&coord_pass, &intents) {
-            (Some((logits, _)), Some(u)) => {
-                let chosen = sub(inp.listen.clone()); // [n, C·k, n] the option taken when acting
-                let [_, _, senders, hd] = u.dims();
-                let u_k = sub(u
-                    .clone()
-                    .without_autodiff()
-                    .reshape([n, rows, senders * hd]))
-                .reshape([n, rows_k, senders, hd]);
-                let states_k = states_now
-                    .clone()
-                    .reshape([c, b, d.state_dim])
-                    .narrow(1, 0, k)
-                    .reshape([rows_k, d.state_dim]);
-                let gain = self.coordination_gain(
-                    &online_plain.q,
-                    u_k,
-                    sub(q_self.clone().without_autodiff()),
-                    sub(h_seq.clone().without_autodiff()),
-                    sub(q.clone().without_autodiff()),
-                    chosen.clone(),
-                    present_k.clone(),
-                    states_k,
-                ); // [n, C·k, n], no gradient
-                // π_ik = softmax probability of the option chosen for pair (i, k).
-                let p_listen =
-                    sigmoid(logits.clone().narrow(3, 1, 1) - logits.clone().narrow(3, 0, 1))
-                        .reshape([n, rows_k, n]);
-                let pi = chosen.clone() * p_listen.clone()
-                    + (chosen.clone().neg() + 1.0) * (p_listen.neg() + 1.0);
-                let weight = match self.train.coord_loss {
-                    CoordLoss::Optout => pair_mask.clone(),
-                    // One alternative per receiver: its gain spread over its pairs (mean over k).
-                    CoordLoss::Inverse | CoordLoss::True => {
-                        pair_mask.clone() / pair_mask.clone().sum_dim(2).clamp_min(1.0)
+            // ---- 2. The Coordinator's end state after step C−1 (no gradient): chunks 0..k
+            // from its branch, the rest (double Q only) from the side thread.
+            let hc_end = match &coord_branch {
+                Some(_) => {
+                    let mut hc_end = from_coord.recv().map_err(|_| side_failed())?; // [n, k, 2hc]
+                    if let Some(rest) = side.rest.recv().map_err(|_| side_failed())? {
+                        hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
                     }
-                };
-                // Mean over the loss-carrying steps of chunks 0..k.
-                let total = (pi * (gain.clone() * weight)).sum();
-                let loss = if k == b {
-                    total.div_scalar(mask_sum)
+                    Some(hc_end)
+                }
+                None => None,
+            };
+
+            // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) (n = 1) ------
+            let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
+            let present_next = inp.present.clone().narrow(1, b, rows);
+            let coord_plain = online_plain.coord.as_ref();
+            // Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the
+            // unroll (stored masks); step C needs one more online step with a fresh argmax
+            // Coordinator.
+            let online_next_action: Option<Tensor<3, Int>> = this.train.double_q.then(|| {
+                let x_c = x_all.clone().narrow(1, c * b, b).without_autodiff();
+                let q_c = greedy_unroll(
+                    &online_plain.q,
+                    coord_plain,
+                    x_c,
+                    h_t.clone().without_autodiff(),
+                    hc_end.clone(),
+                    alive_next.clone().narrow(1, (c - 1) * b, b),
+                    present_next.clone().narrow(1, (c - 1) * b, b),
+                    b,
+                    0,
+                ); // [n, B, A]
+                let q_online_next = if c > 1 {
+                    Tensor::cat(
+                        vec![q.clone().without_autodiff().narrow(1, b, (c - 1) * b), q_c],
+                        1,
+                    )
                 } else {
-                    total / step_mask_k.sum().clamp_min(1.0)
-                };
-                let listened = (chosen * pair_mask.clone()).sum();
-                let good = (gain.lower_equal_elem(0.0).float() * pair_mask.clone()).sum();
-                Some((loss, listened, good))
+                    q_c
+                }; // [n, R, A]
+                q_online_next.argmax(2) // [n, R, 1]
+            });
+            // The target network's own unroll over obs[0..=C] from hidden0, with its own
+            // messages and the shared (target-less) Coordinator in argmax mode. // [n, R, A]
+            // for steps 1..=C
+            let target_q_next = side.target.join().map_err(|_| side_failed())?;
+            // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took
+            // the online argmax there (a_star row t·B + j is step t+1's). // [R]
+            let greedy = match (
+                &online_next_action,
+                this.train.n_step_cut && this.train.n_step > 1,
+            ) {
+                (Some(a_star), true) => Some(greedy_steps(
+                    &host_ints(a_star.clone())?,
+                    &inp.host_actions,
+                    &inp.host_alive,
+                    (n, c, b),
+                )),
+                _ => None,
+            };
+            let target_chosen = match online_next_action {
+                Some(a_star) => target_q_next.gather(2, a_star),
+                None => target_q_next.max_dim(2),
             }
-            _ => None,
-        };
+            .reshape([n, rows])
+                * alive_next.clone().reshape([n, rows]); // [n, R]
+            let target_q_tot = this
+                .target_mixer
+                .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
+            // n-step: y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}) (host side, [R] values).
+            let boot: Vec<f32> = target_q_tot
+                .into_data()
+                .try_into_vec::<f32>()
+                .map_err(|e| Error::Shape {
+                    what: "target Q_tot".into(),
+                    message: format!("{e:?}"),
+                })?;
+            let (y, n_step_len) = n_step_targets(
+                &inp.host_reward,
+                &inp.host_not_terminal,
+                &inp.host_valid,
+                &boot,
+                greedy.as_deref(),
+                (c, b),
+                (this.train.gamma, this.train.n_step),
+            );
+            let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
 
-        // ---- Statistics (one download) -----------------------------------------------------
-        let valid_agent =
-            alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
-        let agent_count = valid_agent.clone().sum().clamp_min(1.0);
-        let norm_of = |t: Tensor<3>| {
-            (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
-        };
-        let masked_mean = |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(mask_sum);
-        let zero = || Tensor::<1>::zeros([1], &self.plain);
-        let (coord_loss, listened, good) = match &coord_terms {
-            Some((l, li, g)) => (l.clone().without_autodiff(), li.clone(), g.clone()),
-            None => (zero(), zero(), zero()),
-        };
-        let stats_t = Tensor::cat(
-            vec![
-                td_loss.clone().without_autodiff(),
-                coord_loss,
-                masked_mean(q_tot.clone().without_autodiff()),
-                masked_mean(y),
-                listened,
-                good,
-                pair_count,
-                norm_of(q_self.without_autodiff()),
-                norm_of(q_coord.without_autodiff()),
-            ],
-            0,
-        );
-        let s = model::to_vec(stats_t);
+            // ---- 4a. TD loss (thesis eq. 3.7), masked to loss-carrying steps --------------
+            let td = q_tot.clone() - y.clone();
+            let err = match this.train.loss {
+                TdLoss::L1 => td.abs(),
+                TdLoss::Mse => td.square(),
+                TdLoss::Huber => {
+                    let delta = this.train.huber_delta;
+                    let abs = td.abs();
+                    let quad = abs.clone().clamp_max(delta);
+                    quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
+                }
+            };
+            let mask_sum = inp.mask_sum;
+            let td_loss = (err * inp.step_mask.clone())
+                .sum()
+                .mul_scalar(this.train.lambda_q / mask_sum);
 
-        // ---- 4c. One backward, two optimisers over disjoint parameters --------------------
-        let total = match coord_terms {
-            Some((lc, _, _)) => td_loss + lc,
-            None => td_loss,
-        };
-        let mut grads = total.backward();
-        let g_q = GradientsParams::from_module(&mut grads, &self.online.q);
-        let g_m = GradientsParams::from_module(&mut grads, &self.mixer);
-        let g_c = self
-            .online
-            .coord
-            .as_ref()
-            .map(|coord| GradientsParams::from_module(&mut grads, coord));
-        // Global-norm clip, agent network and mixer separately (release §3.4; `grad_clip` each).
-        let (g_q, norm_q) = clip_global_norm(&self.online.q, g_q, self.train.grad_clip);
-        let (g_m, norm_m) = clip_global_norm(&self.mixer, g_m, self.train.grad_clip);
-        // The Coordinator is not clipped (release §3.6); its norm only guards the step.
-        let (g_c, norm_c) = match (&self.online.coord, g_c) {
-            (Some(coord), Some(g)) => {
-                let (g, norm) = clip_global_norm(coord, g, f32::INFINITY);
-                (Some(g), norm)
-            }
-            _ => (None, 0.0),
+            // ---- Statistics of the Q branch (one download) ---------------------------------
+            let valid_agent =
+                alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
+            let agent_count = valid_agent.clone().sum().clamp_min(1.0);
+            let norm_of = |t: Tensor<3>| {
+                (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
+            };
+            let masked_mean = |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(mask_sum);
+            let stats = model::to_vec(Tensor::cat(
+                vec![
+                    td_loss.clone().without_autodiff(),
+                    masked_mean(q_tot.clone().without_autodiff()),
+                    masked_mean(y),
+                    norm_of(q_self.without_autodiff()),
+                    norm_of(q_coord.without_autodiff()),
+                    // Σ pair_mask over chunks 0..k: the rates' denominator (also without comm).
+                    coord_pairs(inp, present_now, k).sum(),
+                ],
+                0,
+            ));
+
+            // ---- 4c. The Q branch's backward; global-norm clip, agent network and mixer
+            // separately (release §3.4; `grad_clip` each).
+            let mut g = td_loss.backward();
+            let g_q = GradientsParams::from_module(&mut g, &this.online.q);
+            let g_m = GradientsParams::from_module(&mut g, &this.mixer);
+            let (g_q, norm_q) = clip_global_norm(&this.online.q, g_q, this.train.grad_clip);
+            let (g_m, norm_m) = clip_global_norm(&this.mixer, g_m, this.train.grad_clip);
+            let coord = match coord_branch {
+                Some(handle) => Some(handle.join().map_err(|_| side_failed())??),
+                None => None,
+            };
+            Ok(Grads {
+                g_q,
+                g_m,
+                norm_q,
+                norm_m,
+                coord,
+                stats,
+                n_step_len,
+            })
+        })?;
+        let Grads {
+            g_q,
+            g_m,
+            norm_q,
+            norm_m,
+            coord,
+            stats: s,
+            n_step_len,
+        } = grads;
+        let (g_c, norm_c, [coord_loss, listened, good]) = match coord {
+            Some(cg) => (Some(cg.grads), cg.norm, cg.stats),
+            None => (None, 0.0, [0.0; 3]),
         };
         self.updates += 1;
+        let pair_count = s[5];
         let stats = |applied| UpdateStats {
             td_loss: s[0],
-            coord_loss: s[1],
-            q_tot_mean: s[2],
-            target_mean: s[3],
+            coord_loss,
+            q_tot_mean: s[1],
+            target_mean: s[2],
             grad_norm: (norm_q * norm_q + norm_m * norm_m).sqrt(),
             coord_grad_norm: norm_c,
             n_step_len,
-            coord_rate: s[4] / s[6].max(1.0),
-            good_ratio: if s[6] > 0.0 { s[5] / s[6] } else { 1.0 },
-            q_self_norm: s[7],
-            q_coord_norm: s[8],
+            coord_rate: listened / pair_count.max(1.0),
+            good_ratio: if pair_count > 0.0 {
+                good / pair_count
+            } else {
+                1.0
+            },
+            q_self_norm: s[3],
+            q_coord_norm: s[4],
             applied,
         };
         // A non-finite loss or gradient (an overflow, or NaN in the batch) would poison the
         // weights and both Adam states for good: skip the step instead.
-        if ![s[0], s[1], norm_q, norm_m, norm_c]
+        if ![s[0], coord_loss, norm_q, norm_m, norm_c]
             .iter()
             .all(|v| v.is_finite())
         {
@@ -469,6 +435,108 @@ impl Learner {
         }
 
         Ok(stats(true))
+    }
+
+    /// The Coordinator's branch of the update, on its own thread: its replay over the stored
+    /// messages of chunks `0..k` (gradient), whose end state goes to the Q branch at once
+    /// (double Q); then L_C (thesis eq. 3.8, opt-out refinement) from the gains of re-running
+    /// the combination on the Q branch's outputs, its backward, and its gradient norm (the
+    /// Coordinator is not clipped, release §3.6; the norm only guards the step).
+    #[allow(clippy::too_many_arguments)]
+    fn coord_branch(
+        &self,
+        coord: &Coordinator,
+        hc0: &Tensor<3>,
+        inp: &Inputs,
+        present_now: &Tensor<3>,
+        online_plain: &CoMixNet,
+        k: usize,
+        (from_main, to_main): (Receiver<Option<OnlinePlain>>, SyncSender<Tensor<3>>),
+    ) -> Result<CoordGrads, Error> {
+        let d = self.dims;
+        let (n, b, c) = (d.n_agents, inp.b, inp.c);
+        let rows = c * b;
+        let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
+        // [n, C·k, n, 2] logits with gradient; the state after step C−1 (no gradient).
+        let (logits, hc_end) = coord.forward_seq(
+            sub(inp.own.clone()),
+            table_chunks(inp.table.clone(), c, b, 0, k),
+            sub(present_now.clone()),
+            hc0.clone().narrow(1, 0, k),
+            k,
+        );
+        // The Q branch may have returned early (an error); nothing then waits for it.
+        let _ = to_main.send(hc_end.without_autodiff()); // [n, k, 2hc]
+        let Some(online) = from_main.recv().map_err(|_| side_failed())? else {
+            // No intents (no comm): no L_C.
+            return Ok(CoordGrads {
+                grads: GradientsParams::new(),
+                norm: 0.0,
+                stats: [0.0; 3],
+            });
+        };
+        let rows_k = c * k;
+        let step_mask_k = inp
+            .step_mask
+            .clone()
+            .reshape([c, b])
+            .narrow(1, 0, k)
+            .reshape([rows_k]); // [C·k]
+        let present_k = sub(present_now.clone());
+        let pair_mask = coord_pairs(inp, present_now, k); // [n, C·k, n]
+        let chosen = sub(inp.listen.clone()); // [n, C·k, n] the option taken when acting
+        let [_, _, senders, hd] = online.u.dims();
+        let u_k = sub(online.u.reshape([n, rows, senders * hd])).reshape([n, rows_k, senders, hd]);
+        let states_k = inp
+            .states
+            .clone()
+            .narrow(0, 0, rows)
+            .reshape([c, b, d.state_dim])
+            .narrow(1, 0, k)
+            .reshape([rows_k, d.state_dim]);
+        let gain = self.coordination_gain(
+            &online_plain.q,
+            u_k,
+            sub(online.q_self),
+            sub(online.h),
+            sub(online.q),
+            chosen.clone(),
+            present_k,
+            states_k,
+        ); // [n, C·k, n], no gradient
+        // π_ik = softmax probability of the option chosen for pair (i, k).
+        let p_listen = sigmoid(logits.clone().narrow(3, 1, 1) - logits.narrow(3, 0, 1))
+            .reshape([n, rows_k, n]);
+        let pi = chosen.clone() * p_listen.clone()
+            + (chosen.clone().neg() + 1.0) * (p_listen.neg() + 1.0);
+        let weight = match self.train.coord_loss {
+            CoordLoss::Optout => pair_mask.clone(),
+            // One alternative per receiver: its gain spread over its pairs (mean over k).
+            CoordLoss::Inverse | CoordLoss::True => {
+                pair_mask.clone() / pair_mask.clone().sum_dim(2).clamp_min(1.0)
+            }
+        };
+        // Mean over the loss-carrying steps of chunks 0..k.
+        let total = (pi * (gain.clone() * weight)).sum();
+        let loss = if k == b {
+            total.div_scalar(inp.mask_sum)
+        } else {
+            total / step_mask_k.sum().clamp_min(1.0)
+        };
+        let listened = (chosen * pair_mask.clone()).sum();
+        let good = (gain.lower_equal_elem(0.0).float() * pair_mask).sum();
+        let s = model::to_vec(Tensor::cat(
+            vec![loss.clone().without_autodiff(), listened, good],
+            0,
+        ));
+        let mut g = loss.backward();
+        let grads = GradientsParams::from_module(&mut g, coord);
+        let (grads, norm) = clip_global_norm(coord, grads, f32::INFINITY);
+        Ok(CoordGrads {
+            grads,
+            norm,
+            stats: [s[0], s[1], s[2]],
+        })
     }
 
     /// Start the update's no-gradient passes on a thread of their own: first the
@@ -697,6 +765,50 @@ struct SidePasses {
     rest: std::sync::mpsc::Receiver<Option<Tensor<3>>>,
     /// The target network's Q values at steps `1..=C`.
     target: std::thread::JoinHandle<Tensor<3>>,
+}
+
+/// The Q branch's plain outputs that L_C's gains re-run the combination from.
+struct OnlinePlain {
+    /// `[n, R, n, h]` intents
+    u: Tensor<4>,
+    /// `[n, R, A]`
+    q_self: Tensor<3>,
+    /// `[n, R, h]`
+    h: Tensor<3>,
+    /// `[n, R, A]`
+    q: Tensor<3>,
+}
+
+/// What the Coordinator's branch hands back: its gradients, their norm, and
+/// `[L_C, listened pairs, good pairs]`.
+struct CoordGrads {
+    grads: GradientsParams,
+    norm: f32,
+    stats: [f32; 3],
+}
+
+/// Both branches' gradients and statistics, before any optimiser steps.
+struct Grads {
+    g_q: GradientsParams,
+    g_m: GradientsParams,
+    norm_q: f32,
+    norm_m: f32,
+    coord: Option<CoordGrads>,
+    /// `[TD loss, mean Q_tot, mean y, ‖Q_self‖, ‖Q − Q_self‖, alive pairs]`
+    stats: Vec<f32>,
+    n_step_len: f32,
+}
+
+/// pair_mask: i ≠ k, both alive, at the loss-carrying steps of chunks `0..k`. // [n, C·k, n]
+fn coord_pairs(inp: &Inputs, present_now: &Tensor<3>, k: usize) -> Tensor<3> {
+    let (c, b) = (inp.c, inp.b);
+    let step_mask_k = inp
+        .step_mask
+        .clone()
+        .reshape([c, b])
+        .narrow(1, 0, k)
+        .reshape([1, c * k, 1]);
+    chunk_rows(present_now.clone(), c, b, 0, k) * step_mask_k
 }
 
 /// A side pass that panicked (a bug: its inputs are the update's own, already checked).
