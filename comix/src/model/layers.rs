@@ -158,7 +158,19 @@ pub fn fast_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// The GRU update from an input projection `gi [s, rows, 3H]` and the hidden projection `hh`
 /// (r, z, n gates, PyTorch `reset_after` semantics).
 pub(crate) fn gru_update(gi: Tensor<3>, hh: &StackedLinear, h: Tensor<3>, hd: usize) -> Tensor<3> {
+    debug_assert_eq!(h.dims()[2], hd);
     let gh = hh.forward(h.clone()); // [s, rows, 3H]
+    super::fused::gru_gates(gi, gh, h)
+}
+
+/// The same gates composed from burn ops (the reference the fused kernel is tested against).
+#[cfg(test)]
+pub(crate) fn gru_gates_composed(
+    gi: Tensor<3>,
+    gh: Tensor<3>,
+    h: Tensor<3>,
+    hd: usize,
+) -> Tensor<3> {
     let rz = fast_sigmoid(gi.clone().narrow(2, 0, 2 * hd) + gh.clone().narrow(2, 0, 2 * hd));
     let r = rz.clone().narrow(2, 0, hd);
     let z = rz.narrow(2, hd, hd);

@@ -12,12 +12,16 @@
 //! * [`Mixer`]: QMIX hypernetwork mixer with `|W1|`, `|w2|`, state bias and V(s); also
 //!   `w̄_i(s)` for the Coordinator loss.
 //!
+//! Every GRU step's gate arithmetic is one fused backend operation with a hand-written backward
+//! (`fused.rs`); the matmuls around it are burn's.
+//!
 //! Shapes are agent-major inside (`[n, rows, …]`) and row-major at the API (`[E, n, …]`).
 //! Initial weights come from our own seeded RNG (`init.rs`, REFERENCE §2.2 initialisers),
 //! identical on every backend; weights travel as a checked container around burn's record
 //! bytes ([`Policy::to_bytes`]).
 
 mod codec;
+mod fused;
 pub(crate) mod init;
 mod layers;
 mod mixer;
