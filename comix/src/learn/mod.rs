@@ -16,6 +16,11 @@
 //!    the target mixer's w̄_i; one backward; Adam (or RMSprop) with global-norm clipping for the
 //!    Q networks and mixer, a separate Adam for the Coordinator; soft or hard target update.
 //!
+//! Three threads share an update: the Q branch (1, 3, the TD part of 4) on the caller's, the
+//! Coordinator's branch (2, L_C and its backward; a separate graph, it shares no parameter with
+//! the Q branch) on a scoped thread, and the no-gradient passes of 3 on a third. The order of
+//! every computation is fixed, so an update is deterministic.
+//!
 //! [`Learner::state_bytes`] / [`Learner::load_state`] hold everything for an exact resume.
 
 mod batch;
