@@ -236,6 +236,29 @@ impl Core {
         self.replay.push(chunk);
     }
 
+    /// How many acting steps of `per_step` env steps each, after the updates due now, until
+    /// the next update comes due: the same credit arithmetic as [`Self::add_env_steps`], so
+    /// acting that many steps in one go changes nothing about when updates run. At least 1,
+    /// at most `cap`; 1 until learning starts.
+    pub fn steps_until_update(&self, per_step: u64, cap: u64) -> u64 {
+        if self.st.learning_since.is_none() {
+            return 1;
+        }
+        let mut credit = self.st.update_credit;
+        while credit >= 1.0 {
+            credit -= 1.0; // what `run_due_updates` spends
+        }
+        let mut k = 0;
+        while k < cap.max(1) {
+            k += 1;
+            credit += per_step as f64 * self.cfg.train.replay_ratio;
+            if credit >= 1.0 {
+                break;
+            }
+        }
+        k
+    }
+
     /// An update is owed by the replay ratio.
     pub fn update_due(&self) -> bool {
         self.st.update_credit >= 1.0 && self.replay.steps() >= self.cfg.train.warmup_steps

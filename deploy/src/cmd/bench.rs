@@ -158,11 +158,25 @@ fn bench_train(
     let mut credit = 0.0;
     let mut loop_updates = 0;
     let loop_steps = n_steps;
+    let mut done = 0;
     let start = Instant::now();
-    for _ in 0..loop_steps {
+    while done < loop_steps {
+        // The steps until the next update comes due, acted while the owed updates run.
+        let (mut c, mut k) = (credit - f64::floor(credit), 0);
+        while k < loop_steps - done {
+            k += 1;
+            c += e as f64 * t.replay_ratio;
+            if c >= 1.0 {
+                break;
+            }
+        }
         let acting = policy.clone();
-        let (report, updated) = std::thread::scope(|s| {
-            let step = s.spawn(|| runner.step(&acting, how, CoordSampling::Gumbel));
+        let (reports, updated) = std::thread::scope(|s| {
+            let steps = s.spawn(|| {
+                (0..k)
+                    .map(|_| runner.step(&acting, how, CoordSampling::Gumbel))
+                    .collect::<Vec<_>>()
+            });
             let mut updated = Ok(false);
             while credit >= 1.0 && updated.is_ok() {
                 credit -= 1.0;
@@ -171,18 +185,21 @@ fn bench_train(
                     loop_updates += 1;
                 }
             }
-            let report = step
+            let reports = steps
                 .join()
                 .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-            (report, updated)
+            (reports, updated)
         });
         if updated? {
             policy.set_net(learner.online_net())?;
         }
-        for (_, c) in report.chunks {
-            replay.push(c);
+        for report in reports {
+            for (_, c) in report.chunks {
+                replay.push(c);
+            }
+            credit += e as f64 * t.replay_ratio;
         }
-        credit += e as f64 * t.replay_ratio;
+        done += k;
     }
     let loop_s = start.elapsed().as_secs_f64();
 
