@@ -16,6 +16,9 @@
 //! Start reading at [`env::MultiAgentEnv`] and [`config::Config`], then [`runner::Runner::step`]
 //! (one acting step, phase by phase) and [`learn::Learner::update`] (one training step).
 
+#[macro_use]
+mod simd;
+
 pub mod config;
 pub mod env;
 mod error;

@@ -1,7 +1,7 @@
 //! [`Learner::update`]: one QMIX + Coordinator update on a replayed batch (SPEC §3).
 
 use burn::module::Module;
-use burn::optim::{GradientsParams, ModuleOptimizer};
+use burn::optim::GradientsParams;
 use burn::store::ModuleRecord;
 use burn::tensor::activation::{relu, sigmoid};
 use std::sync::mpsc::{Receiver, SyncSender};
@@ -9,7 +9,10 @@ use std::sync::mpsc::{Receiver, SyncSender};
 use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
 use super::batch::{Batch, Inputs, greedy_steps, n_step_targets};
-use super::optim::{clip_global_norm, coord_optimizer, q_optimizer, soft_update};
+use super::optim::{
+    HostOptimizer, blend, clip_scale, coord_optimizer, global_norm, host_grads, host_values,
+    param_sizes, q_optimizer, with_values,
+};
 use crate::Error;
 use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
 use crate::env::EnvInfo;
@@ -21,7 +24,8 @@ use crate::model::{
 /// Salt that separates the mixer's init stream from the agent network's.
 const MIXER_SEED_SALT: u64 = 0x6d69_7865_725f_7365;
 const STATE_MAGIC: &[u8; 4] = b"CMXL";
-const STATE_VERSION: u32 = 2;
+/// 3: the optimiser states are this crate's host optimisers' (2 held burn's).
+const STATE_VERSION: u32 = 3;
 
 /// What one update measured.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -65,10 +69,11 @@ pub struct Learner {
     mixer: Mixer,
     target_q: QNet,
     target_mixer: Mixer,
-    /// Adam (or RMSprop) over the Q networks and the mixer.
-    opt_q: ModuleOptimizer,
+    /// Adam (or RMSprop) over the Q networks, and the same over the mixer.
+    opt_q: HostOptimizer,
+    opt_m: HostOptimizer,
     /// Adam over the Coordinator.
-    opt_c: ModuleOptimizer,
+    opt_c: HostOptimizer,
     updates: u64,
 }
 
@@ -90,6 +95,7 @@ impl Learner {
             online,
             mixer,
             opt_q: q_optimizer(&cfg.train),
+            opt_m: q_optimizer(&cfg.train),
             opt_c: coord_optimizer(),
             updates: 0,
         }
@@ -350,10 +356,15 @@ impl Learner {
             // ---- 4c. The Q branch's backward; global-norm clip, agent network and mixer
             // separately (release §3.4; `grad_clip` each).
             let mut g = td_loss.backward();
-            let g_q = GradientsParams::from_module(&mut g, &this.online.q);
-            let g_m = GradientsParams::from_module(&mut g, &this.mixer);
-            let (g_q, norm_q) = clip_global_norm(&this.online.q, g_q, this.train.grad_clip);
-            let (g_m, norm_m) = clip_global_norm(&this.mixer, g_m, this.train.grad_clip);
+            let g_q = host_grads(
+                &this.online.q,
+                &mut GradientsParams::from_module(&mut g, &this.online.q),
+            );
+            let g_m = host_grads(
+                &this.mixer,
+                &mut GradientsParams::from_module(&mut g, &this.mixer),
+            );
+            let (norm_q, norm_m) = (global_norm(&g_q), global_norm(&g_m));
             let coord = match coord_branch {
                 Some(handle) => Some(handle.join().map_err(|_| side_failed())??),
                 None => None,
@@ -409,29 +420,51 @@ impl Learner {
         {
             return Ok(stats(false));
         }
+        // ---- 5. Steps (host-fused: clip scale, decay, moments, step) and targets; the
+        // Coordinator's on a thread of its own, the Q networks' and the mixer's here.
         let lr_scale = self.lr_scale();
-        let lr_q = self.train.lr_q * lr_scale;
-        self.online.q = self.opt_q.step(lr_q, self.online.q.clone(), g_q);
-        self.mixer = self.opt_q.step(lr_q, self.mixer.clone(), g_m);
-        if let (Some(coord), Some(g)) = (self.online.coord.clone(), g_c) {
-            let lr_c = self.train.lr_coord * lr_scale;
-            self.online.coord = Some(self.opt_c.step(lr_c, coord, g));
-        }
-
-        // ---- Targets -----------------------------------------------------------------------
-        match self.train.target_update {
-            TargetUpdate::Soft => {
-                let tau = self.train.target_tau;
-                self.target_q = soft_update(self.target_q.clone(), &self.online.q.valid(), tau);
-                self.target_mixer =
-                    soft_update(self.target_mixer.clone(), &self.mixer.valid(), tau);
+        let lr_q = (self.train.lr_q * lr_scale) as f32;
+        let lr_c = (self.train.lr_coord * lr_scale) as f32;
+        let clip = self.train.grad_clip;
+        let tau = match self.train.target_update {
+            TargetUpdate::Soft => Some(self.train.target_tau),
+            TargetUpdate::Hard => None,
+        };
+        let Self {
+            online,
+            mixer,
+            target_q,
+            target_mixer,
+            opt_q,
+            opt_m,
+            opt_c,
+            ..
+        } = self;
+        std::thread::scope(|scope| {
+            if let (Some(coord), Some(g)) = (online.coord.as_mut(), g_c) {
+                scope.spawn(move || step_module(opt_c, lr_c, coord, &g, 1.0, None));
             }
-            TargetUpdate::Hard => {
-                if self.updates.is_multiple_of(self.train.hard_target_every) {
-                    self.target_q = self.online.q.valid();
-                    self.target_mixer = self.mixer.valid();
-                }
-            }
+            let (s_q, s_m) = (clip_scale(norm_q, clip), clip_scale(norm_m, clip));
+            step_module(
+                opt_q,
+                lr_q,
+                &mut online.q,
+                &g_q,
+                s_q,
+                tau.map(|t| (&mut *target_q, t)),
+            );
+            step_module(
+                opt_m,
+                lr_q,
+                mixer,
+                &g_m,
+                s_m,
+                tau.map(|t| (&mut *target_mixer, t)),
+            );
+        });
+        if tau.is_none() && self.updates.is_multiple_of(self.train.hard_target_every) {
+            self.target_q = self.online.q.valid();
+            self.target_mixer = self.mixer.valid();
         }
 
         Ok(stats(true))
@@ -470,7 +503,7 @@ impl Learner {
         let Some(online) = from_main.recv().map_err(|_| side_failed())? else {
             // No intents (no comm): no L_C.
             return Ok(CoordGrads {
-                grads: GradientsParams::new(),
+                grads: Vec::new(),
                 norm: 0.0,
                 stats: [0.0; 3],
             });
@@ -529,9 +562,11 @@ impl Learner {
             vec![loss.clone().without_autodiff(), listened, good],
             0,
         ));
-        let mut g = loss.backward();
-        let grads = GradientsParams::from_module(&mut g, coord);
-        let (grads, norm) = clip_global_norm(coord, grads, f32::INFINITY);
+        let grads = host_grads(
+            coord,
+            &mut GradientsParams::from_grads(loss.backward(), coord),
+        );
+        let norm = global_norm(&grads);
         Ok(CoordGrads {
             grads,
             norm,
@@ -664,8 +699,11 @@ impl Learner {
             .into_record()
             .into_bytes()
             .map_err(err)?;
-        let opt_q = self.opt_q.into_bytes().map_err(err)?;
-        let opt_c = self.opt_c.into_bytes().map_err(err)?;
+        let (opt_q, opt_m, opt_c) = (
+            self.opt_q.to_bytes(),
+            self.opt_m.to_bytes(),
+            self.opt_c.to_bytes(),
+        );
         let dims = model::words_to_bytes(&self.dims.to_words());
         let meta = model::words_to_bytes(&[self.updates]);
         Ok(model::encode_sections(
@@ -679,6 +717,7 @@ impl Learner {
                 ("target_q", &target_q),
                 ("target_mixer", &target_mixer),
                 ("opt_q", &opt_q),
+                ("opt_mixer", &opt_m),
                 ("opt_c", &opt_c),
             ],
         ))
@@ -719,20 +758,22 @@ impl Learner {
             part("target_mixer")?,
             "target_mixer",
         )?;
-        let opt = |fresh: ModuleOptimizer, name: &str| {
+        let opt = |fresh: &HostOptimizer, name: &str, sizes: Vec<usize>| {
             fresh
-                .from_bytes(Bytes::from_bytes_vec(part(name)?.to_vec()))
+                .restored(part(name)?, &sizes)
                 .map_err(|e| Error::Checkpoint {
                     message: format!("{name}: {e}"),
                 })
         };
-        let opt_q = opt(q_optimizer(&self.train), "opt_q")?;
-        let opt_c = opt(coord_optimizer(), "opt_c")?;
+        let opt_q = opt(&self.opt_q, "opt_q", param_sizes(&online.q))?;
+        let opt_m = opt(&self.opt_m, "opt_mixer", param_sizes(&mixer))?;
+        let opt_c = opt(&self.opt_c, "opt_c", param_sizes(&online.coord))?;
         self.online = online;
         self.mixer = mixer;
         self.target_q = target_q;
         self.target_mixer = target_mixer;
         self.opt_q = opt_q;
+        self.opt_m = opt_m;
         self.opt_c = opt_c;
         self.updates = updates;
         Ok(())
@@ -782,15 +823,17 @@ struct OnlinePlain {
 /// What the Coordinator's branch hands back: its gradients, their norm, and
 /// `[L_C, listened pairs, good pairs]`.
 struct CoordGrads {
-    grads: GradientsParams,
+    /// Host gradients in the Coordinator's traversal order (empty: no L_C).
+    grads: Vec<Option<Vec<f32>>>,
     norm: f32,
     stats: [f32; 3],
 }
 
 /// Both branches' gradients and statistics, before any optimiser steps.
 struct Grads {
-    g_q: GradientsParams,
-    g_m: GradientsParams,
+    /// Host gradients in traversal order, not clipped.
+    g_q: Vec<Option<Vec<f32>>>,
+    g_m: Vec<Option<Vec<f32>>>,
     norm_q: f32,
     norm_m: f32,
     coord: Option<CoordGrads>,
@@ -809,6 +852,26 @@ fn coord_pairs(inp: &Inputs, present_now: &Tensor<3>, k: usize) -> Tensor<3> {
         .narrow(1, 0, k)
         .reshape([1, c * k, 1]);
     chunk_rows(present_now.clone(), c, b, 0, k) * step_mask_k
+}
+
+/// One optimiser step of `module` on host gradients scaled by `scale`, and with `target`
+/// the soft update θ' ← τθ + (1 − τ)θ' from the stepped values.
+fn step_module<M: Module>(
+    opt: &mut HostOptimizer,
+    lr: f32,
+    module: &mut M,
+    grads: &[Option<Vec<f32>>],
+    scale: f32,
+    target: Option<(&mut M, f32)>,
+) {
+    let mut values = host_values(module);
+    opt.step(lr, &mut values, grads, scale);
+    if let Some((target, tau)) = target {
+        let mut t = host_values(target);
+        blend(&mut t, &values, tau);
+        *target = with_values(target.clone(), t);
+    }
+    *module = with_values(module.clone(), values);
 }
 
 /// A side pass that panicked (a bug: its inputs are the update's own, already checked).

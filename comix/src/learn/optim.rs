@@ -1,144 +1,415 @@
-//! Optimiser plumbing burn does not have in the shape we need: the two optimisers of the
-//! thesis, a **global** L2-norm gradient clip (`torch.nn.utils.clip_grad_norm_`; burn's own
-//! clipping is per tensor) and the soft target update θ' ← τθ + (1 − τ)θ'.
-
-use std::collections::VecDeque;
+//! The optimisers, fused on the host: Adam (thesis §3.2.2, with L2 weight decay) or the
+//! release's RMSprop, a **global** L2-norm gradient clip (`torch.nn.utils.clip_grad_norm_`;
+//! burn's own clipping is per tensor) and the soft target update θ' ← τθ + (1 − τ)θ'.
+//!
+//! burn's optimisers run each parameter's step as about a dozen tensor ops (each a pass over
+//! memory and an allocation), then the clip and the target blend add their own passes; after
+//! the update's two branches join, that serial tail was ≈ 10 % of an update. Here a module's
+//! parameters and gradients are host vectors in the module's traversal order
+//! ([`host_values`], [`host_grads`]), one loop per parameter does clip scale, decay, moments
+//! and step together ([`HostOptimizer::step`]), and [`with_values`] puts the results back as
+//! fresh tensors (never in place: acting threads may still hold the old weights).
+//!
+//! The arithmetic follows burn 0.22's `Adam` / `RmsProp` operation by operation (decay
+//! `g + λθ`; `m̂ / (√v̂ + ε)` with burn's folding of the bias corrections), so a step equals
+//! burn's to float rounding (tested).
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer, RmsPropConfig};
-use burn::tensor::Tensor;
+use burn::optim::GradientsParams;
+use burn::tensor::{Tensor, TensorData};
 
 use crate::config::{Optimizer, TrainConfig};
 
-/// The optimiser of the Q networks and the mixer (thesis §3.2.2: Adam with L2 weight decay;
-/// `rms_prop`: the release's RMSprop, α 0.97, ε 1e-8, no momentum). ε = 1e-8 as PyTorch.
-pub(crate) fn q_optimizer(train: &TrainConfig) -> ModuleOptimizer {
-    let decay = (train.weight_decay > 0.0).then(|| WeightDecayConfig::new(train.weight_decay));
-    match train.optimizer {
-        Optimizer::Adam => AdamConfig::new()
-            .with_epsilon(1e-8)
-            .with_weight_decay(decay)
-            .init(),
-        Optimizer::RmsProp => RmsPropConfig::new()
-            .with_alpha(0.97)
-            .with_momentum(0.0)
-            .with_epsilon(1e-8)
-            .with_weight_decay(decay)
-            .init(),
+/// ε = 1e-8 as PyTorch (burn's default is 1e-5).
+const EPSILON: f32 = 1e-8;
+/// Adam's β₁, β₂ (PyTorch and burn defaults).
+const BETAS: (f32, f32) = (0.9, 0.999);
+/// RMSprop's smoothing constant α (release).
+const RMS_ALPHA: f32 = 0.97;
+
+/// Which update rule.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Rule {
+    Adam,
+    RmsProp,
+}
+
+/// One parameter tensor's optimiser state (empty until its first gradient).
+#[derive(Clone, Debug, Default, PartialEq)]
+struct Slot {
+    /// Steps taken (Adam's bias correction).
+    time: u64,
+    /// First moment (Adam; empty for RMSprop).
+    m: Vec<f32>,
+    /// Second moment / running mean square.
+    v: Vec<f32>,
+}
+
+/// Adam or RMSprop over one module's parameters, state kept per parameter in traversal order.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct HostOptimizer {
+    rule: Rule,
+    weight_decay: f32,
+    slots: Vec<Slot>,
+}
+
+/// The optimiser of the Q networks and of the mixer (one instance each; thesis §3.2.2: Adam
+/// with L2 weight decay; `rms_prop`: the release's RMSprop, α 0.97, no momentum).
+pub(crate) fn q_optimizer(train: &TrainConfig) -> HostOptimizer {
+    HostOptimizer {
+        rule: match train.optimizer {
+            Optimizer::Adam => Rule::Adam,
+            Optimizer::RmsProp => Rule::RmsProp,
+        },
+        weight_decay: train.weight_decay,
+        slots: Vec::new(),
     }
 }
 
 /// The Coordinator's own Adam (thesis lr 8e-5; no weight decay, no clipping, as the release).
-pub(crate) fn coord_optimizer() -> ModuleOptimizer {
-    AdamConfig::new().with_epsilon(1e-8).init()
+pub(crate) fn coord_optimizer() -> HostOptimizer {
+    HostOptimizer {
+        rule: Rule::Adam,
+        weight_decay: 0.0,
+        slots: Vec::new(),
+    }
 }
 
-/// Σ‖g‖² over the gradients of `module`'s parameters, as one tensor op list.
-struct SquaredNorms<'a> {
-    grads: &'a GradientsParams,
-    parts: Vec<Tensor<1>>,
-}
-
-impl ModuleVisitor for SquaredNorms<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if let Some(g) = self.grads.get::<D>(param.id) {
-            self.parts.push(g.square().sum());
+impl HostOptimizer {
+    /// One step: `params[k] ← step(params[k], scale · grads[k])` for every parameter with a
+    /// gradient (the others and their state stay as they are).
+    pub(crate) fn step(
+        &mut self,
+        lr: f32,
+        params: &mut [Vec<f32>],
+        grads: &[Option<Vec<f32>>],
+        scale: f32,
+    ) {
+        if self.slots.len() < params.len() {
+            self.slots.resize_with(params.len(), Slot::default);
         }
-    }
-}
-
-struct Scale<'a> {
-    grads: &'a mut GradientsParams,
-    factor: f32,
-}
-
-impl ModuleVisitor for Scale<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        if let Some(g) = self.grads.remove::<D>(param.id) {
-            self.grads.register(param.id, g.mul_scalar(self.factor));
-        }
-    }
-}
-
-/// Clip the gradients of `module`'s parameters to global L2 norm `max_norm` (PyTorch's
-/// `clip_grad_norm_`: scale by `max_norm / (norm + 1e-6)` when that is < 1). Returns the
-/// gradients and the norm *before* clipping.
-pub(crate) fn clip_global_norm<M: Module>(
-    module: &M,
-    mut grads: GradientsParams,
-    max_norm: f32,
-) -> (GradientsParams, f32) {
-    let mut sq = SquaredNorms {
-        grads: &grads,
-        parts: Vec::new(),
-    };
-    module.visit(&mut sq);
-    if sq.parts.is_empty() {
-        return (grads, 0.0);
-    }
-    let norm = Tensor::cat(sq.parts, 0).sum().sqrt().into_scalar::<f32>();
-    let factor = max_norm / (norm + 1e-6);
-    if factor < 1.0 {
-        module.visit(&mut Scale {
-            grads: &mut grads,
-            factor,
-        });
-    }
-    (grads, norm)
-}
-
-/// Every float parameter of a module, flattened, in traversal order.
-struct Collect {
-    values: VecDeque<Tensor<1>>,
-}
-
-impl ModuleVisitor for Collect {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        let v = param.val();
-        let len = v.shape().num_elements();
-        self.values.push_back(v.reshape([len]));
-    }
-}
-
-struct Blend {
-    values: VecDeque<Tensor<1>>,
-    tau: f32,
-}
-
-impl ModuleMapper for Blend {
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        match self.values.pop_front() {
-            Some(src) => {
-                let tau = self.tau;
-                param.map(|t| {
-                    let dims = t.dims();
-                    t.mul_scalar(1.0 - tau) + src.reshape(dims).mul_scalar(tau)
-                })
+        let wd = self.weight_decay;
+        for ((p, g), slot) in params.iter_mut().zip(grads).zip(&mut self.slots) {
+            let Some(g) = g else { continue };
+            if slot.v.len() != p.len() {
+                slot.v = vec![0.0; p.len()];
+                if self.rule == Rule::Adam {
+                    slot.m = vec![0.0; p.len()];
+                }
             }
-            None => param,
+            slot.time += 1;
+            match self.rule {
+                Rule::Adam => {
+                    let (b1, b2) = BETAS;
+                    let t = slot.time.min(i32::MAX as u64) as i32;
+                    let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
+                    let k = AdamConsts {
+                        lr,
+                        scale,
+                        wd,
+                        b1,
+                        b2,
+                        factor: bc2_sqrt / (1.0 - b1.powi(t)),
+                        eps: EPSILON * bc2_sqrt,
+                    };
+                    adam_step(p, g, &mut slot.m, &mut slot.v, k);
+                }
+                Rule::RmsProp => {
+                    let k = RmsConsts {
+                        lr,
+                        scale,
+                        wd,
+                        alpha: RMS_ALPHA,
+                        eps: EPSILON,
+                    };
+                    rms_step(p, g, &mut slot.v, k);
+                }
+            }
         }
+    }
+
+    /// The state as bytes: rule, weight decay, then per slot its step count, length and
+    /// moments (little-endian).
+    pub(crate) fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        let word = |out: &mut Vec<u8>, w: u64| out.extend_from_slice(&w.to_le_bytes());
+        word(&mut out, self.rule as u64);
+        word(&mut out, u64::from(self.weight_decay.to_bits()));
+        word(&mut out, self.slots.len() as u64);
+        for s in &self.slots {
+            word(&mut out, s.time);
+            word(&mut out, s.v.len() as u64);
+            word(&mut out, s.m.len() as u64);
+            for x in s.m.iter().chain(&s.v) {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// [`Self::to_bytes`] restored into an optimiser configured as `self`, for parameters of
+    /// lengths `sizes` (traversal order). Errors name what does not fit.
+    pub(crate) fn restored(&self, bytes: &[u8], sizes: &[usize]) -> Result<Self, String> {
+        let mut r = Reader { bytes, at: 0 };
+        let rule = r.word()?;
+        if rule != self.rule as u64 {
+            return Err(format!(
+                "optimiser rule {rule} in the state, {:?} configured",
+                self.rule
+            ));
+        }
+        let wd = f32::from_bits(r.word()? as u32);
+        if wd != self.weight_decay {
+            return Err(format!(
+                "weight decay {wd} in the state, {} configured",
+                self.weight_decay
+            ));
+        }
+        let count = r.word()? as usize;
+        if count != 0 && count != sizes.len() {
+            return Err(format!(
+                "{count} parameter states, the module has {} parameters",
+                sizes.len()
+            ));
+        }
+        let mut slots = Vec::with_capacity(count);
+        for (k, &size) in sizes.iter().enumerate().take(count) {
+            let (time, v_len, m_len) = (r.word()?, r.word()? as usize, r.word()? as usize);
+            let want_m = if self.rule == Rule::Adam { v_len } else { 0 };
+            if (v_len != 0 && v_len != size) || m_len != want_m {
+                return Err(format!(
+                    "parameter {k}: state of length {v_len} / {m_len}, parameter of {size}"
+                ));
+            }
+            let m = r.floats(m_len)?;
+            let v = r.floats(v_len)?;
+            slots.push(Slot { time, m, v });
+        }
+        if r.at != bytes.len() {
+            return Err(format!("{} bytes after the last state", bytes.len() - r.at));
+        }
+        Ok(Self {
+            slots,
+            ..self.clone()
+        })
     }
 }
 
-/// θ' ← τ θ + (1 − τ) θ' for two modules of the same structure (`online` on the target's
-/// device, e.g. a `valid()` snapshot).
-pub(crate) fn soft_update<M: Module>(target: M, online: &M, tau: f32) -> M {
-    let mut collect = Collect {
-        values: VecDeque::new(),
+/// Little-endian words and floats off a byte slice, with the offset in errors.
+struct Reader<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl Reader<'_> {
+    fn take(&mut self, len: usize) -> Result<&[u8], String> {
+        let at = self.at;
+        let raw = at
+            .checked_add(len)
+            .and_then(|end| self.bytes.get(at..end))
+            .ok_or_else(|| format!("truncated at byte {at}"))?;
+        self.at += len;
+        Ok(raw)
+    }
+
+    fn word(&mut self) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+
+    fn floats(&mut self, len: usize) -> Result<Vec<f32>, String> {
+        let raw = self.take(len.checked_mul(4).ok_or("length overflows")?)?;
+        Ok(raw
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect())
+    }
+}
+
+/// Per-step constants of [`adam_step`].
+#[derive(Clone, Copy)]
+struct AdamConsts {
+    lr: f32,
+    scale: f32,
+    wd: f32,
+    b1: f32,
+    b2: f32,
+    /// √(1 − β₂ᵗ) / (1 − β₁ᵗ)
+    factor: f32,
+    /// ε √(1 − β₂ᵗ)
+    eps: f32,
+}
+
+multiversion! {
+/// Adam on one parameter (burn 0.22's order of operations): g ← s·g + λθ;
+/// m ← β₁m + (1 − β₁)g; v ← β₂v + (1 − β₂)g²; θ ← θ − lr · (f·m) / (√v + ε').
+adam_step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: AdamConsts) -> () {
+    let (c1, c2) = (1.0 - k.b1, 1.0 - k.b2);
+    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        let g = *p * k.wd + g * k.scale;
+        *m = *m * k.b1 + g * c1;
+        *v = *v * k.b2 + g * g * c2;
+        *p -= (*m * k.factor) / (v.sqrt() + k.eps) * k.lr;
+    }
+}
+}
+
+/// Per-step constants of [`rms_step`].
+#[derive(Clone, Copy)]
+struct RmsConsts {
+    lr: f32,
+    scale: f32,
+    wd: f32,
+    alpha: f32,
+    eps: f32,
+}
+
+multiversion! {
+/// RMSprop without momentum: g ← s·g + λθ; v ← αv + (1 − α)g²; θ ← θ − lr · g / (√v + ε).
+rms_step(p: &mut [f32], g: &[f32], v: &mut [f32], k: RmsConsts) -> () {
+    let c = 1.0 - k.alpha;
+    for ((p, &g), v) in p.iter_mut().zip(g).zip(v.iter_mut()) {
+        let g = *p * k.wd + g * k.scale;
+        *v = *v * k.alpha + g * g * c;
+        *p -= g / (v.sqrt() + k.eps) * k.lr;
+    }
+}
+}
+
+multiversion! {
+/// θ' ← (1 − τ)θ' + τθ, elementwise.
+blend_into(target: &mut [f32], online: &[f32], tau: f32) -> () {
+    let keep = 1.0 - tau;
+    for (t, &o) in target.iter_mut().zip(online) {
+        *t = *t * keep + o * tau;
+    }
+}
+}
+
+multiversion! {
+/// Σ x² in f64 (eight partial sums, so it vectorises).
+sum_squares(x: &[f32]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f64::from(v) * f64::from(v);
+        }
+    }
+    acc.iter().sum::<f64>() + rest.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>()
+}
+}
+
+/// Soft target update θ' ← τθ + (1 − τ)θ' over parameters in the same traversal order.
+pub(crate) fn blend(target: &mut [Vec<f32>], online: &[Vec<f32>], tau: f32) {
+    for (t, o) in target.iter_mut().zip(online) {
+        blend_into(t, o, tau);
+    }
+}
+
+/// Global L2 norm of a module's gradients (parameters without one count as zero).
+pub(crate) fn global_norm(grads: &[Option<Vec<f32>>]) -> f32 {
+    grads
+        .iter()
+        .flatten()
+        .map(|g| sum_squares(g))
+        .sum::<f64>()
+        .sqrt() as f32
+}
+
+/// PyTorch's `clip_grad_norm_` factor for a global norm: `max_norm / (norm + 1e-6)` when that
+/// is below 1, else 1.
+pub(crate) fn clip_scale(norm: f32, max_norm: f32) -> f32 {
+    let factor = max_norm / (norm + 1e-6);
+    if factor < 1.0 { factor } else { 1.0 }
+}
+
+/// Every float parameter of `module` as a host vector, in traversal order.
+pub(crate) fn host_values<M: Module>(module: &M) -> Vec<Vec<f32>> {
+    struct Collect(Vec<Vec<f32>>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.push(host_vec(param.val()));
+        }
+    }
+    let mut c = Collect(Vec::new());
+    module.visit(&mut c);
+    c.0
+}
+
+/// Number of values of every float parameter, in traversal order.
+pub(crate) fn param_sizes<M: Module>(module: &M) -> Vec<usize> {
+    struct Sizes(Vec<usize>);
+    impl ModuleVisitor for Sizes {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.0.push(param.val().shape().num_elements());
+        }
+    }
+    let mut s = Sizes(Vec::new());
+    module.visit(&mut s);
+    s.0
+}
+
+/// `module`'s gradients taken out of `grads`, as host vectors in traversal order (`None`: the
+/// parameter got no gradient).
+pub(crate) fn host_grads<M: Module>(
+    module: &M,
+    grads: &mut GradientsParams,
+) -> Vec<Option<Vec<f32>>> {
+    struct Take<'a> {
+        grads: &'a mut GradientsParams,
+        out: Vec<Option<Vec<f32>>>,
+    }
+    impl ModuleVisitor for Take<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.out
+                .push(self.grads.remove::<D>(param.id).map(host_vec));
+        }
+    }
+    let mut t = Take {
+        grads,
+        out: Vec::new(),
     };
-    online.visit(&mut collect);
-    target.map(&mut Blend {
-        values: collect.values,
-        tau,
-    })
+    module.visit(&mut t);
+    t.out
+}
+
+/// `module` with its float parameters replaced by `values` (traversal order) as fresh
+/// tensors on the same device, ids and `require_grad` kept.
+pub(crate) fn with_values<M: Module>(module: M, values: Vec<Vec<f32>>) -> M {
+    struct Replace(std::vec::IntoIter<Vec<f32>>);
+    impl ModuleMapper for Replace {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let Some(v) = self.0.next() else {
+                return param;
+            };
+            param.map(|t| {
+                let fresh = Tensor::<D>::from_data(TensorData::new(v, t.shape()), &t.device());
+                if t.is_require_grad() {
+                    fresh.require_grad()
+                } else {
+                    fresh
+                }
+            })
+        }
+    }
+    module.map(&mut Replace(values.into_iter()))
+}
+
+fn host_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .try_into_vec::<f32>()
+        .expect("float parameters are f32")
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::{Dense, default_device};
-    use burn::tensor::TensorData;
+    use burn::optim::decay::WeightDecayConfig;
+    use burn::optim::{AdamConfig, RmsPropConfig};
 
     #[derive(Module, Debug)]
     struct Two {
@@ -154,63 +425,166 @@ mod tests {
         }
     }
 
-    #[test]
-    fn global_clip_scales_every_gradient_by_one_factor() {
+    fn two(dev: &burn::tensor::Device) -> Two {
+        Two {
+            a: dense(vec![1.0, -2.0, 0.5, 3.0], vec![0.1, -0.2], dev),
+            b: dense(vec![3.0, -1.5], vec![0.7, 0.0], dev),
+        }
+    }
+
+    /// A loss whose gradient differs per element and changes with the weights.
+    fn loss(m: &Two) -> Tensor<1> {
+        let aw = m.a.weight.val();
+        (aw.clone() * aw).sum().mul_scalar(0.5)
+            + m.a.bias.val().sum().mul_scalar(3.0)
+            + m.b.weight.val().sin().sum()
+            + (m.b.bias.val() * m.b.bias.val()).sum().mul_scalar(2.0)
+    }
+
+    fn burn_ours_after_steps(burn_opt: burn::optim::ModuleOptimizer, mut ours: HostOptimizer) {
         let dev = default_device().autodiff();
-        let m = Two {
-            a: dense(vec![1.0, 2.0], vec![0.0], &dev),
-            b: dense(vec![3.0], vec![0.0], &dev),
-        };
-        // loss = 3·Σ a.w + 4·b.w → grads a.w = [3, 3], a.b = 0, b.w = 4, b.b = 0: norm √34.
-        let loss = m.a.weight.val().sum().mul_scalar(3.0) + m.b.weight.val().sum().mul_scalar(4.0);
-        let grads = GradientsParams::from_grads(loss.backward(), &m);
-        let (g, norm) = clip_global_norm(&m, grads, 1.0);
-        assert!((norm - 34f32.sqrt()).abs() < 1e-5);
-        let ga: Vec<f32> = g
-            .get::<2>(m.a.weight.id)
-            .unwrap()
-            .into_data()
-            .try_into_vec()
-            .unwrap();
-        let gb: Vec<f32> = g
-            .get::<2>(m.b.weight.id)
-            .unwrap()
-            .into_data()
-            .try_into_vec()
-            .unwrap();
-        let f = 1.0 / (34f32.sqrt() + 1e-6);
-        assert!((ga[0] - 3.0 * f).abs() < 1e-6 && (gb[0] - 4.0 * f).abs() < 1e-6);
-        // Below the limit nothing changes.
-        let loss = m.a.weight.val().sum();
-        let (g, norm) =
-            clip_global_norm(&m, GradientsParams::from_grads(loss.backward(), &m), 10.0);
-        assert!((norm - 2f32.sqrt()).abs() < 1e-6);
-        assert_eq!(
-            g.get::<2>(m.a.weight.id)
-                .unwrap()
-                .into_data()
-                .try_into_vec::<f32>()
-                .unwrap(),
-            vec![1.0, 1.0]
+        let (mut a, mut b) = (two(&dev), two(&dev));
+        let mut burn_opt = burn_opt;
+        for step in 0..4 {
+            let lr = 0.01 * (step + 1) as f64;
+            let ga = GradientsParams::from_grads(loss(&a).backward(), &a);
+            a = burn_opt.step(lr, a, ga);
+            let mut gb = GradientsParams::from_grads(loss(&b).backward(), &b);
+            let g = host_grads(&b, &mut gb);
+            let mut p = host_values(&b);
+            ours.step(lr as f32, &mut p, &g, 1.0);
+            b = with_values(b, p);
+        }
+        for (x, y) in host_values(&a).iter().zip(&host_values(&b)) {
+            for (u, v) in x.iter().zip(y) {
+                assert!(
+                    (u - v).abs() <= 1e-6 * u.abs().max(1.0),
+                    "burn {u} ours {v}"
+                );
+            }
+        }
+        // The stepped module still trains: its parameters require gradients.
+        assert!(b.a.weight.val().is_require_grad());
+        assert!(
+            host_values(&a) != host_values(&two(&dev)),
+            "the steps moved nothing"
         );
     }
 
     #[test]
+    fn adam_with_weight_decay_equals_burns() {
+        let train = TrainConfig {
+            optimizer: Optimizer::Adam,
+            weight_decay: 1e-2,
+            ..TrainConfig::default()
+        };
+        let burn_adam = AdamConfig::new()
+            .with_epsilon(EPSILON)
+            .with_weight_decay(Some(WeightDecayConfig::new(1e-2)))
+            .init();
+        burn_ours_after_steps(burn_adam, q_optimizer(&train));
+        burn_ours_after_steps(
+            AdamConfig::new().with_epsilon(EPSILON).init(),
+            coord_optimizer(),
+        );
+    }
+
+    #[test]
+    fn rmsprop_equals_burns() {
+        let train = TrainConfig {
+            optimizer: Optimizer::RmsProp,
+            weight_decay: 1e-2,
+            ..TrainConfig::default()
+        };
+        let burn_rms = RmsPropConfig::new()
+            .with_alpha(RMS_ALPHA)
+            .with_momentum(0.0)
+            .with_epsilon(EPSILON)
+            .with_weight_decay(Some(WeightDecayConfig::new(1e-2)))
+            .init();
+        burn_ours_after_steps(burn_rms, q_optimizer(&train));
+    }
+
+    #[test]
+    fn state_round_trips_and_misfits_are_named() {
+        let dev = default_device().autodiff();
+        let m = two(&dev);
+        let mut opt = q_optimizer(&TrainConfig::default());
+        let mut g = GradientsParams::from_grads(loss(&m).backward(), &m);
+        let grads = host_grads(&m, &mut g);
+        let mut p = host_values(&m);
+        opt.step(0.1, &mut p, &grads, 0.5);
+        let sizes = param_sizes(&m);
+        let bytes = opt.to_bytes();
+        let back = q_optimizer(&TrainConfig::default())
+            .restored(&bytes, &sizes)
+            .unwrap();
+        assert_eq!(back, opt);
+        // A fresh optimiser's state loads too.
+        let fresh = coord_optimizer();
+        assert_eq!(fresh.restored(&fresh.to_bytes(), &sizes).unwrap(), fresh);
+        let err = opt.restored(&bytes, &sizes[..3]).unwrap_err();
+        assert!(err.contains("parameters"), "{err}");
+        assert!(opt.restored(&bytes[..bytes.len() - 1], &sizes).is_err());
+        assert!(coord_optimizer().restored(&bytes, &sizes).is_err()); // other weight decay
+        let mut wrong = sizes.clone();
+        wrong[0] += 1;
+        assert!(opt.restored(&bytes, &wrong).unwrap_err().contains("length"));
+    }
+
+    #[test]
+    fn global_clip_scales_every_gradient_by_one_factor() {
+        // grads a.w = [3, 3], a.b = 0, b.w = 4: norm √34.
+        let grads = vec![Some(vec![3.0, 3.0]), Some(vec![0.0]), Some(vec![4.0]), None];
+        let norm = global_norm(&grads);
+        assert!((norm - 34f32.sqrt()).abs() < 1e-5);
+        assert!((clip_scale(norm, 1.0) - 1.0 / (34f32.sqrt() + 1e-6)).abs() < 1e-7);
+        assert_eq!(clip_scale(norm, 10.0), 1.0);
+        // The scale enters the step: plain gradient descent through Adam's first step moves
+        // every element by lr (|m̂/√v̂| = 1) whatever the scale, so check with RMSprop.
+        let mut rms = q_optimizer(&TrainConfig {
+            optimizer: Optimizer::RmsProp,
+            weight_decay: 0.0,
+            ..TrainConfig::default()
+        });
+        let mut p = vec![vec![0.0f32, 0.0]];
+        rms.step(1.0, &mut p, &[Some(vec![2.0, -2.0])], 0.5);
+        // g = 1, v = 0.03 · 1 → step 1 / √0.03.
+        let want = 1.0 / (0.03f32.sqrt() + EPSILON);
+        assert!((p[0][0] + want).abs() < 1e-5 && (p[0][1] - want).abs() < 1e-5);
+    }
+
+    #[test]
     fn soft_update_blends_every_parameter() {
+        let mut target = vec![vec![0.0; 4], vec![0.0; 2], vec![1.0; 2], vec![0.0; 2]];
+        let online = vec![
+            vec![1.0, 2.0, 3.0, 4.0],
+            vec![4.0; 2],
+            vec![3.0; 2],
+            vec![8.0; 2],
+        ];
+        blend(&mut target, &online, 0.25);
+        assert_eq!(
+            target,
+            vec![
+                vec![0.25, 0.5, 0.75, 1.0],
+                vec![1.0; 2],
+                vec![1.5; 2],
+                vec![2.0; 2]
+            ]
+        );
+        // Through the module: values land in the right parameters.
         let dev = default_device();
-        let online = Two {
-            a: dense(vec![1.0, 2.0], vec![4.0], &dev),
-            b: dense(vec![3.0], vec![8.0], &dev),
-        };
-        let target = Two {
-            a: dense(vec![0.0, 0.0], vec![0.0], &dev),
-            b: dense(vec![1.0], vec![0.0], &dev),
-        };
-        let t = soft_update(target, &online, 0.25);
-        let v = |p: &Param<Tensor<2>>| p.val().into_data().try_into_vec::<f32>().unwrap();
-        assert_eq!(v(&t.a.weight), vec![0.25, 0.5]);
-        assert_eq!(v(&t.a.bias), vec![1.0]);
-        assert_eq!(v(&t.b.weight), vec![1.5]);
-        assert_eq!(v(&t.b.bias), vec![2.0]);
+        let m = with_values(two(&dev), target.clone());
+        assert_eq!(host_values(&m), target);
+    }
+
+    #[test]
+    fn sum_squares_handles_every_length() {
+        for len in [0usize, 1, 7, 8, 9, 33] {
+            let x: Vec<f32> = (0..len).map(|i| i as f32 - 3.0).collect();
+            let want: f64 = x.iter().map(|&v| f64::from(v * v)).sum();
+            assert_eq!(sum_squares(&x), want);
+        }
     }
 }

@@ -64,36 +64,6 @@ fn tanh(x: f32) -> f32 {
 /// Values the backward pass needs, per row: r, z, ñ, h − ñ, gh_n (5H).
 const SAVED: usize = 5;
 
-/// Run `$body` compiled for the widest vector unit this CPU has (AVX-512, AVX2 + FMA, or the
-/// baseline): the gate loops are plain scalar code that the compiler vectorises.
-macro_rules! multiversion {
-    ($(#[$doc:meta])* $name:ident($($arg:ident: $ty:ty),*) -> $ret:ty $body:block) => {
-        $(#[$doc])*
-        fn $name($($arg: $ty),*) -> $ret {
-            #[inline(always)]
-            fn body($($arg: $ty),*) -> $ret $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                fn v4($($arg: $ty),*) -> $ret { body($($arg),*) }
-                #[target_feature(enable = "avx2,fma")]
-                fn v3($($arg: $ty),*) -> $ret { body($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F (checked just above).
-                    return unsafe { v4($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: the CPU has AVX2 and FMA (checked just above).
-                    return unsafe { v3($($arg),*) };
-                }
-            }
-            body($($arg),*)
-        }
-    };
-}
-
 multiversion! {
 /// Forward over the rows of `gi [rows, 3H]`, `gh [rows, 3H]`, `h [rows, H]` into
 /// `out [rows, H]` and, when `saved` is not empty, the saved values `[rows, 5H]`.
