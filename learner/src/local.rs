@@ -52,19 +52,21 @@ pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<Tra
         let acting = core.policy.clone();
         let (reports, updated) = std::thread::scope(|s| {
             let steps = s.spawn(|| {
-                let mut reports = Vec::with_capacity(k as usize);
-                for i in 0..k {
-                    if i > 0 && stop.load(Ordering::Relaxed) {
-                        break;
+                comix::model::serial(|| {
+                    let mut reports = Vec::with_capacity(k as usize);
+                    for i in 0..k {
+                        if i > 0 && stop.load(Ordering::Relaxed) {
+                            break;
+                        }
+                        let how = ActionSelection::training(
+                            &cfg.agent,
+                            env0 + i * e_count,
+                            cfg.train.env_steps,
+                        );
+                        reports.push(runner.step(&acting, how, cfg.agent.coord_sampling));
                     }
-                    let how = ActionSelection::training(
-                        &cfg.agent,
-                        env0 + i * e_count,
-                        cfg.train.env_steps,
-                    );
-                    reports.push(runner.step(&acting, how, cfg.agent.coord_sampling));
-                }
-                reports
+                    reports
+                })
             });
             let updated = core.run_due_updates();
             let reports = steps

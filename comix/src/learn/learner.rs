@@ -18,7 +18,7 @@ use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
 use crate::env::EnvInfo;
 use crate::model::{
     self, CoMixNet, Coordinator, Mixer, NetDims, QNet, default_device, mean_intent,
-    mean_intent_alternatives, plans,
+    mean_intent_alternatives, plans, serial,
 };
 
 /// Salt that separates the mixer's init stream from the agent network's.
@@ -166,217 +166,224 @@ impl Learner {
         // the Q branch here, the Coordinator's on a scoped thread of its own.
         let this = &*self;
         let (inp, present_now, online_plain) = (&inp, &present_now, &online_plain);
-        let grads = std::thread::scope(|scope| -> Result<Grads, Error> {
-            let (to_coord, from_main) = std::sync::mpsc::sync_channel::<Option<OnlinePlain>>(1);
-            let (to_main, from_coord) = std::sync::mpsc::sync_channel::<Tensor<3>>(1);
-            let coord_branch = match (&this.online.coord, &inp.hc0) {
-                (Some(coord), Some(hc0)) => Some(scope.spawn(move || {
-                    this.coord_branch(
-                        coord,
-                        hc0,
-                        inp,
-                        present_now,
-                        online_plain,
-                        k,
-                        (from_main, to_main),
-                    )
-                })),
-                _ => None,
-            };
+        let grads = serial(move || {
+            std::thread::scope(|scope| -> Result<Grads, Error> {
+                let (to_coord, from_main) = std::sync::mpsc::sync_channel::<Option<OnlinePlain>>(1);
+                let (to_main, from_coord) = std::sync::mpsc::sync_channel::<Tensor<3>>(1);
+                let coord_branch = match (&this.online.coord, &inp.hc0) {
+                    (Some(coord), Some(hc0)) => Some(scope.spawn(move || {
+                        serial(move || {
+                            this.coord_branch(
+                                coord,
+                                hc0,
+                                inp,
+                                present_now,
+                                online_plain,
+                                k,
+                                (from_main, to_main),
+                            )
+                        })
+                    })),
+                    _ => None,
+                };
 
-            // ---- 1. Online unroll (gradient) ---------------------------------------------
-            // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
-            let x_all = this.online.q.features(inp.obs.clone());
-            // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
-            let mut h_t = inp.h0.clone();
-            let mut hs = Vec::with_capacity(c);
-            for t in 0..c {
-                h_t = this.online.q.recur(x_all.clone().narrow(1, t * b, b), h_t);
-                hs.push(h_t.clone());
-            }
-            let h_seq = Tensor::cat(hs, 1); // [n, R, h]
-            let q_self = this.online.q.q_self(h_seq.clone()); // [n, R, A]
-            // Stored messages and masks: intents of the peers listened to when acting.
-            let intents = this.online.q.intents(inp.table.clone()); // [n, R, n, h]
-            let (q, q_coord) = match &intents {
-                Some(u) => {
-                    let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
-                    let comb = this
-                        .online
-                        .q
-                        .combine(q_self.clone(), h_seq.clone(), mean, any);
-                    (comb.q, comb.q_coord)
+                // ---- 1. Online unroll (gradient) ---------------------------------------------
+                // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
+                let x_all = this.online.q.features(inp.obs.clone());
+                // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
+                let mut h_t = inp.h0.clone();
+                let mut hs = Vec::with_capacity(c);
+                for t in 0..c {
+                    h_t = this.online.q.recur(x_all.clone().narrow(1, t * b, b), h_t);
+                    hs.push(h_t.clone());
                 }
-                None => (q_self.clone(), q_self.zeros_like()),
-            };
-            // What L_C's gains re-run the combination from (no gradient).
-            let _ = to_coord.send(intents.map(|u| OnlinePlain {
-                u: u.without_autodiff(),
-                q_self: q_self.clone().without_autodiff(),
-                h: h_seq.clone().without_autodiff(),
-                q: q.clone().without_autodiff(),
-            }));
-            // chosen_q = Q_i(a_i), 0 where agent i is not alive. // [n, R]
-            let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
-            let chosen_q =
-                q.clone().gather(2, inp.actions.clone()).reshape([n, rows]) * alive_now.clone();
-            let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
-            let q_tot = this.mixer.forward(
-                chosen_q.swap_dims(0, 1),
-                inp.states.clone().narrow(0, 0, rows),
-            ); // [R]
-
-            // ---- 2. The Coordinator's end state after step C−1 (no gradient): chunks 0..k
-            // from its branch, the rest (double Q only) from the side thread.
-            let hc_end = match &coord_branch {
-                Some(_) => {
-                    let mut hc_end = from_coord.recv().map_err(|_| side_failed())?; // [n, k, 2hc]
-                    if let Some(rest) = side.rest.recv().map_err(|_| side_failed())? {
-                        hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
+                let h_seq = Tensor::cat(hs, 1); // [n, R, h]
+                let q_self = this.online.q.q_self(h_seq.clone()); // [n, R, A]
+                // Stored messages and masks: intents of the peers listened to when acting.
+                let intents = this.online.q.intents(inp.table.clone()); // [n, R, n, h]
+                let (q, q_coord) = match &intents {
+                    Some(u) => {
+                        let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
+                        let comb = this
+                            .online
+                            .q
+                            .combine(q_self.clone(), h_seq.clone(), mean, any);
+                        (comb.q, comb.q_coord)
                     }
-                    Some(hc_end)
-                }
-                None => None,
-            };
+                    None => (q_self.clone(), q_self.zeros_like()),
+                };
+                // What L_C's gains re-run the combination from (no gradient).
+                let _ = to_coord.send(intents.map(|u| OnlinePlain {
+                    u: u.without_autodiff(),
+                    q_self: q_self.clone().without_autodiff(),
+                    h: h_seq.clone().without_autodiff(),
+                    q: q.clone().without_autodiff(),
+                }));
+                // chosen_q = Q_i(a_i), 0 where agent i is not alive. // [n, R]
+                let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
+                let chosen_q =
+                    q.clone().gather(2, inp.actions.clone()).reshape([n, rows]) * alive_now.clone();
+                let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
+                let q_tot = this.mixer.forward(
+                    chosen_q.swap_dims(0, 1),
+                    inp.states.clone().narrow(0, 0, rows),
+                ); // [R]
 
-            // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) (n = 1) ------
-            let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
-            let present_next = inp.present.clone().narrow(1, b, rows);
-            let coord_plain = online_plain.coord.as_ref();
-            // Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the
-            // unroll (stored masks); step C needs one more online step with a fresh argmax
-            // Coordinator.
-            let online_next_action: Option<Tensor<3, Int>> = this.train.double_q.then(|| {
-                let x_c = x_all.clone().narrow(1, c * b, b).without_autodiff();
-                let q_c = greedy_unroll(
-                    &online_plain.q,
-                    coord_plain,
-                    x_c,
-                    h_t.clone().without_autodiff(),
-                    hc_end.clone(),
-                    alive_next.clone().narrow(1, (c - 1) * b, b),
-                    present_next.clone().narrow(1, (c - 1) * b, b),
-                    b,
+                // ---- 2. The Coordinator's end state after step C−1 (no gradient): chunks 0..k
+                // from its branch, the rest (double Q only) from the side thread.
+                let hc_end = match &coord_branch {
+                    Some(_) => {
+                        let mut hc_end = from_coord.recv().map_err(|_| side_failed())?; // [n, k, 2hc]
+                        if let Some(rest) = side.rest.recv().map_err(|_| side_failed())? {
+                            hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
+                        }
+                        Some(hc_end)
+                    }
+                    None => None,
+                };
+
+                // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) (n = 1) ------
+                let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
+                let present_next = inp.present.clone().narrow(1, b, rows);
+                let coord_plain = online_plain.coord.as_ref();
+                // Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the
+                // unroll (stored masks); step C needs one more online step with a fresh argmax
+                // Coordinator.
+                let online_next_action: Option<Tensor<3, Int>> = this.train.double_q.then(|| {
+                    let x_c = x_all.clone().narrow(1, c * b, b).without_autodiff();
+                    let q_c = greedy_unroll(
+                        &online_plain.q,
+                        coord_plain,
+                        x_c,
+                        h_t.clone().without_autodiff(),
+                        hc_end.clone(),
+                        alive_next.clone().narrow(1, (c - 1) * b, b),
+                        present_next.clone().narrow(1, (c - 1) * b, b),
+                        b,
+                        0,
+                    ); // [n, B, A]
+                    let q_online_next = if c > 1 {
+                        Tensor::cat(
+                            vec![q.clone().without_autodiff().narrow(1, b, (c - 1) * b), q_c],
+                            1,
+                        )
+                    } else {
+                        q_c
+                    }; // [n, R, A]
+                    q_online_next.argmax(2) // [n, R, 1]
+                });
+                // The target network's own unroll over obs[0..=C] from hidden0, with its own
+                // messages and the shared (target-less) Coordinator in argmax mode. // [n, R, A]
+                // for steps 1..=C
+                let target_q_next = side.target.join().map_err(|_| side_failed())?;
+                // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took
+                // the online argmax there (a_star row t·B + j is step t+1's). // [R]
+                let greedy = match (
+                    &online_next_action,
+                    this.train.n_step_cut && this.train.n_step > 1,
+                ) {
+                    (Some(a_star), true) => Some(greedy_steps(
+                        &host_ints(a_star.clone())?,
+                        &inp.host_actions,
+                        &inp.host_alive,
+                        (n, c, b),
+                    )),
+                    _ => None,
+                };
+                let target_chosen = match online_next_action {
+                    Some(a_star) => target_q_next.gather(2, a_star),
+                    None => target_q_next.max_dim(2),
+                }
+                .reshape([n, rows])
+                    * alive_next.clone().reshape([n, rows]); // [n, R]
+                let target_q_tot = this
+                    .target_mixer
+                    .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
+                // n-step: y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}) (host side, [R] values).
+                let boot: Vec<f32> =
+                    target_q_tot
+                        .into_data()
+                        .try_into_vec::<f32>()
+                        .map_err(|e| Error::Shape {
+                            what: "target Q_tot".into(),
+                            message: format!("{e:?}"),
+                        })?;
+                let (y, n_step_len) = n_step_targets(
+                    &inp.host_reward,
+                    &inp.host_not_terminal,
+                    &inp.host_valid,
+                    &boot,
+                    greedy.as_deref(),
+                    (c, b),
+                    (this.train.gamma, this.train.n_step),
+                );
+                let y =
+                    Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
+
+                // ---- 4a. TD loss (thesis eq. 3.7), masked to loss-carrying steps --------------
+                let td = q_tot.clone() - y.clone();
+                let err = match this.train.loss {
+                    TdLoss::L1 => td.abs(),
+                    TdLoss::Mse => td.square(),
+                    TdLoss::Huber => {
+                        let delta = this.train.huber_delta;
+                        let abs = td.abs();
+                        let quad = abs.clone().clamp_max(delta);
+                        quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
+                    }
+                };
+                let mask_sum = inp.mask_sum;
+                let td_loss = (err * inp.step_mask.clone())
+                    .sum()
+                    .mul_scalar(this.train.lambda_q / mask_sum);
+
+                // ---- Statistics of the Q branch (one download) ---------------------------------
+                let valid_agent =
+                    alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
+                let agent_count = valid_agent.clone().sum().clamp_min(1.0);
+                let norm_of = |t: Tensor<3>| {
+                    (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
+                };
+                let masked_mean =
+                    |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(mask_sum);
+                let stats = model::to_vec(Tensor::cat(
+                    vec![
+                        td_loss.clone().without_autodiff(),
+                        masked_mean(q_tot.clone().without_autodiff()),
+                        masked_mean(y),
+                        norm_of(q_self.without_autodiff()),
+                        norm_of(q_coord.without_autodiff()),
+                        // Σ pair_mask over chunks 0..k: the rates' denominator (also without comm).
+                        coord_pairs(inp, present_now, k).sum(),
+                    ],
                     0,
-                ); // [n, B, A]
-                let q_online_next = if c > 1 {
-                    Tensor::cat(
-                        vec![q.clone().without_autodiff().narrow(1, b, (c - 1) * b), q_c],
-                        1,
-                    )
-                } else {
-                    q_c
-                }; // [n, R, A]
-                q_online_next.argmax(2) // [n, R, 1]
-            });
-            // The target network's own unroll over obs[0..=C] from hidden0, with its own
-            // messages and the shared (target-less) Coordinator in argmax mode. // [n, R, A]
-            // for steps 1..=C
-            let target_q_next = side.target.join().map_err(|_| side_failed())?;
-            // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took
-            // the online argmax there (a_star row t·B + j is step t+1's). // [R]
-            let greedy = match (
-                &online_next_action,
-                this.train.n_step_cut && this.train.n_step > 1,
-            ) {
-                (Some(a_star), true) => Some(greedy_steps(
-                    &host_ints(a_star.clone())?,
-                    &inp.host_actions,
-                    &inp.host_alive,
-                    (n, c, b),
-                )),
-                _ => None,
-            };
-            let target_chosen = match online_next_action {
-                Some(a_star) => target_q_next.gather(2, a_star),
-                None => target_q_next.max_dim(2),
-            }
-            .reshape([n, rows])
-                * alive_next.clone().reshape([n, rows]); // [n, R]
-            let target_q_tot = this
-                .target_mixer
-                .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
-            // n-step: y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}) (host side, [R] values).
-            let boot: Vec<f32> = target_q_tot
-                .into_data()
-                .try_into_vec::<f32>()
-                .map_err(|e| Error::Shape {
-                    what: "target Q_tot".into(),
-                    message: format!("{e:?}"),
-                })?;
-            let (y, n_step_len) = n_step_targets(
-                &inp.host_reward,
-                &inp.host_not_terminal,
-                &inp.host_valid,
-                &boot,
-                greedy.as_deref(),
-                (c, b),
-                (this.train.gamma, this.train.n_step),
-            );
-            let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
+                ));
 
-            // ---- 4a. TD loss (thesis eq. 3.7), masked to loss-carrying steps --------------
-            let td = q_tot.clone() - y.clone();
-            let err = match this.train.loss {
-                TdLoss::L1 => td.abs(),
-                TdLoss::Mse => td.square(),
-                TdLoss::Huber => {
-                    let delta = this.train.huber_delta;
-                    let abs = td.abs();
-                    let quad = abs.clone().clamp_max(delta);
-                    quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
-                }
-            };
-            let mask_sum = inp.mask_sum;
-            let td_loss = (err * inp.step_mask.clone())
-                .sum()
-                .mul_scalar(this.train.lambda_q / mask_sum);
-
-            // ---- Statistics of the Q branch (one download) ---------------------------------
-            let valid_agent =
-                alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
-            let agent_count = valid_agent.clone().sum().clamp_min(1.0);
-            let norm_of = |t: Tensor<3>| {
-                (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
-            };
-            let masked_mean = |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(mask_sum);
-            let stats = model::to_vec(Tensor::cat(
-                vec![
-                    td_loss.clone().without_autodiff(),
-                    masked_mean(q_tot.clone().without_autodiff()),
-                    masked_mean(y),
-                    norm_of(q_self.without_autodiff()),
-                    norm_of(q_coord.without_autodiff()),
-                    // Σ pair_mask over chunks 0..k: the rates' denominator (also without comm).
-                    coord_pairs(inp, present_now, k).sum(),
-                ],
-                0,
-            ));
-
-            // ---- 4c. The Q branch's backward; global-norm clip, agent network and mixer
-            // separately (release §3.4; `grad_clip` each).
-            let mut g = td_loss.backward();
-            let g_q = host_grads(
-                &this.online.q,
-                &mut GradientsParams::from_module(&mut g, &this.online.q),
-            );
-            let g_m = host_grads(
-                &this.mixer,
-                &mut GradientsParams::from_module(&mut g, &this.mixer),
-            );
-            let (norm_q, norm_m) = (global_norm(&g_q), global_norm(&g_m));
-            let coord = match coord_branch {
-                Some(handle) => Some(handle.join().map_err(|_| side_failed())??),
-                None => None,
-            };
-            Ok(Grads {
-                g_q,
-                g_m,
-                norm_q,
-                norm_m,
-                coord,
-                stats,
-                n_step_len,
+                // ---- 4c. The Q branch's backward; global-norm clip, agent network and mixer
+                // separately (release §3.4; `grad_clip` each).
+                let mut g = td_loss.backward();
+                let g_q = host_grads(
+                    &this.online.q,
+                    &mut GradientsParams::from_module(&mut g, &this.online.q),
+                );
+                let g_m = host_grads(
+                    &this.mixer,
+                    &mut GradientsParams::from_module(&mut g, &this.mixer),
+                );
+                let (norm_q, norm_m) = (global_norm(&g_q), global_norm(&g_m));
+                let coord = match coord_branch {
+                    Some(handle) => Some(handle.join().map_err(|_| side_failed())??),
+                    None => None,
+                };
+                Ok(Grads {
+                    g_q,
+                    g_m,
+                    norm_q,
+                    norm_m,
+                    coord,
+                    stats,
+                    n_step_len,
+                })
             })
         })?;
         let Grads {
@@ -602,16 +609,18 @@ impl Learner {
         let (alive, present) = (inp.alive.clone(), inp.present.clone());
         let (send, rest) = std::sync::mpsc::sync_channel(1);
         let target = std::thread::spawn(move || {
-            let rest_end = match (&coord, rest_inputs) {
-                (Some(coord), Some((own, table, present, hc0))) => {
-                    Some(coord.forward_seq(own, table, present, hc0, b - k).1) // [n, B − k, 2hc]
-                }
-                _ => None,
-            };
-            // The receiver may have returned early (an error); nothing then waits for it.
-            let _ = send.send(rest_end);
-            let x = target_q.features(obs);
-            greedy_unroll(&target_q, coord.as_ref(), x, h0, hc0, alive, present, b, 1)
+            serial(move || {
+                let rest_end = match (&coord, rest_inputs) {
+                    (Some(coord), Some((own, table, present, hc0))) => {
+                        Some(coord.forward_seq(own, table, present, hc0, b - k).1) // [n, B − k, 2hc]
+                    }
+                    _ => None,
+                };
+                // The receiver may have returned early (an error); nothing then waits for it.
+                let _ = send.send(rest_end);
+                let x = target_q.features(obs);
+                greedy_unroll(&target_q, coord.as_ref(), x, h0, hc0, alive, present, b, 1)
+            })
         });
         SidePasses { rest, target }
     }

@@ -173,9 +173,11 @@ fn bench_train(
         let acting = policy.clone();
         let (reports, updated) = std::thread::scope(|s| {
             let steps = s.spawn(|| {
-                (0..k)
-                    .map(|_| runner.step(&acting, how, CoordSampling::Gumbel))
-                    .collect::<Vec<_>>()
+                comix::model::serial(|| {
+                    (0..k)
+                        .map(|_| runner.step(&acting, how, CoordSampling::Gumbel))
+                        .collect::<Vec<_>>()
+                })
             });
             let mut updated = Ok(false);
             while credit >= 1.0 && updated.is_ok() {
