@@ -318,8 +318,9 @@ pub fn mean_intent_alternatives(u: Tensor<4>, listen: Tensor<4>) -> (Tensor<3>, 
 ///
 /// Both directions of all receivers form 2n GRU slots (slot `dir·n + i`), so one position of
 /// the sequence is one batched cell call. The input projection `[m_i, m_j] · W_ih` is split
-/// into the receiver part `m_i · W_own` (per receiver, both directions) and the sender part
-/// `m_j · W_peer`, which for every slot at once is one plain 2-D matmul of the message table.
+/// into the receiver part `m_i · W_own` (per receiver, both directions, once per step) and the
+/// sender part `m_j · W_peer[slot]`, one batched matmul per sequence position over the senders'
+/// messages gathered for that position.
 /// Receiver i's sequence holds the n − 1 peers j ≠ i (the self pair is never in it).
 #[derive(Module, Debug)]
 pub struct Coordinator {
@@ -428,10 +429,12 @@ impl Coordinator {
             let len = v.len();
             Tensor::<1, Int>::from_data(TensorData::new(v, [len]), &device)
         };
-        let gi_pick: Vec<i64> = (0..slots)
-            .flat_map(|s| (0..k_len).map(move |k| (seq_sender(s, k) * slots + s) as i64))
+        // senders[k][s] = the sender at position k of slot s.
+        let senders: Vec<Tensor<1, Int>> = (0..k_len)
+            .map(|k| index((0..slots).map(|s| seq_sender(s, k) as i64).collect()))
             .collect();
-        let gi_pick = index(gi_pick);
+        // W_peer per slot, a strided view (gemm reads it in place). // [2n, P, 3hc]
+        let w_peer = self.peer.val().reshape([p, slots, g]).swap_dims(0, 1);
         let mask_pick: Vec<i64> = (0..slots)
             .flat_map(|s| (0..k_len).map(move |k| ((s % n) * n + seq_sender(s, k)) as i64))
             .collect();
@@ -447,34 +450,27 @@ impl Coordinator {
         let mut h = Tensor::cat(vec![h0.clone().narrow(2, 0, hc), h0.narrow(2, hc, hc)], 0); // [2n, b, hc]
         let mut outs = Vec::with_capacity(steps);
         for t in 0..steps {
-            // gi[s, r, k] = m_i W_own + b + m_j W_peer, j = seq_sender(s, k). // [2n, b, n−1, 3hc]
-            // (Projected per step, so the per-position slices below stay small under autodiff.)
+            // gi[s, r, k] = m_i W_own + b + m_j W_peer[s], j = seq_sender(s, k): the receiver
+            // part once per step, the sender part per position from the gathered messages
+            // (constants), so no projection is made for the self pair and nothing is sliced
+            // out of a larger product (whose backward would scatter into zeros).
             let own_proj = self
                 .own
                 .forward(own.clone().narrow(1, t * b, b)) // [n, b, 2·3hc]
                 .reshape([n, b, 2, g])
                 .permute([2, 0, 1, 3])
-                .reshape([slots, b, 1, g]);
-            let gi_t = table
-                .clone()
-                .narrow(0, t * b, b)
-                .reshape([b * n, p])
-                .matmul(self.peer.val()) // [b·n, 2n·3hc], index (j, s)
-                .reshape([b, n * slots, g])
-                .select(1, gi_pick.clone())
-                .reshape([b, slots, k_len, g])
-                .permute([1, 0, 2, 3])
-                + own_proj;
+                .reshape([slots, b, g]);
+            let table_t = table.clone().narrow(0, t * b, b); // [b, n, P]
             let mask_t = mask.clone().narrow(1, t * b, b);
             let mut out_t = Vec::with_capacity(k_len);
             for k in 0..k_len {
                 let m_k = mask_t.clone().narrow(2, k, 1).reshape([slots, b, 1]);
-                let h_new = gru_update(
-                    gi_t.clone().narrow(2, k, 1).reshape([slots, b, g]),
-                    &self.hh,
-                    h.clone(),
-                    hc,
-                );
+                let m_j = table_t
+                    .clone()
+                    .select(1, senders[k].clone())
+                    .swap_dims(0, 1); // [2n, b, P]
+                let gi = own_proj.clone() + m_j.matmul(w_peer.clone()); // [2n, b, 3hc]
+                let h_new = gru_update(gi, &self.hh, h.clone(), hc);
                 // Present: take the step; absent: skip it (state unchanged, output 0).
                 h = h.clone() + (h_new - h) * m_k.clone();
                 out_t.push(h.clone() * m_k);
