@@ -463,12 +463,9 @@ impl Coordinator {
             let table_t = table.clone().narrow(0, t * b, b); // [b, n, P]
             let mask_t = mask.clone().narrow(1, t * b, b);
             let mut out_t = Vec::with_capacity(k_len);
-            for k in 0..k_len {
+            for (k, senders_k) in senders.iter().enumerate() {
                 let m_k = mask_t.clone().narrow(2, k, 1).reshape([slots, b, 1]);
-                let m_j = table_t
-                    .clone()
-                    .select(1, senders[k].clone())
-                    .swap_dims(0, 1); // [2n, b, P]
+                let m_j = table_t.clone().select(1, senders_k.clone()).swap_dims(0, 1); // [2n, b, P]
                 let gi = own_proj.clone() + m_j.matmul(w_peer.clone()); // [2n, b, 3hc]
                 let h_new = gru_update(gi, &self.hh, h.clone(), hc);
                 // Present: take the step; absent: skip it (state unchanged, output 0).
