@@ -390,7 +390,9 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
             epoch,
             step,
         };
-        let own = runner.begin_step(&policy);
+        // burn's kernels inline on this thread (see `comix::model::serial`): the actors share
+        // the cores with each other and the learner.
+        let own = comix::model::serial(|| runner.begin_step(&policy));
         let alive = runner.alive_before().to_vec();
         for agent in &mut agents {
             // An agent done in every env publishes nothing, and nobody waits for it.
@@ -414,14 +416,16 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
             }
         }
         let how = ActionSelection::training(&cfg.agent, learner_env_steps, cfg.train.env_steps);
-        let report = runner.finish_step(
-            &policy,
-            &own,
-            &table,
-            &present,
-            how,
-            cfg.agent.coord_sampling,
-        );
+        let report = comix::model::serial(|| {
+            runner.finish_step(
+                &policy,
+                &own,
+                &table,
+                &present,
+                how,
+                cfg.agent.coord_sampling,
+            )
+        });
         step += 1;
         summary.env_steps += e_count as u64;
         pacer.sent(e_count as u64);

@@ -112,16 +112,19 @@ fn bench_train(
     let how = ActionSelection::EpsilonGreedy(0.3);
     let e = runner.n_envs();
 
-    // Acting: fill the replay with at least one batch worth of chunks while timing.
+    // Acting: fill the replay with at least one batch worth of chunks while timing (kernels
+    // serial, as the trainer acts).
     let start = Instant::now();
-    for _ in 0..n_steps {
-        for (_, c) in runner
-            .step(&policy, how, config.agent.coord_sampling)
-            .chunks
-        {
-            replay.push(c);
+    comix::model::serial(|| {
+        for _ in 0..n_steps {
+            for (_, c) in runner
+                .step(&policy, how, config.agent.coord_sampling)
+                .chunks
+            {
+                replay.push(c);
+            }
         }
-    }
+    });
     let act_s = start.elapsed().as_secs_f64() / n_steps as f64;
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
     let batch = replay
