@@ -168,20 +168,12 @@ impl Learner {
         let (inp, present_now, online_plain) = (&inp, &present_now, &online_plain);
         let grads = serial(move || {
             std::thread::scope(|scope| -> Result<Grads, Error> {
-                let (to_coord, from_main) = std::sync::mpsc::sync_channel::<Option<OnlinePlain>>(1);
+                let (to_coord, from_main) = std::sync::mpsc::sync_channel::<Option<Tensor<3>>>(1);
                 let (to_main, from_coord) = std::sync::mpsc::sync_channel::<Tensor<3>>(1);
                 let coord_branch = match (&this.online.coord, &inp.hc0) {
                     (Some(coord), Some(hc0)) => Some(scope.spawn(move || {
                         serial(move || {
-                            this.coord_branch(
-                                coord,
-                                hc0,
-                                inp,
-                                present_now,
-                                online_plain,
-                                k,
-                                (from_main, to_main),
-                            )
+                            this.coord_branch(coord, hc0, inp, present_now, k, (from_main, to_main))
                         })
                     })),
                     _ => None,
@@ -212,12 +204,16 @@ impl Learner {
                     }
                     None => (q_self.clone(), q_self.zeros_like()),
                 };
-                // What L_C's gains re-run the combination from (no gradient).
-                let _ = to_coord.send(intents.map(|u| OnlinePlain {
-                    u: u.without_autodiff(),
-                    q_self: q_self.clone().without_autodiff(),
-                    h: h_seq.clone().without_autodiff(),
-                    q: q.clone().without_autodiff(),
+                // L_C's gains (no gradient), computed here while the Coordinator's branch
+                // still replays: they need only this branch's outputs.
+                let _ = to_coord.send(intents.map(|u| {
+                    let online = OnlinePlain {
+                        u: u.without_autodiff(),
+                        q_self: q_self.clone().without_autodiff(),
+                        h: h_seq.clone().without_autodiff(),
+                        q: q.clone().without_autodiff(),
+                    };
+                    this.lc_gains(inp, present_now, online_plain, k, online)
                 }));
                 // chosen_q = Q_i(a_i), 0 where agent i is not alive. // [n, R]
                 let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
@@ -479,23 +475,20 @@ impl Learner {
 
     /// The Coordinator's branch of the update, on its own thread: its replay over the stored
     /// messages of chunks `0..k` (gradient), whose end state goes to the Q branch at once
-    /// (double Q); then L_C (thesis eq. 3.8, opt-out refinement) from the gains of re-running
-    /// the combination on the Q branch's outputs, its backward, and its gradient norm (the
-    /// Coordinator is not clipped, release §3.6; the norm only guards the step).
-    #[allow(clippy::too_many_arguments)]
+    /// (double Q); then L_C (thesis eq. 3.8, opt-out refinement) from the gains the Q branch
+    /// sends ([`Self::lc_gains`]), its backward, and its gradient norm (the Coordinator is not
+    /// clipped, release §3.6; the norm only guards the step).
     fn coord_branch(
         &self,
         coord: &Coordinator,
         hc0: &Tensor<3>,
         inp: &Inputs,
         present_now: &Tensor<3>,
-        online_plain: &CoMixNet,
         k: usize,
-        (from_main, to_main): (Receiver<Option<OnlinePlain>>, SyncSender<Tensor<3>>),
+        (from_main, to_main): (Receiver<Option<Tensor<3>>>, SyncSender<Tensor<3>>),
     ) -> Result<CoordGrads, Error> {
         let d = self.dims;
         let (n, b, c) = (d.n_agents, inp.b, inp.c);
-        let rows = c * b;
         let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
         // [n, C·k, n, 2] logits with gradient; the state after step C−1 (no gradient).
         let (logits, hc_end) = coord.forward_seq(
@@ -507,14 +500,14 @@ impl Learner {
         );
         // The Q branch may have returned early (an error); nothing then waits for it.
         let _ = to_main.send(hc_end.without_autodiff()); // [n, k, 2hc]
-        let Some(online) = from_main.recv().map_err(|_| side_failed())? else {
+        let Some(gain) = from_main.recv().map_err(|_| side_failed())? else {
             // No intents (no comm): no L_C.
             return Ok(CoordGrads {
                 grads: Vec::new(),
                 norm: 0.0,
                 stats: [0.0; 3],
             });
-        };
+        }; // [n, C·k, n]
         let rows_k = c * k;
         let step_mask_k = inp
             .step_mask
@@ -522,28 +515,8 @@ impl Learner {
             .reshape([c, b])
             .narrow(1, 0, k)
             .reshape([rows_k]); // [C·k]
-        let present_k = sub(present_now.clone());
         let pair_mask = coord_pairs(inp, present_now, k); // [n, C·k, n]
         let chosen = sub(inp.listen.clone()); // [n, C·k, n] the option taken when acting
-        let [_, _, senders, hd] = online.u.dims();
-        let u_k = sub(online.u.reshape([n, rows, senders * hd])).reshape([n, rows_k, senders, hd]);
-        let states_k = inp
-            .states
-            .clone()
-            .narrow(0, 0, rows)
-            .reshape([c, b, d.state_dim])
-            .narrow(1, 0, k)
-            .reshape([rows_k, d.state_dim]);
-        let gain = self.coordination_gain(
-            &online_plain.q,
-            u_k,
-            sub(online.q_self),
-            sub(online.h),
-            sub(online.q),
-            chosen.clone(),
-            present_k,
-            states_k,
-        ); // [n, C·k, n], no gradient
         // π_ik = softmax probability of the option chosen for pair (i, k).
         let p_listen = sigmoid(logits.clone().narrow(3, 1, 1) - logits.narrow(3, 0, 1))
             .reshape([n, rows_k, n]);
@@ -579,6 +552,41 @@ impl Learner {
             norm,
             stats: [s[0], s[1], s[2]],
         })
+    }
+
+    /// L_C's gains for chunks `0..k` (`[n, C·k, n]`, no gradient) from the Q branch's plain
+    /// outputs: [`Self::coordination_gain`] with the masks chosen when acting.
+    fn lc_gains(
+        &self,
+        inp: &Inputs,
+        present_now: &Tensor<3>,
+        online_plain: &CoMixNet,
+        k: usize,
+        online: OnlinePlain,
+    ) -> Tensor<3> {
+        let d = self.dims;
+        let (n, b, c) = (d.n_agents, inp.b, inp.c);
+        let (rows, rows_k) = (c * b, c * k);
+        let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
+        let [_, _, senders, hd] = online.u.dims();
+        let u_k = sub(online.u.reshape([n, rows, senders * hd])).reshape([n, rows_k, senders, hd]);
+        let states_k = inp
+            .states
+            .clone()
+            .narrow(0, 0, rows)
+            .reshape([c, b, d.state_dim])
+            .narrow(1, 0, k)
+            .reshape([rows_k, d.state_dim]);
+        self.coordination_gain(
+            &online_plain.q,
+            u_k,
+            sub(online.q_self),
+            sub(online.h),
+            sub(online.q),
+            sub(inp.listen.clone()),
+            sub(present_now.clone()),
+            states_k,
+        )
     }
 
     /// Start the update's no-gradient passes on a thread of their own: first the
