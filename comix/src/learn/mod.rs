@@ -13,13 +13,15 @@
 //!    mode; double Q takes the online net's preferred action.
 //! 4. **Losses and steps**: `l1`/`mse`/`huber` TD loss; Coordinator loss L_C = Σ gain · π with
 //!    gains from re-running only the combination with flipped masks (no gradient), weighted by
-//!    the target mixer's w̄_i; one backward; Adam (or RMSprop) with global-norm clipping for the
-//!    Q networks and mixer, a separate Adam for the Coordinator; soft or hard target update.
+//!    the target mixer's w̄_i; one backward per graph; Adam (or RMSprop) with global-norm
+//!    clipping for the Q networks and mixer, a separate Adam for the Coordinator (host-fused
+//!    loops, `optim.rs`); soft or hard target update.
 //!
-//! Three threads share an update: the Q branch (1, 3, the TD part of 4) on the caller's, the
-//! Coordinator's branch (2, L_C and its backward; a separate graph, it shares no parameter with
-//! the Q branch) on a scoped thread, and the no-gradient passes of 3 on a third. The order of
-//! every computation is fixed, so an update is deterministic.
+//! Three threads share an update: the Q branch (1, 3, L_C's gains, the TD part of 4) on the
+//! caller's, the Coordinator's branch (2, L_C and its backward; a separate graph, it shares no
+//! parameter with the Q branch) on a scoped thread, and the no-gradient passes of 3 on a third;
+//! each runs burn's kernels inline ([`crate::model::serial`]). The order of every computation is
+//! fixed, so an update is deterministic.
 //!
 //! [`Learner::state_bytes`] / [`Learner::load_state`] hold everything for an exact resume.
 
