@@ -214,6 +214,16 @@ pub struct TrainConfig {
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
     pub lr_coord: f64,
+    /// The Coordinator's rate alone also falls, linearly from `coord_lr_decay_start` to
+    /// `coord_lr_decay_end` of the planned updates, to `coord_lr_final_frac ×` it (0 = the
+    /// Coordinator frozen from there on), on top of the schedule of both rates above. With
+    /// argmax listening the Q networks train under one listening pattern only, so L_C's
+    /// alternatives are values nothing trained; late in a run that moves the argmax pattern
+    /// away from the one the Q networks know (docs/results.md). The defaults (1, 1, 1) leave
+    /// the rate alone.
+    pub coord_lr_decay_start: f64,
+    pub coord_lr_decay_end: f64,
+    pub coord_lr_final_frac: f64,
     pub coord_loss: CoordLoss,
     /// Chunks of each batch the Coordinator loss is computed on (the first k of the random
     /// sample); 0 = all B. Fewer cuts the update's most expensive part — the Coordinator's
@@ -265,6 +275,9 @@ impl Default for TrainConfig {
             weight_decay: 1e-4,
             grad_clip: 10.0,
             lr_coord: 8e-5,
+            coord_lr_decay_start: 1.0,
+            coord_lr_decay_end: 1.0,
+            coord_lr_final_frac: 1.0,
             coord_loss: CoordLoss::Optout,
             coord_batch: 0,
             coord_weights: true,
@@ -544,6 +557,21 @@ impl Config {
             format!(
                 "train.lr_decay_start: must be in [0, 1), got {}",
                 t.lr_decay_start
+            ),
+        );
+        check(
+            (0.0..=1.0).contains(&t.coord_lr_final_frac),
+            format!(
+                "train.coord_lr_final_frac: must be in [0, 1], got {}",
+                t.coord_lr_final_frac
+            ),
+        );
+        check(
+            (0.0..=1.0).contains(&t.coord_lr_decay_start)
+                && (t.coord_lr_decay_start..=1.0).contains(&t.coord_lr_decay_end),
+            format!(
+                "train.coord_lr_decay_start, train.coord_lr_decay_end: must satisfy 0 ≤ start ≤ end ≤ 1, got {} and {}",
+                t.coord_lr_decay_start, t.coord_lr_decay_end
             ),
         );
         check(

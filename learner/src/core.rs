@@ -447,6 +447,11 @@ impl Core {
             ("perf/replay_ratio", w.updates as f64 / window_steps),
             ("replay/steps", self.replay.steps() as f64),
             ("losses/nonfinite_skipped", self.nonfinite_skipped as f64),
+            ("train/lr_scale", self.learner.lr_scale()),
+            (
+                "train/coord_lr_scale",
+                self.learner.lr_scale() * self.learner.coord_lr_scale(),
+            ),
         ];
         let at = self.stamp();
         self.metrics.write("train", at, &vals)?;

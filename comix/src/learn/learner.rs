@@ -114,11 +114,27 @@ impl Learner {
     /// planned updates (`env_steps × replay_ratio`), then linearly to `lr_final_frac` at the
     /// last planned update, then flat.
     pub fn lr_scale(&self) -> f64 {
+        let t = &self.train;
+        linear_fall(self.progress(), t.lr_decay_start, 1.0, t.lr_final_frac)
+    }
+
+    /// The Coordinator's multiplier on top of [`Self::lr_scale`]: 1 until
+    /// `coord_lr_decay_start` of the planned updates, then linearly to `coord_lr_final_frac`
+    /// at `coord_lr_decay_end`, then flat.
+    pub fn coord_lr_scale(&self) -> f64 {
+        let t = &self.train;
+        linear_fall(
+            self.progress(),
+            t.coord_lr_decay_start,
+            t.coord_lr_decay_end,
+            t.coord_lr_final_frac,
+        )
+    }
+
+    /// Updates done over the planned updates (`env_steps × replay_ratio`).
+    fn progress(&self) -> f64 {
         let planned = (self.train.env_steps as f64 * self.train.replay_ratio).max(1.0);
-        let start = self.train.lr_decay_start * planned;
-        let span = (planned - start).max(1.0);
-        let progress = ((self.updates as f64 - start) / span).clamp(0.0, 1.0);
-        1.0 - (1.0 - self.train.lr_final_frac) * progress
+        self.updates as f64 / planned
     }
 
     /// The online agent network on the plain device, sharing the learner's weight buffers (no
@@ -427,7 +443,7 @@ impl Learner {
         // Coordinator's on a thread of its own, the Q networks' and the mixer's here.
         let lr_scale = self.lr_scale();
         let lr_q = (self.train.lr_q * lr_scale) as f32;
-        let lr_c = (self.train.lr_coord * lr_scale) as f32;
+        let lr_c = (self.train.lr_coord * lr_scale * self.coord_lr_scale()) as f32;
         let clip = self.train.grad_clip;
         let tau = match self.train.target_update {
             TargetUpdate::Soft => Some(self.train.target_tau),
@@ -869,6 +885,20 @@ fn coord_pairs(inp: &Inputs, present_now: &Tensor<3>, k: usize) -> Tensor<3> {
         .narrow(1, 0, k)
         .reshape([1, c * k, 1]);
     chunk_rows(present_now.clone(), c, b, 0, k) * step_mask_k
+}
+
+/// 1 before `start`, `last` from `end` on, linear between (fractions of the planned updates;
+/// `start = end` is a step there).
+fn linear_fall(progress: f64, start: f64, end: f64, last: f64) -> f64 {
+    if progress <= start {
+        return 1.0;
+    }
+    let along = if end > start {
+        ((progress - start) / (end - start)).min(1.0)
+    } else {
+        1.0
+    };
+    1.0 - (1.0 - last) * along
 }
 
 /// One optimiser step of `module` on host gradients scaled by `scale`, and with `target`

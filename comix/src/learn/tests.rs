@@ -476,9 +476,48 @@ fn learning_rate_decays_linearly_over_the_planned_updates() {
     for (got, want) in scales.iter().zip(want) {
         assert!((got - want).abs() < 1e-12, "{scales:?}");
     }
-    // A constant schedule is the default.
+    // A constant schedule is the default, for the Coordinator's own fall too.
     let plain = Learner::new(&config(false, Combine::Additive), &inf);
     assert_eq!(plain.lr_scale(), 1.0);
+    assert_eq!(plain.coord_lr_scale(), 1.0);
+}
+
+#[test]
+fn the_coordinators_rate_alone_falls_to_its_final_fraction_and_stays() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.env_steps = 400;
+    cfg.train.replay_ratio = 0.02; // 8 planned updates
+    cfg.train.coord_lr_decay_start = 0.25; // flat for 2 updates
+    cfg.train.coord_lr_decay_end = 0.75; // 0 from the 6th on
+    cfg.train.coord_lr_final_frac = 0.0;
+    let inf = info(2);
+    let batch = acted_batch(&cfg, &inf, 2, 2, 3);
+    let mut learner = Learner::new(&cfg, &inf);
+    let mut scales = vec![(learner.lr_scale(), learner.coord_lr_scale())];
+    let mut coord_before = coord_weights(&learner);
+    let mut moved = Vec::new();
+    for _ in 0..9 {
+        learner.update(&batch).unwrap();
+        scales.push((learner.lr_scale(), learner.coord_lr_scale()));
+        let now = coord_weights(&learner);
+        moved.push(now != coord_before);
+        coord_before = now;
+    }
+    let want = [1.0, 1.0, 1.0, 0.75, 0.5, 0.25, 0.0, 0.0, 0.0, 0.0];
+    for ((q, c), want) in scales.iter().zip(want) {
+        assert_eq!(*q, 1.0, "{scales:?}");
+        assert!((c - want).abs() < 1e-12, "{scales:?}");
+    }
+    // `scales[u]` is the one update u stepped with: from the 6th on (0) the Coordinator
+    // stays where it is.
+    assert!(moved[..5].iter().all(|&m| m), "{moved:?}");
+    assert!(moved[5..].iter().all(|&m| !m), "{moved:?}");
+}
+
+/// Every Coordinator weight of the learner's online network, in traversal order.
+fn coord_weights(learner: &Learner) -> Vec<f32> {
+    let coord = learner.online().coord.as_ref().expect("comm on");
+    crate::learn::optim::host_values(coord).concat()
 }
 
 /// The first `k` chunks of `batch` (every array is chunk-major).
