@@ -82,6 +82,9 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
         "train.n_envs=4",
         "cluster.weights_every=2",
         "cluster.step_deadline_ms=200",
+        "train.coord_lr_decay_start=0.6",
+        "train.coord_lr_decay_end=0.85",
+        "train.coord_lr_final_frac=0.0",
         "name=switch",
     ];
     let mut args = vec!["config", "show", "--config", "configs/switch-thesis.toml"];
