@@ -117,6 +117,10 @@ fn acted_batch(policy: &Policy, info: &EnvInfo, b: usize, c: usize) -> Batch {
         valid: vec![1.0; b * c],
         messages: Vec::new(),
         listen: Vec::new(),
+        // Every intent arrived (the local trainer's case).
+        heard: (0..b * c * n * n)
+            .map(|k| f32::from(u8::from((k / n) % n != k % n)))
+            .collect(),
         hidden0: hidden_start,
     };
     // Acting is [t][row, …]; the batch is [row][t, …].

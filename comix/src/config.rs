@@ -157,6 +157,17 @@ pub enum Optimizer {
     RmsProp,
 }
 
+/// How `train.weight_decay` acts in Adam / RMSprop.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightDecayMode {
+    /// L2: λθ added to the gradient before the moments (thesis Adam; PyTorch's
+    /// `weight_decay`). For a weight whose gradient is small the step is then ≈ lr·sign(θ).
+    L2,
+    /// Decoupled (AdamW): θ ← θ − lr·λ·θ beside the Adam step.
+    Decoupled,
+}
+
 /// Coordinator loss variants (thesis eq. 3.8 and §3.6 of the reference).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -211,6 +222,14 @@ pub struct TrainConfig {
     /// update): the rates stay at their value before it.
     pub lr_decay_start: f64,
     pub weight_decay: f32,
+    pub weight_decay_mode: WeightDecayMode,
+    /// Adam's ε (all three optimisers; PyTorch's 1e-8 by default). A larger ε keeps
+    /// gradients of noise size from moving weights by ≈ lr.
+    pub adam_eps: f32,
+    /// Polyak averaging of the acting weights: after every update θ̄ ← (1 − τ)θ̄ + τθ, and
+    /// acting, evaluation, checkpoints' `policy.bin`, `best/` and the weights broadcast use θ̄
+    /// (the online weights keep training). 0 = off: they use θ.
+    pub ema_tau: f32,
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
     pub lr_coord: f64,
@@ -273,6 +292,9 @@ impl Default for TrainConfig {
             lr_final_frac: 1.0,
             lr_decay_start: 0.0,
             weight_decay: 1e-4,
+            weight_decay_mode: WeightDecayMode::L2,
+            adam_eps: 1e-8,
+            ema_tau: 0.0,
             grad_clip: 10.0,
             lr_coord: 8e-5,
             coord_lr_decay_start: 1.0,
@@ -577,6 +599,14 @@ impl Config {
         check(
             t.weight_decay >= 0.0,
             format!("train.weight_decay: must be ≥ 0, got {}", t.weight_decay),
+        );
+        check(
+            (0.0..=1.0).contains(&t.ema_tau),
+            format!("train.ema_tau: must be in [0, 1], got {}", t.ema_tau),
+        );
+        check(
+            t.adam_eps > 0.0 && t.adam_eps < 1.0,
+            format!("train.adam_eps: must be in (0, 1), got {}", t.adam_eps),
         );
         check(
             t.grad_clip > 0.0,

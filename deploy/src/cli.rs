@@ -38,6 +38,9 @@ pub enum Command {
     Bench(BenchCommand),
     /// Health check: succeed iff the run's learner answers with its latest weights.
     Probe(ProbeArgs),
+    /// The seeds table: each run's final and best policy re-evaluated on one env seed apart
+    /// from training's, first time at the target, grouped by config with a 95 % CI.
+    Summarize(SummarizeArgs),
 }
 
 #[derive(Debug, Args)]
@@ -170,6 +173,31 @@ pub struct PlotArgs {
     pub smooth: usize,
     #[arg(long)]
     pub title: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct SummarizeArgs {
+    /// Run directories (each with config.toml, policy.bin, metrics.jsonl and best/).
+    #[arg(required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Episodes of each re-evaluation.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Env seed of every re-evaluation (the same for every run; apart from training's).
+    #[arg(long, default_value_t = 12345)]
+    pub seed: u64,
+    /// Team return an evaluation must reach to be at the target (SPEC §5 Switch: 36).
+    #[arg(long, default_value_t = 36.0)]
+    pub target_return: f64,
+    /// Share of episodes with every agent home it must reach (Switch; SPEC §5: 0.95).
+    #[arg(long, default_value_t = 0.95)]
+    pub target_success: f64,
+    /// Only the per-config lines, not one line per run.
+    #[arg(long)]
+    pub group: bool,
+    /// Also print every report as one JSON line.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// A config file plus `--set` overrides.

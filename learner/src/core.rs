@@ -61,6 +61,9 @@ struct Window {
     q_tot: f64,
     target: f64,
     n_step_len: f64,
+    gap: f64,
+    gap_p5: f64,
+    entropy: f64,
     /// Updates made (the replay ratio counts them all) …
     updates: u64,
     /// … of which applied (the means are over these); the rest had a non-finite loss.
@@ -84,6 +87,9 @@ impl Window {
         self.q_tot += f64::from(s.q_tot_mean);
         self.target += f64::from(s.target_mean);
         self.n_step_len += f64::from(s.n_step_len);
+        self.gap += f64::from(s.action_gap);
+        self.gap_p5 += f64::from(s.action_gap_p5);
+        self.entropy += f64::from(s.coord_entropy);
     }
 }
 
@@ -138,6 +144,8 @@ pub struct Core {
     next_eval: u64,
     pub last_return: Option<f64>,
     pub last_eval: Option<f64>,
+    /// The greedy action gap of the last logged window (the progress line shows it).
+    last_gap: Option<f64>,
     /// Best evaluation return so far (its policy is in `run_dir/best/`).
     pub best_eval: Option<f64>,
     tty: bool,
@@ -197,6 +205,7 @@ impl Core {
             next_eval,
             last_return: None,
             last_eval: None,
+            last_gap: None,
             best_eval: if resume { read_best(run_dir) } else { None },
             tty: std::io::stderr().is_terminal(),
             progress,
@@ -232,8 +241,10 @@ impl Core {
         }
     }
 
-    pub fn push_chunk(&mut self, chunk: Chunk) {
-        self.replay.push(chunk);
+    /// Store a chunk of `stream` (an env slot, or an actor's env row and epoch: chunks of
+    /// one stream arrive in episode order).
+    pub fn push_chunk(&mut self, stream: u64, chunk: Chunk) {
+        self.replay.push_from(stream, chunk);
     }
 
     /// How many acting steps of `per_step` env steps each, after the updates due now, until
@@ -425,7 +436,7 @@ impl Core {
         let k = w.applied.max(1) as f64;
         let dt = self.clock.0.elapsed().as_secs_f64().max(1e-9);
         let window_steps = (self.st.env_steps - self.clock.1).max(1) as f64;
-        let vals = [
+        let mut vals = vec![
             ("losses/td", w.td / k),
             ("losses/coord", w.coord / k),
             ("coord/rate", w.rate / k),
@@ -452,7 +463,34 @@ impl Core {
                 "train/coord_lr_scale",
                 self.learner.lr_scale() * self.learner.coord_lr_scale(),
             ),
+            ("q/action_gap", w.gap / k),
+            ("q/action_gap_p5", w.gap_p5 / k),
+            ("coord/entropy", w.entropy / k),
         ];
+        // What the replay holds (docs/design.md, "Diagnostics").
+        let comp = self.replay.composition();
+        vals.extend([
+            ("replay/share_truncated", comp.truncated),
+            ("replay/share_terminated", comp.terminated),
+            ("replay/share_open", comp.open),
+            ("replay/distinct_starts", comp.distinct_starts as f64),
+            ("replay/episodes", comp.episodes as f64),
+        ]);
+        // Per-module weight norms now and step norms of the last measured update.
+        let names: Vec<(String, f64)> = self
+            .learner
+            .weight_norms()
+            .into_iter()
+            .map(|(m, v)| (format!("norms/weights_{m}"), f64::from(v)))
+            .chain(
+                self.learner
+                    .step_norms()
+                    .iter()
+                    .map(|(m, v)| (format!("norms/step_{m}"), f64::from(*v))),
+            )
+            .collect();
+        vals.extend(names.iter().map(|(m, v)| (m.as_str(), *v)));
+        self.last_gap = Some(w.gap / k);
         let at = self.stamp();
         self.metrics.write("train", at, &vals)?;
         self.window = Window::default();
@@ -493,7 +531,7 @@ impl Core {
         };
         let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
         let line = format!(
-            "[{}] steps {}/{} ({:.0}%) | updates {} | episodes {} | return {} | eval {} | {:.0} steps/s | ETA {:.0}s{}",
+            "[{}] steps {}/{} ({:.0}%) | updates {} | episodes {} | return {} | eval {} | gap {} | {:.0} steps/s | ETA {:.0}s{}",
             self.cfg.name,
             self.st.env_steps,
             budget,
@@ -502,6 +540,7 @@ impl Core {
             self.st.episodes,
             fmt(self.last_return),
             fmt(self.last_eval),
+            fmt(self.last_gap),
             rate,
             eta,
             extra

@@ -16,6 +16,7 @@ pub mod eval;
 pub mod local;
 pub mod metrics;
 pub mod node;
+pub mod summarize;
 
 pub use error::Error;
 

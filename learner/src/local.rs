@@ -80,8 +80,8 @@ pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<Tra
 
         for report in reports {
             // 2. Store the finished chunks; count the steps (they earn updates after warm-up).
-            for (_, chunk) in report.chunks {
-                core.push_chunk(chunk);
+            for (slot, chunk) in report.chunks {
+                core.push_chunk(slot as u64, chunk);
             }
             core.add_env_steps(e_count);
 

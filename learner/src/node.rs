@@ -481,7 +481,9 @@ fn ingest(
     lags.push(lag);
     counters.chunks_used += 1;
     let steps = chunk.len as u64;
-    core.push_chunk(chunk);
+    // One stream per actor epoch and env row: its chunks arrive in episode order.
+    let stream = (u64::from(m.actor) << 48) ^ (m.epoch << 16) ^ u64::from(m.env_slot);
+    core.push_chunk(stream, chunk);
     core.add_env_steps(steps);
 }
 

@@ -1,90 +1,11 @@
-//! The replay batch the learner consumes, its shape checks, and its layout on the device.
+//! The replay [`Batch`] laid out on the device the way the learner consumes it, and the
+//! n-step TD targets over it.
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::Error;
 use crate::model::NetDims;
-
-/// B chunks of C steps each, all agents, laid out row-major. A chunk never spans two episodes;
-/// steps after its episode's end are padding with `valid = 0`.
-///
-/// Bootstrapping on truncation: the step whose `obs[t+1]` is the final observation of a
-/// time-limit end is not `terminated`, so it bootstraps from `obs[t+1]`. If the chunk marks
-/// every agent dead after such a step (the env reports everyone done at the horizon), the
-/// learner bootstraps with the agents that were alive before it (the horizon ends the episode,
-/// it does not kill the agents).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Batch {
-    pub b: usize,
-    pub c: usize,
-    /// `[B, C+1, n, d]`: index t+1 = the observation after step t (for the episode's last step
-    /// the final observation, used only to bootstrap a truncation).
-    pub obs: Vec<f32>,
-    /// `[B, C, n]` executed actions.
-    pub actions: Vec<i64>,
-    /// `[B, C, n]` per-agent rewards (summed into the team reward).
-    pub rewards: Vec<f32>,
-    /// `[B, C+1, n]` 1 = agent alive before step t (index C = after the last step).
-    pub alive: Vec<f32>,
-    /// `[B, C]` 1 = true terminal at step t (no bootstrap); truncation is not terminal.
-    pub terminated: Vec<f32>,
-    /// `[B, C]` 1 = time-limit end at step t (bootstraps unless `bootstrap_truncation = false`).
-    pub truncated: Vec<f32>,
-    /// `[B, C]` 1 = real step, 0 = padding after the episode's end.
-    pub valid: Vec<f32>,
-    /// `[B, C, n, P]` messages as sent when acting (zeros for absent).
-    pub messages: Vec<f32>,
-    /// `[B, C, n, n]` the mask c_ij used when acting (0 for peers that did not arrive).
-    pub listen: Vec<f32>,
-    /// `[B, n, hidden_len]` recurrent state at each chunk's start (zeros without stored state).
-    pub hidden0: Vec<f32>,
-}
-
-impl Batch {
-    /// Every array's length against `[B, C, …]` and the network sizes; actions in range.
-    pub fn check(&self, dims: &NetDims) -> Result<(), Error> {
-        let (b, c, n) = (self.b, self.c, dims.n_agents);
-        let want = [
-            ("obs", self.obs.len(), b * (c + 1) * n * dims.obs_dim),
-            ("actions", self.actions.len(), b * c * n),
-            ("rewards", self.rewards.len(), b * c * n),
-            ("alive", self.alive.len(), b * (c + 1) * n),
-            ("terminated", self.terminated.len(), b * c),
-            ("truncated", self.truncated.len(), b * c),
-            ("valid", self.valid.len(), b * c),
-            ("messages", self.messages.len(), b * c * n * dims.msg_dim()),
-            ("listen", self.listen.len(), b * c * n * n),
-            ("hidden0", self.hidden0.len(), b * n * dims.hidden_len()),
-        ];
-        if b == 0 || c == 0 {
-            return Err(Error::Shape {
-                what: "batch".into(),
-                message: format!("B = {b}, C = {c}: both must be ≥ 1"),
-            });
-        }
-        for (what, got, expected) in want {
-            if got != expected {
-                return Err(Error::Shape {
-                    what: format!("batch.{what}"),
-                    message: format!(
-                        "{got} values, expected {expected} (B = {b}, C = {c}, n = {n})"
-                    ),
-                });
-            }
-        }
-        if let Some(a) = self
-            .actions
-            .iter()
-            .find(|&&a| a < 0 || a >= dims.n_actions as i64)
-        {
-            return Err(Error::Shape {
-                what: "batch.actions".into(),
-                message: format!("action {a} outside 0..{}", dims.n_actions),
-            });
-        }
-        Ok(())
-    }
-}
+use crate::replay::Batch;
 
 /// The batch on the (plain) device, in the learner's layout: agent-major `[n, rows, …]` with
 /// rows time-major, `row = t·B + b`; `R = C·B` rows for steps 0..C−1 and `(C+1)·B` where the
@@ -115,7 +36,9 @@ pub(crate) struct Inputs {
     pub host_alive: Vec<f32>,
     /// `[n, (C+1)·B, 1]` alive (with the truncation rule of [`Batch`])
     pub alive: Tensor<3>,
-    /// `[n, (C+1)·B, n]` 1 = i ≠ j and both alive: the peers in i's Coordinator sequence
+    /// `[n, (C+1)·B, n]` the peers in i's Coordinator sequence: i ≠ j, both alive and, at a
+    /// real step t < C, j's intent heard by i when acting (`Batch::heard`); at step C (only
+    /// the target's unroll and the double-Q step see it) every alive peer
     pub present: Tensor<3>,
     /// `[R, n, P]` stored message tables
     pub table: Tensor<3>,
@@ -177,10 +100,15 @@ impl Inputs {
             for bi in 0..b {
                 let r = t * b + bi;
                 let a = &alive[(bi * (c + 1) + t) * n..(bi * (c + 1) + t + 1) * n];
+                // What acting heard at a real step; padding and step C have no record.
+                let s = bi * c + t;
+                let heard = (t < c && batch.valid[s] > 0.0)
+                    .then(|| &batch.heard[s * n * n..(s + 1) * n * n]);
                 for i in 0..n {
                     alive_am[i * rows1 + r] = a[i];
                     for j in 0..n {
-                        if i != j && a[i] > 0.0 && a[j] > 0.0 {
+                        let arrived = heard.is_none_or(|h| h[i * n + j] > 0.0);
+                        if i != j && a[i] > 0.0 && a[j] > 0.0 && arrived {
                             present[(i * rows1 + r) * n + j] = 1.0;
                         }
                     }

@@ -8,7 +8,8 @@ use std::sync::mpsc::{Receiver, SyncSender};
 
 use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
-use super::batch::{Batch, Inputs, greedy_steps, n_step_targets};
+use super::batch::{Inputs, greedy_steps, n_step_targets};
+use super::diagnostics::{action_gaps, module_norms, weight_norms};
 use super::optim::{
     HostOptimizer, blend, clip_scale, coord_optimizer, global_norm, host_grads, host_values,
     param_sizes, q_optimizer, with_values,
@@ -20,6 +21,7 @@ use crate::model::{
     self, CoMixNet, Coordinator, Mixer, NetDims, QNet, default_device, mean_intent,
     mean_intent_alternatives, plans, serial,
 };
+use crate::replay::Batch;
 
 /// Salt that separates the mixer's init stream from the agent network's.
 const MIXER_SEED_SALT: u64 = 0x6d69_7865_725f_7365;
@@ -53,6 +55,14 @@ pub struct UpdateStats {
     /// Mean number of rewards the TD targets sum (1 for one-step targets; below `n_step`
     /// near a chunk's end, an episode's end and, with `n_step_cut`, an explored step).
     pub n_step_len: f32,
+    /// Greedy action gap: Q_i of the best minus the second-best action, mean over alive
+    /// agents of loss-carrying steps (a gap near 0 is a policy about to flip).
+    pub action_gap: f32,
+    /// The 5th percentile of that gap.
+    pub action_gap_p5: f32,
+    /// Mean entropy (nats) of the Coordinator's listen/ignore decision over the pairs of L_C
+    /// (ln 2 = undecided, 0 = saturated; 0 without comm).
+    pub coord_entropy: f32,
     /// False when a loss or a gradient was not finite: then no optimiser stepped and the
     /// targets did not move (the weights are exactly as before), and the update is only counted.
     pub applied: bool,
@@ -75,6 +85,11 @@ pub struct Learner {
     /// Adam over the Coordinator.
     opt_c: HostOptimizer,
     updates: u64,
+    /// ‖Δθ‖ of each module in the last update that measured it (every `log_every`-th).
+    step_norms: Vec<(&'static str, f32)>,
+    /// Polyak average of the online agent network (plain device; `train.ema_tau > 0`): what
+    /// acting, evaluation and the published weights use instead of the online weights.
+    ema: Option<CoMixNet>,
 }
 
 impl Learner {
@@ -87,6 +102,7 @@ impl Learner {
         let online = CoMixNet::new(dims, cfg.seed, &device);
         let mixer = Mixer::new(&dims, cfg.seed ^ MIXER_SEED_SALT, &device);
         Self {
+            ema: (cfg.train.ema_tau > 0.0).then(|| online.valid()),
             dims,
             train: cfg.train.clone(),
             target_q: online.q.valid(),
@@ -96,8 +112,9 @@ impl Learner {
             mixer,
             opt_q: q_optimizer(&cfg.train),
             opt_m: q_optimizer(&cfg.train),
-            opt_c: coord_optimizer(),
+            opt_c: coord_optimizer(&cfg.train),
             updates: 0,
+            step_norms: Vec::new(),
         }
     }
 
@@ -108,6 +125,20 @@ impl Learner {
     /// Updates done so far.
     pub fn updates(&self) -> u64 {
         self.updates
+    }
+
+    /// L2 norm of each module's weights now: feature extractor `fe`, `gru` (with its
+    /// LayerNorm), the `q_self` head, `intents`, the `combine` part (GRU2 and head, or the
+    /// gate), the Coordinator `coord` and the `mixer` (diagnostics; a module decaying towards 0
+    /// or growing without bound shows here).
+    pub fn weight_norms(&self) -> Vec<(&'static str, f32)> {
+        weight_norms(&self.online, &self.mixer)
+    }
+
+    /// ‖Δθ‖ of each module (the names of [`Self::weight_norms`]) in the last update whose
+    /// count was a multiple of `train.log_every`; empty before the first.
+    pub fn step_norms(&self) -> &[(&'static str, f32)] {
+        &self.step_norms
     }
 
     /// Learning-rate multiplier at the current update: 1 until `lr_decay_start` of the
@@ -137,15 +168,20 @@ impl Learner {
         self.updates as f64 / planned
     }
 
-    /// The online agent network on the plain device, sharing the learner's weight buffers (no
-    /// copy): what an in-process [`crate::model::Policy`] acts with (`Policy::set_net`).
+    /// The acting agent network on the plain device, sharing the learner's weight buffers (no
+    /// copy): what an in-process [`crate::model::Policy`] acts with (`Policy::set_net`). The
+    /// online weights, or their Polyak average with `train.ema_tau > 0`.
     pub fn online_net(&self) -> CoMixNet {
-        self.online.valid()
+        match &self.ema {
+            Some(ema) => ema.clone(),
+            None => self.online.valid(),
+        }
     }
 
-    /// The online agent network's weights, loadable by `Policy::from_bytes`.
+    /// The acting agent network's weights ([`Self::online_net`]), loadable by
+    /// `Policy::from_bytes`: what checkpoints, `best/` and the weights broadcast carry.
     pub fn policy_bytes(&self) -> Result<Vec<u8>, Error> {
-        model::encode_net(&self.online)
+        model::encode_net(self.ema.as_ref().unwrap_or(&self.online))
     }
 
     /// One update on `batch` (SPEC §3). Steps:
@@ -367,6 +403,11 @@ impl Learner {
                         norm_of(q_coord.without_autodiff()),
                         // Σ pair_mask over chunks 0..k: the rates' denominator (also without comm).
                         coord_pairs(inp, present_now, k).sum(),
+                        // For the action gap: Q [n·R·A], then which (agent, row) counts [n·R].
+                        q.clone()
+                            .without_autodiff()
+                            .reshape([n * rows * d.n_actions]),
+                        valid_agent.clone().reshape([n * rows]),
                     ],
                     0,
                 ));
@@ -407,12 +448,16 @@ impl Learner {
             stats: s,
             n_step_len,
         } = grads;
-        let (g_c, norm_c, [coord_loss, listened, good]) = match coord {
+        let (g_c, norm_c, [coord_loss, listened, good, entropy]) = match coord {
             Some(cg) => (Some(cg.grads), cg.norm, cg.stats),
-            None => (None, 0.0, [0.0; 3]),
+            None => (None, 0.0, [0.0; 4]),
         };
         self.updates += 1;
         let pair_count = s[5];
+        let qa = n * rows * d.n_actions;
+        let (action_gap, action_gap_p5) =
+            action_gaps(&s[6..6 + qa], &s[6 + qa..6 + qa + n * rows], d.n_actions);
+        let measure = self.updates.is_multiple_of(self.train.log_every.max(1));
         let stats = |applied| UpdateStats {
             td_loss: s[0],
             coord_loss,
@@ -429,6 +474,13 @@ impl Learner {
             },
             q_self_norm: s[3],
             q_coord_norm: s[4],
+            action_gap,
+            action_gap_p5,
+            coord_entropy: if pair_count > 0.0 {
+                entropy / pair_count
+            } else {
+                0.0
+            },
             applied,
         };
         // A non-finite loss or gradient (an overflow, or NaN in the batch) would poison the
@@ -459,31 +511,47 @@ impl Learner {
             opt_c,
             ..
         } = self;
-        std::thread::scope(|scope| {
-            if let (Some(coord), Some(g)) = (online.coord.as_mut(), g_c) {
-                scope.spawn(move || step_module(opt_c, lr_c, coord, &g, 1.0, None));
-            }
+        let (d_q, d_m, d_c) = std::thread::scope(|scope| {
+            let coord_step = match (online.coord.as_mut(), g_c) {
+                (Some(coord), Some(g)) => Some(
+                    scope.spawn(move || step_module(opt_c, lr_c, coord, &g, 1.0, None, measure)),
+                ),
+                _ => None,
+            };
             let (s_q, s_m) = (clip_scale(norm_q, clip), clip_scale(norm_m, clip));
-            step_module(
+            let d_q = step_module(
                 opt_q,
                 lr_q,
                 &mut online.q,
                 &g_q,
                 s_q,
                 tau.map(|t| (&mut *target_q, t)),
+                measure,
             );
-            step_module(
+            let d_m = step_module(
                 opt_m,
                 lr_q,
                 mixer,
                 &g_m,
                 s_m,
                 tau.map(|t| (&mut *target_mixer, t)),
+                measure,
             );
+            let d_c = coord_step.and_then(|h| h.join().ok().flatten());
+            (d_q, d_m, d_c)
         });
+        if let (Some(d_q), Some(d_m)) = (d_q, d_m) {
+            self.step_norms = module_norms(&self.online, d_q, d_m, d_c);
+        }
         if tau.is_none() && self.updates.is_multiple_of(self.train.hard_target_every) {
             self.target_q = self.online.q.valid();
             self.target_mixer = self.mixer.valid();
+        }
+        // Polyak average of the acting weights: θ̄ ← (1 − τ)θ̄ + τθ.
+        if let Some(ema) = self.ema.as_mut() {
+            let mut avg = host_values(&*ema);
+            blend(&mut avg, &host_values(&self.online), self.train.ema_tau);
+            *ema = with_values(ema.clone(), avg);
         }
 
         Ok(stats(true))
@@ -521,7 +589,7 @@ impl Learner {
             return Ok(CoordGrads {
                 grads: Vec::new(),
                 norm: 0.0,
-                stats: [0.0; 3],
+                stats: [0.0; 4],
             });
         }; // [n, C·k, n]
         let rows_k = c * k;
@@ -536,6 +604,7 @@ impl Learner {
         // π_ik = softmax probability of the option chosen for pair (i, k).
         let p_listen = sigmoid(logits.clone().narrow(3, 1, 1) - logits.narrow(3, 0, 1))
             .reshape([n, rows_k, n]);
+        let p_listen_plain = p_listen.clone().without_autodiff();
         let pi = chosen.clone() * p_listen.clone()
             + (chosen.clone().neg() + 1.0) * (p_listen.neg() + 1.0);
         let weight = match self.train.coord_loss {
@@ -553,9 +622,13 @@ impl Learner {
             total / step_mask_k.sum().clamp_min(1.0)
         };
         let listened = (chosen * pair_mask.clone()).sum();
-        let good = (gain.lower_equal_elem(0.0).float() * pair_mask).sum();
+        let good = (gain.lower_equal_elem(0.0).float() * pair_mask.clone()).sum();
+        // Bernoulli entropy of each decision, −p ln p − (1 − p) ln(1 − p). // Σ over pairs
+        let p = p_listen_plain.clamp(1e-7, 1.0 - 1e-7);
+        let q = p.clone().neg() + 1.0;
+        let entropy = ((p.clone() * p.log() + q.clone() * q.log()).neg() * pair_mask).sum();
         let s = model::to_vec(Tensor::cat(
-            vec![loss.clone().without_autodiff(), listened, good],
+            vec![loss.clone().without_autodiff(), listened, good, entropy],
             0,
         ));
         let grads = host_grads(
@@ -566,7 +639,7 @@ impl Learner {
         Ok(CoordGrads {
             grads,
             norm,
-            stats: [s[0], s[1], s[2]],
+            stats: [s[0], s[1], s[2], s[3]],
         })
     }
 
@@ -739,20 +812,28 @@ impl Learner {
         );
         let dims = model::words_to_bytes(&self.dims.to_words());
         let meta = model::words_to_bytes(&[self.updates]);
+        let ema = match &self.ema {
+            Some(ema) => Some(ema.clone().into_record().into_bytes().map_err(err)?),
+            None => None,
+        };
+        let mut sections: Vec<(&str, &[u8])> = vec![
+            ("dims", &dims),
+            ("meta", &meta),
+            ("online", &online),
+            ("mixer", &mixer),
+            ("target_q", &target_q),
+            ("target_mixer", &target_mixer),
+            ("opt_q", &opt_q),
+            ("opt_mixer", &opt_m),
+            ("opt_c", &opt_c),
+        ];
+        if let Some(ema) = &ema {
+            sections.push(("ema", ema));
+        }
         Ok(model::encode_sections(
             STATE_MAGIC,
             STATE_VERSION,
-            &[
-                ("dims", &dims),
-                ("meta", &meta),
-                ("online", &online),
-                ("mixer", &mixer),
-                ("target_q", &target_q),
-                ("target_mixer", &target_mixer),
-                ("opt_q", &opt_q),
-                ("opt_mixer", &opt_m),
-                ("opt_c", &opt_c),
-            ],
+            &sections,
         ))
     }
 
@@ -801,6 +882,13 @@ impl Learner {
         let opt_q = opt(&self.opt_q, "opt_q", param_sizes(&online.q))?;
         let opt_m = opt(&self.opt_m, "opt_mixer", param_sizes(&mixer))?;
         let opt_c = opt(&self.opt_c, "opt_c", param_sizes(&online.coord))?;
+        // The Polyak average, when this learner keeps one (a state written without it cannot
+        // resume such a run exactly, so that is an error, not a silent restart of the average).
+        let ema = match &self.ema {
+            Some(fresh) => Some(load(fresh.clone(), part("ema")?, "ema")?),
+            None => None,
+        };
+        self.ema = ema;
         self.online = online;
         self.mixer = mixer;
         self.target_q = target_q;
@@ -854,12 +942,12 @@ struct OnlinePlain {
 }
 
 /// What the Coordinator's branch hands back: its gradients, their norm, and
-/// `[L_C, listened pairs, good pairs]`.
+/// `[L_C, listened pairs, good pairs, Σ decision entropy]`.
 struct CoordGrads {
     /// Host gradients in the Coordinator's traversal order (empty: no L_C).
     grads: Vec<Option<Vec<f32>>>,
     norm: f32,
-    stats: [f32; 3],
+    stats: [f32; 4],
 }
 
 /// Both branches' gradients and statistics, before any optimiser steps.
@@ -870,7 +958,8 @@ struct Grads {
     norm_q: f32,
     norm_m: f32,
     coord: Option<CoordGrads>,
-    /// `[TD loss, mean Q_tot, mean y, ‖Q_self‖, ‖Q − Q_self‖, alive pairs]`
+    /// `[TD loss, mean Q_tot, mean y, ‖Q_self‖, ‖Q − Q_self‖, alive pairs]`, then Q
+    /// `[n·R·A]` and the counted (agent, row) flags `[n·R]` for the action gap
     stats: Vec<f32>,
     n_step_len: f32,
 }
@@ -910,15 +999,30 @@ fn step_module<M: Module>(
     grads: &[Option<Vec<f32>>],
     scale: f32,
     target: Option<(&mut M, f32)>,
-) {
+    measure: bool,
+) -> Option<Vec<f64>> {
     let mut values = host_values(module);
+    let before = measure.then(|| values.clone());
     opt.step(lr, &mut values, grads, scale);
+    // ‖Δθ_k‖² per parameter tensor, when asked (every `log_every`-th update).
+    let moved = before.map(|b| {
+        b.iter()
+            .zip(&values)
+            .map(|(old, new)| {
+                old.iter()
+                    .zip(new)
+                    .map(|(a, b)| f64::from(b - a).powi(2))
+                    .sum()
+            })
+            .collect()
+    });
     if let Some((target, tau)) = target {
         let mut t = host_values(target);
         blend(&mut t, &values, tau);
         *target = with_values(target.clone(), t);
     }
     *module = with_values(module.clone(), values);
+    moved
 }
 
 /// A side pass that panicked (a bug: its inputs are the update's own, already checked).

@@ -26,10 +26,11 @@
 //! [`Learner::state_bytes`] / [`Learner::load_state`] hold everything for an exact resume.
 
 mod batch;
+mod diagnostics;
 mod learner;
 mod optim;
 
-pub use batch::Batch;
+pub use crate::replay::Batch;
 pub use learner::{Learner, UpdateStats};
 
 #[cfg(test)]

@@ -18,9 +18,9 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
 
-use crate::config::{Optimizer, TrainConfig};
+use crate::config::{Optimizer, TrainConfig, WeightDecayMode};
 
-/// ε = 1e-8 as PyTorch (burn's default is 1e-5).
+/// RMSprop's ε = 1e-8 as PyTorch (Adam's is `train.adam_eps`, by default the same).
 const EPSILON: f32 = 1e-8;
 /// Adam's β₁, β₂ (PyTorch and burn defaults).
 const BETAS: (f32, f32) = (0.9, 0.999);
@@ -50,6 +50,11 @@ struct Slot {
 pub(crate) struct HostOptimizer {
     rule: Rule,
     weight_decay: f32,
+    /// Weight decay applied to the weights directly (AdamW, Loshchilov & Hutter 2019):
+    /// θ ← θ − lr·λ·θ, outside the moments; `false` = L2 added to the gradient.
+    decoupled: bool,
+    /// Adam's ε.
+    eps: f32,
     slots: Vec<Slot>,
 }
 
@@ -62,15 +67,20 @@ pub(crate) fn q_optimizer(train: &TrainConfig) -> HostOptimizer {
             Optimizer::RmsProp => Rule::RmsProp,
         },
         weight_decay: train.weight_decay,
+        decoupled: train.weight_decay_mode == WeightDecayMode::Decoupled,
+        eps: train.adam_eps,
         slots: Vec::new(),
     }
 }
 
-/// The Coordinator's own Adam (thesis lr 8e-5; no weight decay, no clipping, as the release).
-pub(crate) fn coord_optimizer() -> HostOptimizer {
+/// The Coordinator's own Adam (thesis lr 8e-5; no weight decay, no clipping, as the release;
+/// ε = `train.adam_eps`).
+pub(crate) fn coord_optimizer(train: &TrainConfig) -> HostOptimizer {
     HostOptimizer {
         rule: Rule::Adam,
         weight_decay: 0.0,
+        decoupled: false,
+        eps: train.adam_eps,
         slots: Vec::new(),
     }
 }
@@ -88,7 +98,10 @@ impl HostOptimizer {
         if self.slots.len() < params.len() {
             self.slots.resize_with(params.len(), Slot::default);
         }
-        let wd = self.weight_decay;
+        let (wd, dwd) = match self.decoupled {
+            false => (self.weight_decay, 0.0),
+            true => (0.0, self.weight_decay),
+        };
         for ((p, g), slot) in params.iter_mut().zip(grads).zip(&mut self.slots) {
             let Some(g) = g else { continue };
             if slot.v.len() != p.len() {
@@ -107,10 +120,11 @@ impl HostOptimizer {
                         lr,
                         scale,
                         wd,
+                        dwd,
                         b1,
                         b2,
                         factor: bc2_sqrt / (1.0 - b1.powi(t)),
-                        eps: EPSILON * bc2_sqrt,
+                        eps: self.eps * bc2_sqrt,
                     };
                     adam_step(p, g, &mut slot.m, &mut slot.v, k);
                 }
@@ -119,6 +133,7 @@ impl HostOptimizer {
                         lr,
                         scale,
                         wd,
+                        dwd,
                         alpha: RMS_ALPHA,
                         eps: EPSILON,
                     };
@@ -233,6 +248,8 @@ struct AdamConsts {
     lr: f32,
     scale: f32,
     wd: f32,
+    /// Decoupled decay λ (0 = none; exact: θ − 0 = θ).
+    dwd: f32,
     b1: f32,
     b2: f32,
     /// √(1 − β₂ᵗ) / (1 − β₁ᵗ)
@@ -243,11 +260,14 @@ struct AdamConsts {
 
 multiversion! {
 /// Adam on one parameter (burn 0.22's order of operations): g ← s·g + λθ;
-/// m ← β₁m + (1 − β₁)g; v ← β₂v + (1 − β₂)g²; θ ← θ − lr · (f·m) / (√v + ε').
+/// m ← β₁m + (1 − β₁)g; v ← β₂v + (1 − β₂)g²; θ ← θ − lr · (f·m) / (√v + ε'); with
+/// decoupled decay first θ ← θ − lr·λ'·θ (AdamW).
 adam_step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: AdamConsts) -> () {
     let (c1, c2) = (1.0 - k.b1, 1.0 - k.b2);
+    let shrink = k.lr * k.dwd;
     for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
         let g = *p * k.wd + g * k.scale;
+        *p -= *p * shrink;
         *m = *m * k.b1 + g * c1;
         *v = *v * k.b2 + g * g * c2;
         *p -= (*m * k.factor) / (v.sqrt() + k.eps) * k.lr;
@@ -261,6 +281,7 @@ struct RmsConsts {
     lr: f32,
     scale: f32,
     wd: f32,
+    dwd: f32,
     alpha: f32,
     eps: f32,
 }
@@ -269,8 +290,10 @@ multiversion! {
 /// RMSprop without momentum: g ← s·g + λθ; v ← αv + (1 − α)g²; θ ← θ − lr · g / (√v + ε).
 rms_step(p: &mut [f32], g: &[f32], v: &mut [f32], k: RmsConsts) -> () {
     let c = 1.0 - k.alpha;
+    let shrink = k.lr * k.dwd;
     for ((p, &g), v) in p.iter_mut().zip(g).zip(v.iter_mut()) {
         let g = *p * k.wd + g * k.scale;
+        *p -= *p * shrink;
         *v = *v * k.alpha + g * g * c;
         *p -= g / (v.sqrt() + k.eps) * k.lr;
     }
@@ -485,7 +508,7 @@ mod tests {
         burn_ours_after_steps(burn_adam, q_optimizer(&train));
         burn_ours_after_steps(
             AdamConfig::new().with_epsilon(EPSILON).init(),
-            coord_optimizer(),
+            coord_optimizer(&TrainConfig::default()),
         );
     }
 
@@ -521,15 +544,62 @@ mod tests {
             .unwrap();
         assert_eq!(back, opt);
         // A fresh optimiser's state loads too.
-        let fresh = coord_optimizer();
+        let fresh = coord_optimizer(&TrainConfig::default());
         assert_eq!(fresh.restored(&fresh.to_bytes(), &sizes).unwrap(), fresh);
         let err = opt.restored(&bytes, &sizes[..3]).unwrap_err();
         assert!(err.contains("parameters"), "{err}");
         assert!(opt.restored(&bytes[..bytes.len() - 1], &sizes).is_err());
-        assert!(coord_optimizer().restored(&bytes, &sizes).is_err()); // other weight decay
+        assert!(
+            coord_optimizer(&TrainConfig::default())
+                .restored(&bytes, &sizes)
+                .is_err()
+        ); // other weight decay
         let mut wrong = sizes.clone();
         wrong[0] += 1;
         assert!(opt.restored(&bytes, &wrong).unwrap_err().contains("length"));
+    }
+
+    #[test]
+    fn decoupled_decay_shrinks_the_weights_outside_the_moments() {
+        let train = TrainConfig {
+            optimizer: Optimizer::Adam,
+            weight_decay: 0.1,
+            weight_decay_mode: WeightDecayMode::Decoupled,
+            ..TrainConfig::default()
+        };
+        let mut opt = q_optimizer(&train);
+        // A zero gradient: Adam's moments stay 0, so only the decay moves θ: θ(1 − lr·λ).
+        let mut p = vec![vec![2.0f32, -4.0]];
+        opt.step(0.5, &mut p, &[Some(vec![0.0, 0.0])], 1.0);
+        assert_eq!(p[0], vec![2.0 * 0.95, -4.0 * 0.95]);
+        // Coupled (L2) decay with the same zero gradient takes a full Adam step of lr instead.
+        let mut l2 = q_optimizer(&TrainConfig {
+            weight_decay_mode: WeightDecayMode::L2,
+            ..train
+        });
+        let mut p = vec![vec![2.0f32, -4.0]];
+        l2.step(0.5, &mut p, &[Some(vec![0.0, 0.0])], 1.0);
+        assert!(
+            (p[0][0] - 1.5).abs() < 1e-5 && (p[0][1] + 3.5).abs() < 1e-5,
+            "{p:?}"
+        );
+    }
+
+    #[test]
+    fn adams_epsilon_damps_noise_sized_gradients() {
+        let step = |eps: f32| {
+            let mut opt = q_optimizer(&TrainConfig {
+                weight_decay: 0.0,
+                adam_eps: eps,
+                ..TrainConfig::default()
+            });
+            let mut p = vec![vec![0.0f32]];
+            opt.step(1.0, &mut p, &[Some(vec![1e-6])], 1.0);
+            -p[0][0]
+        };
+        // ε = 1e-8: a gradient of 1e-6 still moves θ by ≈ lr; ε = 1e-4: by ≈ lr / 101.
+        assert!((step(1e-8) - 1.0).abs() < 0.02, "{}", step(1e-8));
+        assert!((step(1e-4) - 1.0 / 101.0).abs() < 1e-3, "{}", step(1e-4));
     }
 
     #[test]

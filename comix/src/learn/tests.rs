@@ -62,6 +62,7 @@ fn acted_batch(cfg: &Config, info: &EnvInfo, b: usize, c: usize, seed: u64) -> B
         valid: vec![1.0; b * c],
         messages: Vec::new(),
         listen: Vec::new(),
+        heard: Vec::new(),
         hidden0: Vec::new(),
     };
     let present: Vec<bool> = (0..n * n).map(|k| k / n != k % n).collect();
@@ -96,6 +97,9 @@ fn acted_batch(cfg: &Config, info: &EnvInfo, b: usize, c: usize, seed: u64) -> B
                 batch
                     .listen
                     .extend(acted.listen().iter().map(|&l| f32::from(u8::from(l))));
+                batch
+                    .heard
+                    .extend(present.iter().map(|&h| f32::from(u8::from(h))));
             }
         }
     }
@@ -538,6 +542,7 @@ fn first_chunks(batch: &Batch, k: usize) -> Batch {
         valid: head(&batch.valid, b, k),
         messages: head(&batch.messages, b, k),
         listen: head(&batch.listen, b, k),
+        heard: head(&batch.heard, b, k),
         hidden0: head(&batch.hidden0, b, k),
     }
 }
@@ -754,4 +759,103 @@ fn a_non_finite_loss_skips_the_step_and_leaves_every_weight_as_it_was() {
     // (Weight bytes of two learners differ in their parameter ids; the statistics of one more
     // update compare the weights and Adam states the first good step left.)
     assert_eq!(a.update(&good).unwrap(), b.update(&good).unwrap());
+}
+
+#[test]
+fn a_lost_intent_is_not_replayed_as_heard() {
+    let cfg = config(true, Combine::Additive);
+    let learner = Learner::new(&cfg, &info(3));
+    let (n, b, c) = (3, 2, 2);
+    let mut batch = acted_batch(&cfg, &info(3), b, c, 9);
+    // Chunk 1, step 0: receiver 2 did not get sender 0's intent in time.
+    let s = c; // chunk 1, t = 0 in [B, C] order
+    batch.heard[s * n * n + 2 * n] = 0.0;
+    let inp = Inputs::new(&batch, &learner.dims(), 0, true, &default_device()).unwrap();
+    // present [n, (C+1)·B, n], row t·B + chunk.
+    let present: Vec<f32> = inp.present.into_data().try_into_vec().unwrap();
+    let rows1 = (c + 1) * b;
+    let at = |i: usize, r: usize, j: usize| present[(i * rows1 + r) * n + j];
+    assert_eq!(at(2, 1, 0), 0.0, "the lost intent is absent");
+    assert_eq!(at(2, 1, 1), 1.0, "the other peer was heard");
+    assert_eq!(at(1, 1, 0), 1.0, "another receiver heard sender 0");
+    assert_eq!(at(2, 0, 0), 1.0, "chunk 0 heard everyone");
+    assert_eq!(at(2, c * b + 1, 0), 1.0, "step C: every alive peer");
+    // The update runs with it, and its diagnostics are finite.
+    let mut learner = learner;
+    let stats = learner.update(&batch).unwrap();
+    assert!(stats.applied);
+    assert!(stats.action_gap >= stats.action_gap_p5 && stats.action_gap_p5 >= 0.0);
+    assert!(stats.coord_entropy > 0.0 && stats.coord_entropy <= std::f32::consts::LN_2 + 1e-5);
+}
+
+#[test]
+fn module_norms_cover_every_module_and_steps_are_measured_on_log_updates() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.log_every = 2;
+    let mut learner = Learner::new(&cfg, &info(3));
+    let names: Vec<&str> = learner.weight_norms().iter().map(|(m, _)| *m).collect();
+    assert_eq!(
+        names,
+        [
+            "fe", "gru", "q_self", "intents", "combine", "coord", "mixer"
+        ]
+    );
+    assert!(learner.weight_norms().iter().all(|(_, v)| *v > 0.0));
+    let batch = acted_batch(&cfg, &info(3), 4, 2, 3);
+    learner.update(&batch).unwrap();
+    assert!(
+        learner.step_norms().is_empty(),
+        "update 1 is not a log update"
+    );
+    learner.update(&batch).unwrap();
+    let steps = learner.step_norms();
+    assert_eq!(steps.len(), 7);
+    assert!(
+        steps.iter().any(|(m, v)| *m == "fe" && *v > 0.0),
+        "the feature extractor moved: {steps:?}"
+    );
+    // Without comm: no intents, combine or Coordinator parameters.
+    let learner = Learner::new(&config(false, Combine::Additive), &info(3));
+    let norms = learner.weight_norms();
+    assert_eq!(norms.len(), 6);
+    assert_eq!(norms[3], ("intents", 0.0));
+}
+
+#[test]
+fn the_polyak_average_is_what_acts_and_what_resumes() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.ema_tau = 0.25;
+    let batch = acted_batch(&cfg, &info(3), 4, 2, 21);
+    let mut learner = Learner::new(&cfg, &info(3));
+    let before = crate::learn::optim::host_values(&learner.online_net()).concat();
+    learner.update(&batch).unwrap();
+    let online = crate::learn::optim::host_values(&learner.online().valid()).concat();
+    let acting = crate::learn::optim::host_values(&learner.online_net()).concat();
+    assert_ne!(online, before, "the online weights moved");
+    for ((b, o), a) in before.iter().zip(&online).zip(&acting) {
+        assert!(
+            (a - (0.75 * b + 0.25 * o)).abs() < 1e-6,
+            "θ̄ = 0.75 θ̄₀ + 0.25 θ"
+        );
+    }
+    // The published weights are the average too.
+    let policy =
+        Policy::from_bytes(&cfg.agent, &info(3), &learner.policy_bytes().unwrap()).unwrap();
+    assert_eq!(
+        crate::learn::optim::host_values(policy.net()).concat(),
+        acting
+    );
+    // An exact resume restores the average; a state without one cannot resume an EMA run.
+    let state = learner.state_bytes().unwrap();
+    let mut resumed = Learner::new(&cfg, &info(3));
+    resumed.load_state(&state).unwrap();
+    assert_eq!(
+        crate::learn::optim::host_values(&resumed.online_net()).concat(),
+        acting
+    );
+    let plain = Learner::new(&config(true, Combine::Additive), &info(3));
+    let err = Learner::new(&cfg, &info(3))
+        .load_state(&plain.state_bytes().unwrap())
+        .unwrap_err();
+    assert!(err.to_string().contains("ema"), "{err}");
 }

@@ -7,6 +7,7 @@ mod config;
 mod env;
 mod plot;
 mod probe;
+mod summarize;
 mod train;
 
 use crate::cli::{Cli, Command};
@@ -22,5 +23,6 @@ pub(crate) fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Plot(a) => plot::run(a),
         Command::Bench(c) => bench::run(c),
         Command::Probe(a) => probe::run(a),
+        Command::Summarize(a) => summarize::run(a),
     }
 }

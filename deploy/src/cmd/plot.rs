@@ -7,6 +7,7 @@ use anyhow::Context;
 use plotters::prelude::*;
 
 use crate::cli::{PlotArgs, XAxis};
+use learner::summarize::group_name;
 
 /// One curve: (x, y) points sorted by x.
 type Series = Vec<(f64, f64)>;
@@ -34,23 +35,6 @@ fn read_series(run: &Path, metric: &str, x: XAxis, smooth: usize) -> anyhow::Res
         }
     }
     Ok(pts)
-}
-
-/// Strip a trailing seed marker so runs of one config share a group name.
-fn group_name(run: &Path) -> String {
-    let name = run
-        .file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    for sep in ["-seed", "_seed", "-s", "_s"] {
-        if let Some(pos) = name.rfind(sep) {
-            let tail = &name[pos + sep.len()..];
-            if !tail.is_empty() && tail.chars().all(|c| c.is_ascii_digit()) {
-                return name[..pos].to_string();
-            }
-        }
-    }
-    name
 }
 
 /// Mean and min/max across runs, on the union of x values (each run's last value carried).

@@ -6,11 +6,13 @@
 //! the observation it ended on. Each chunk stores what acting used — messages, masks — and the
 //! recurrent state at its start (R2D2 stored state), so the learner can replay it faithfully.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 
 use rand::Rng;
 
-use crate::learn::Batch;
+mod batch;
+
+pub use batch::Batch;
 
 /// One replayed sequence of `len` steps of one environment instance, all agents.
 #[derive(Clone, Debug, PartialEq)]
@@ -201,13 +203,65 @@ impl Chunk {
 }
 
 /// Ring buffer of chunks bounded by the number of environment steps they hold.
+///
+/// Besides the chunks it keeps what the buffer is made of ([`Composition`]): each chunk is
+/// tagged, once its episode has ended, with how it ended (a true terminal or the time limit),
+/// and the first chunk of each episode with a hash of the episode's start observation. The
+/// producer names the stream a chunk comes from ([`Replay::push_from`]: an env slot of the
+/// local trainer, an actor's env row and epoch), since chunks of many episodes interleave.
 #[derive(Debug)]
 pub struct Replay {
     capacity_steps: usize,
     steps: usize,
     chunks: VecDeque<Chunk>,
+    /// Per chunk, aligned with `chunks`.
+    meta: VecDeque<ChunkMeta>,
+    /// Serial number of `chunks[0]` (serials count every chunk ever inserted).
+    front_serial: u64,
+    /// Per stream: the serial of its open episode's first chunk still to be tagged.
+    open: HashMap<u64, u64>,
+    /// Held env steps by how their episode ended.
+    ended_steps: [usize; 3],
+    /// Start-observation hash → episodes held that started there.
+    starts: HashMap<u64, usize>,
     /// Total env steps ever inserted.
     inserted: u64,
+}
+
+/// How the episode a chunk belongs to ended (as far as the replay knows).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Ending {
+    /// Not yet: the episode is still running (its later chunks have not arrived).
+    Open = 0,
+    /// A true terminal (Switch: every agent home; Predator-Prey: every prey captured).
+    Terminated = 1,
+    /// The time limit (Switch: a failed episode).
+    Truncated = 2,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct ChunkMeta {
+    stream: u64,
+    ending: Ending,
+    /// Hash of the episode's start observation, on the episode's first chunk.
+    start: Option<u64>,
+}
+
+/// What the replay holds: shares of its env steps by how their episode ended, and how many
+/// distinct start scenarios its episodes began from (a replay collapsing onto one behaviour
+/// shows here before the greedy return drops).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Composition {
+    /// Share of held steps from episodes that hit the time limit.
+    pub truncated: f64,
+    /// Share of held steps from episodes that ended in a true terminal.
+    pub terminated: f64,
+    /// Share of held steps from episodes still running.
+    pub open: f64,
+    /// Distinct start observations among the episodes whose first chunk is held.
+    pub distinct_starts: usize,
+    /// Episodes whose first chunk is held.
+    pub episodes: usize,
 }
 
 impl Replay {
@@ -216,6 +270,11 @@ impl Replay {
             capacity_steps,
             steps: 0,
             chunks: VecDeque::new(),
+            meta: VecDeque::new(),
+            front_serial: 0,
+            open: HashMap::new(),
+            ended_steps: [0; 3],
+            starts: HashMap::new(),
             inserted: 0,
         }
     }
@@ -233,16 +292,91 @@ impl Replay {
         self.inserted
     }
 
-    /// Insert a chunk, evicting the oldest ones beyond capacity.
+    /// Insert a chunk of stream 0 ([`Self::push_from`] for producers with several streams).
     pub fn push(&mut self, chunk: Chunk) {
+        self.push_from(0, chunk);
+    }
+
+    /// Insert a chunk that `stream` produced (chunks of one stream arrive in order and never
+    /// span two episodes), evicting the oldest ones beyond capacity.
+    pub fn push_from(&mut self, stream: u64, chunk: Chunk) {
+        let serial = self.front_serial + self.chunks.len() as u64;
+        let first = !self.open.contains_key(&stream);
+        let start = first.then(|| hash_floats(&chunk.obs[..chunk.n_agents * chunk.obs_dim]));
+        if let Some(h) = start {
+            *self.starts.entry(h).or_insert(0) += 1;
+            self.open.insert(stream, serial);
+        }
+        let ending = match (chunk.terminated.last(), chunk.truncated.last()) {
+            (Some(1), _) => Ending::Terminated,
+            (_, Some(1)) => Ending::Truncated,
+            _ => Ending::Open,
+        };
         self.steps += chunk.len;
+        self.ended_steps[Ending::Open as usize] += chunk.len;
         self.inserted += chunk.len as u64;
         self.chunks.push_back(chunk);
+        self.meta.push_back(ChunkMeta {
+            stream,
+            ending: Ending::Open,
+            start,
+        });
+        if ending != Ending::Open {
+            self.close_episode(stream, ending);
+        }
         while self.steps > self.capacity_steps {
-            match self.chunks.pop_front() {
-                Some(old) => self.steps -= old.len,
-                None => break,
+            if !self.evict_front() {
+                break;
             }
+        }
+    }
+
+    /// Tag every held chunk of `stream`'s open episode with how it ended.
+    fn close_episode(&mut self, stream: u64, ending: Ending) {
+        let Some(first) = self.open.remove(&stream) else {
+            return;
+        };
+        let from = first.saturating_sub(self.front_serial) as usize;
+        for k in from..self.chunks.len() {
+            let m = &mut self.meta[k];
+            if m.stream == stream && m.ending == Ending::Open {
+                m.ending = ending;
+                let len = self.chunks[k].len;
+                self.ended_steps[Ending::Open as usize] -= len;
+                self.ended_steps[ending as usize] += len;
+            }
+        }
+    }
+
+    fn evict_front(&mut self) -> bool {
+        let (Some(old), Some(m)) = (self.chunks.pop_front(), self.meta.pop_front()) else {
+            return false;
+        };
+        self.front_serial += 1;
+        self.steps -= old.len;
+        self.ended_steps[m.ending as usize] -= old.len;
+        if let Some(h) = m.start
+            && let Some(count) = self.starts.get_mut(&h)
+        {
+            *count -= 1;
+            if *count == 0 {
+                self.starts.remove(&h);
+            }
+        }
+        true
+    }
+
+    /// What the buffer holds now (uniform chunk sampling replays it in these proportions,
+    /// weighted by chunk length).
+    pub fn composition(&self) -> Composition {
+        let total = self.steps.max(1) as f64;
+        let share = |e: Ending| self.ended_steps[e as usize] as f64 / total;
+        Composition {
+            truncated: share(Ending::Truncated),
+            terminated: share(Ending::Terminated),
+            open: share(Ending::Open),
+            distinct_starts: self.starts.len(),
+            episodes: self.starts.values().sum(),
         }
     }
 
@@ -263,6 +397,13 @@ impl Replay {
     }
 }
 
+/// FNV-1a over the floats' bits: the identity of a start observation.
+fn hash_floats(v: &[f32]) -> u64 {
+    v.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
+        (h ^ u64::from(x.to_bits())).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
+
 /// Lay chunks out as a [`Batch`] of `c` steps each: chunks shorter than `c` are padded with
 /// `valid = 0` steps (zeros; their next observation repeats the last one).
 pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usize) -> Batch {
@@ -281,6 +422,7 @@ pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usiz
             valid: vec![0.0; b * c],
             messages: vec![0.0; b * c * n * p],
             listen: vec![0.0; b * c * n * n],
+            heard: vec![0.0; b * c * n * n],
             hidden0: vec![0.0; b * n * h],
         });
         let len = ch.len.min(c);
@@ -309,6 +451,7 @@ pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usiz
                 .copy_from_slice(&ch.messages[t * n * p..(t + 1) * n * p]);
             for k in 0..n * n {
                 bt.listen[s * n * n + k] = ch.listen[t * n * n + k] as f32;
+                bt.heard[s * n * n + k] = ch.heard[t * n * n + k] as f32;
             }
         }
         bt.hidden0[row * n * h..(row + 1) * n * h].copy_from_slice(&ch.hidden);
@@ -326,6 +469,7 @@ pub fn make_batch<'a>(chunks: impl Iterator<Item = &'a Chunk>, b: usize, c: usiz
         valid: Vec::new(),
         messages: Vec::new(),
         listen: Vec::new(),
+        heard: Vec::new(),
         hidden0: Vec::new(),
     })
 }
@@ -449,6 +593,49 @@ mod tests {
         let batch = replay.sample(2, 2, &mut rng).unwrap();
         assert_eq!(batch.b, 2);
         assert_eq!(batch.actions.len(), 2 * 2 * N);
+    }
+
+    #[test]
+    fn composition_tags_each_episode_by_its_ending_and_counts_start_scenarios() {
+        // Two streams interleaved: stream 1's episode hits the time limit, stream 2's ends
+        // in a terminal, stream 3's is still running.
+        let mut a = ChunkBuilder::new(2, N, D, P, H, true);
+        let mut b = ChunkBuilder::new(2, N, D, P, H, true);
+        let mut o = ChunkBuilder::new(2, N, D, P, H, true);
+        let mut replay = Replay::new(100);
+        let c = push(&mut a, 0, None);
+        assert!(c.is_none());
+        replay.push_from(1, push(&mut a, 1, None).unwrap()); // [0, 1]
+        push(&mut b, 0, None);
+        replay.push_from(2, push(&mut b, 1, Some(true)).unwrap()); // [0, 1] terminal
+        replay.push_from(1, push(&mut a, 2, Some(false)).unwrap()); // [2] truncated
+        push(&mut o, 7, None);
+        replay.push_from(3, push(&mut o, 8, None).unwrap()); // [7, 8] open
+        let comp = replay.composition();
+        assert_eq!(replay.steps(), 7);
+        assert!((comp.truncated - 3.0 / 7.0).abs() < 1e-12, "{comp:?}");
+        assert!((comp.terminated - 2.0 / 7.0).abs() < 1e-12);
+        assert!((comp.open - 2.0 / 7.0).abs() < 1e-12);
+        // Streams 1 and 2 started from the same observation (t = 0), stream 3 from t = 7.
+        assert_eq!((comp.episodes, comp.distinct_starts), (3, 2));
+        // Eviction forgets the evicted chunks' steps and starts.
+        let mut small = Replay::new(3);
+        small.push_from(1, replay.chunks[0].clone());
+        small.push_from(1, replay.chunks[2].clone()); // closes stream 1's episode: truncated
+        small.push_from(3, replay.chunks[3].clone()); // evicts the first chunk
+        let comp = small.composition();
+        assert_eq!(small.steps(), 3);
+        assert!((comp.truncated - 1.0 / 3.0).abs() < 1e-12, "{comp:?}");
+        assert_eq!((comp.episodes, comp.distinct_starts), (1, 1));
+    }
+
+    #[test]
+    fn batches_carry_who_heard_whom() {
+        let mut b = ChunkBuilder::new(1, N, D, P, H, true);
+        let c = push(&mut b, 0, None).unwrap();
+        let batch = make_batch(std::iter::once(&c), 1, 2);
+        assert_eq!(batch.heard[..4], [1.0, 0.0, 1.0, 1.0]);
+        assert_eq!(batch.heard[4..], [0.0; 4], "padding heard nothing");
     }
 
     #[test]

@@ -1,0 +1,280 @@
+//! The seeds table (`comix summarize`): each run's **final** policy and its `best/` policy
+//! re-evaluated on the same env seed, apart from training's, the env steps and wall time at
+//! which its periodic evaluations first met a target, and the lowest evaluation after that;
+//! runs of one config (names that differ only by a seed suffix) grouped with the mean and a
+//! 95 % confidence interval over seeds. `docs/results.md`'s tables come from it.
+
+use std::path::{Path, PathBuf};
+
+use comix::config::Config;
+use comix::env::{RolloutOptions, rollout_random};
+use comix::model::Policy;
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::Error;
+use crate::checkpoint::load_policy;
+use crate::core::BEST_DIR;
+use crate::eval::{EvalSummary, evaluate};
+use crate::metrics::read_records;
+
+/// When an evaluation counts as at the target (SPEC §5 for Switch: return ≥ 36 and every
+/// agent home in ≥ 95 % of the episodes).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Target {
+    pub team_return: f64,
+    /// Share of episodes with every agent home (Switch; ignored where the env has none).
+    pub success: f64,
+}
+
+impl Default for Target {
+    fn default() -> Self {
+        Self {
+            team_return: 36.0,
+            success: 0.95,
+        }
+    }
+}
+
+impl Target {
+    fn met(&self, team_return: f64, success: Option<f64>) -> bool {
+        team_return >= self.team_return && success.is_none_or(|s| s >= self.success)
+    }
+}
+
+/// How to evaluate.
+#[derive(Clone, Copy, Debug)]
+pub struct SummarizeOptions {
+    pub episodes: usize,
+    /// Env seed of every re-evaluation (the same for all runs: a paired comparison).
+    pub seed: u64,
+    pub target: Target,
+}
+
+/// One run.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    pub dir: PathBuf,
+    /// The run's name without its seed suffix.
+    pub group: String,
+    pub seed: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    /// The budget was spent (a run stopped early is marked).
+    pub finished: bool,
+    /// The final policy (`policy.bin`), re-evaluated.
+    pub final_eval: EvalSummary,
+    pub final_met: bool,
+    /// The best-evaluated policy (`best/`), re-evaluated; `None` if the run has none.
+    pub best_eval: Option<EvalSummary>,
+    /// Env steps and wall seconds of the first periodic evaluation at the target.
+    pub first_met: Option<(u64, f64)>,
+    /// The lowest periodic evaluation return after the first at the target.
+    pub min_after_met: Option<f64>,
+    /// Periodic evaluations made.
+    pub evaluations: usize,
+}
+
+/// Runs of one config.
+#[derive(Clone, Debug, Serialize)]
+pub struct GroupReport {
+    pub group: String,
+    pub runs: Vec<RunReport>,
+    /// Uniform-random team return (and all-home share) on the same episodes' env.
+    pub random: (f64, Option<f64>),
+    /// Mean and 95 % CI half-width over seeds.
+    pub final_return: (f64, f64),
+    pub final_success: Option<(f64, f64)>,
+    pub best_return: Option<(f64, f64)>,
+    pub final_met: usize,
+    pub ever_met: usize,
+}
+
+/// Strip a trailing seed marker (`-s3`, `_s3`, `-seed3`, `_seed3`) so runs of one config
+/// share a group name.
+pub fn group_name(run: &Path) -> String {
+    let name = run
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    for sep in ["-seed", "_seed", "-s", "_s"] {
+        if let Some(pos) = name.rfind(sep) {
+            let tail = &name[pos + sep.len()..];
+            if !tail.is_empty() && tail.chars().all(|c| c.is_ascii_digit()) {
+                return name[..pos].to_string();
+            }
+        }
+    }
+    name
+}
+
+/// Re-evaluate one run's final and best policies and read its evaluation history.
+pub fn summarize_run(dir: &Path, opts: &SummarizeOptions) -> Result<RunReport, Error> {
+    let cfg_path = dir.join("config.toml");
+    let text =
+        std::fs::read_to_string(&cfg_path).map_err(|e| Error::io("reading", &cfg_path, e))?;
+    let cfg = Config::from_toml_str(&text, &cfg_path, &[])?;
+    let info = cfg.env.info();
+    let eval_dir = |d: &Path| -> Result<EvalSummary, Error> {
+        let policy = Policy::from_bytes(&cfg.agent, &info, &load_policy(d)?)?;
+        evaluate(&cfg, &policy, opts.episodes, opts.seed, None)
+    };
+    let final_eval = eval_dir(dir)?;
+    let best_dir = dir.join(BEST_DIR);
+    let best_eval = if best_dir.join(crate::checkpoint::POLICY_FILE).exists() {
+        Some(eval_dir(&best_dir)?)
+    } else {
+        None
+    };
+    let (records, _) = read_records(&dir.join("metrics.jsonl"))?;
+    let num = |r: &serde_json::Map<String, Value>, k: &str| r.get(k).and_then(Value::as_f64);
+    let (mut first_met, mut min_after, mut evaluations) = (None, None::<f64>, 0);
+    let (mut env_steps, mut wall_s) = (0u64, 0.0f64);
+    for r in &records {
+        env_steps = env_steps.max(num(r, "env_steps").unwrap_or(0.0) as u64);
+        wall_s = wall_s.max(num(r, "wall_s").unwrap_or(0.0));
+        if r.get("kind").and_then(Value::as_str) != Some("eval") {
+            continue;
+        }
+        let Some(ret) = num(r, "eval/team_return") else {
+            continue;
+        };
+        evaluations += 1;
+        if first_met.is_some() {
+            min_after = Some(min_after.map_or(ret, |m| m.min(ret)));
+        } else if opts.target.met(ret, num(r, "eval/success_rate")) {
+            first_met = Some((
+                num(r, "env_steps").unwrap_or(0.0) as u64,
+                num(r, "wall_s").unwrap_or(0.0),
+            ));
+        }
+    }
+    Ok(RunReport {
+        dir: dir.to_path_buf(),
+        group: group_name(dir),
+        seed: cfg.seed,
+        finished: env_steps >= cfg.train.env_steps,
+        env_steps,
+        wall_s,
+        final_met: opts
+            .target
+            .met(final_eval.mean_team_return, final_eval.success_rate),
+        final_eval,
+        best_eval,
+        first_met,
+        min_after_met: min_after,
+        evaluations,
+    })
+}
+
+/// Group reports by [`group_name`] (in first-seen order), with the random floor of each
+/// group's env on `opts.episodes` episodes of `opts.seed`.
+pub fn group_runs(
+    reports: Vec<RunReport>,
+    opts: &SummarizeOptions,
+) -> Result<Vec<GroupReport>, Error> {
+    let mut groups: Vec<(String, Vec<RunReport>)> = Vec::new();
+    for r in reports {
+        match groups.iter_mut().find(|(g, _)| *g == r.group) {
+            Some((_, runs)) => runs.push(r),
+            None => groups.push((r.group.clone(), vec![r])),
+        }
+    }
+    groups
+        .into_iter()
+        .map(|(group, runs)| {
+            let cfg_path = runs[0].dir.join("config.toml");
+            let text = std::fs::read_to_string(&cfg_path)
+                .map_err(|e| Error::io("reading", &cfg_path, e))?;
+            let cfg = Config::from_toml_str(&text, &cfg_path, &[])?;
+            let random = rollout_random(
+                &cfg.env,
+                &RolloutOptions {
+                    episodes: opts.episodes.max(100),
+                    seed: opts.seed,
+                },
+                None,
+                None,
+            )
+            .map_err(|e| Error::io("random rollout", &cfg_path, e))?;
+            let finals: Vec<f64> = runs.iter().map(|r| r.final_eval.mean_team_return).collect();
+            let success: Option<Vec<f64>> =
+                runs.iter().map(|r| r.final_eval.success_rate).collect();
+            let best: Option<Vec<f64>> = runs
+                .iter()
+                .map(|r| r.best_eval.as_ref().map(|e| e.mean_team_return))
+                .collect();
+            Ok(GroupReport {
+                random: (random.mean_team_return, random.success_rate),
+                final_return: mean_ci95(&finals),
+                final_success: success.map(|s| mean_ci95(&s)),
+                best_return: best.map(|b| mean_ci95(&b)),
+                final_met: runs.iter().filter(|r| r.final_met).count(),
+                ever_met: runs.iter().filter(|r| r.first_met.is_some()).count(),
+                group,
+                runs,
+            })
+        })
+        .collect()
+}
+
+/// Mean and the half-width of its 95 % confidence interval (Student's t over the values;
+/// 0 for a single value).
+pub fn mean_ci95(values: &[f64]) -> (f64, f64) {
+    let n = values.len();
+    if n == 0 {
+        return (f64::NAN, 0.0);
+    }
+    let mean = values.iter().sum::<f64>() / n as f64;
+    if n == 1 {
+        return (mean, 0.0);
+    }
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    (mean, student_t975(n - 1) * (var / n as f64).sqrt())
+}
+
+/// The 97.5 % quantile of Student's t with `df` degrees of freedom.
+fn student_t975(df: usize) -> f64 {
+    const TABLE: [f64; 10] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=10 => TABLE[df - 1],
+        11..=20 => 2.086 + (20 - df) as f64 * (2.228 - 2.086) / 10.0,
+        21..=30 => 2.042 + (30 - df) as f64 * (2.086 - 2.042) / 10.0,
+        _ => 1.96,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seed_suffixes_group_runs() {
+        assert_eq!(group_name(Path::new("runs/switch_seed12")), "switch");
+        assert_eq!(group_name(Path::new("runs/smoke_wd0_s3")), "smoke_wd0");
+        assert_eq!(group_name(Path::new("runs/pp-4-s1")), "pp-4");
+        assert_eq!(group_name(Path::new("runs/plain")), "plain");
+        assert_eq!(group_name(Path::new("runs/a_s")), "a_s");
+    }
+
+    #[test]
+    fn confidence_interval_uses_students_t() {
+        let (m, h) = mean_ci95(&[1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(m, 3.0);
+        // s = √2.5, t(4) = 2.776: 2.776 · √2.5 / √5.
+        assert!((h - 2.776 * (2.5f64 / 5.0).sqrt()).abs() < 1e-12);
+        assert_eq!(mean_ci95(&[7.0]), (7.0, 0.0));
+    }
+
+    #[test]
+    fn target_needs_both_return_and_success_where_there_is_success() {
+        let t = Target::default();
+        assert!(t.met(36.0, Some(0.95)));
+        assert!(!t.met(36.0, Some(0.94)));
+        assert!(!t.met(35.9, Some(1.0)));
+        assert!(t.met(40.0, None), "no success measure: the return alone");
+    }
+}
