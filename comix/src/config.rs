@@ -205,6 +205,10 @@ pub struct TrainConfig {
     /// bootstrapping from it reads a value no transition ever trains (measured in
     /// docs/results.md: Q stays inflated while the greedy return is 0).
     pub bootstrap_truncation: bool,
+    /// α of advantage learning (Bellemare et al. 2016): the TD target subtracts
+    /// α (Q'_tot(s_t, a*) − Q'_tot(s_t, a_t)), which widens every non-greedy action's gap by
+    /// 1/(1 − α) and keeps the greedy policy. 0 = off (the thesis).
+    pub advantage_alpha: f32,
     pub loss: TdLoss,
     pub huber_delta: f32,
     /// Weight of the TD loss; per-step weight is `lambda_q / chunk_len` (release 10, thesis 1).
@@ -281,6 +285,7 @@ impl Default for TrainConfig {
             n_step_cut: false,
             double_q: true,
             bootstrap_truncation: true,
+            advantage_alpha: 0.0,
             loss: TdLoss::L1,
             huber_delta: 1.0,
             lambda_q: 1.0,
@@ -599,6 +604,13 @@ impl Config {
         check(
             t.weight_decay >= 0.0,
             format!("train.weight_decay: must be ≥ 0, got {}", t.weight_decay),
+        );
+        check(
+            (0.0..1.0).contains(&t.advantage_alpha),
+            format!(
+                "train.advantage_alpha: must be in [0, 1), got {}",
+                t.advantage_alpha
+            ),
         );
         check(
             (0.0..=1.0).contains(&t.ema_tau),

@@ -1,13 +1,12 @@
-//! Learning smoke test (issue 3): the single-process trainer on `configs/smoke.toml` (2-agent
-//! Switch, horizon 100, full CoMix) must produce a policy whose greedy team return is far above
-//! the uniform random policy's.
+//! Learning smoke test (issue 3, judged as issue 26 asks): the single-process trainer on
+//! `configs/smoke.toml` (2-agent Switch, horizon 100, full CoMix) must end with a **final**
+//! policy whose greedy team return is far above the uniform random policy's and that brings
+//! both agents home in most episodes.
 //!
-//! The policy judged is the run's best-evaluated one (`runs/<name>/best/`), re-evaluated here on
-//! 100 episodes of env seeds that neither training nor the run's evaluations used. The final
-//! policy is not a stable measure on this config: the greedy return oscillates between
-//! evaluations late in the run, and which side the last one lands on changes with the float
-//! rounding of the CPU's gemm kernels (measured: 17.7 / 100 % home on an AVX-512 machine,
-//! 8.4 / 24 % on an AVX2 one, whose best evaluation was 18.7 / 100 %).
+//! The policy judged is the run's last one (what a user gets), re-evaluated here on 100
+//! episodes of env seeds that neither training nor the run's evaluations used; the
+//! best-evaluated policy (`best/`) is printed beside it, not judged. The preset's settings that
+//! make the final policy hold are recorded in docs/results.md ("Learning that holds").
 
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -47,18 +46,24 @@ fn comix_learns_two_agent_switch() {
     .unwrap();
     let last = summary.final_eval.expect("final evaluation");
 
-    // The best-evaluated policy, on fresh episodes.
-    let best_dir = dir.path().join("smoke").join(learner::core::BEST_DIR);
-    let bytes = learner::checkpoint::load_policy(&best_dir).expect("best policy");
-    let policy = Policy::from_bytes(&cfg.agent, &cfg.env.info(), &bytes).unwrap();
+    // The final policy and the best-evaluated one, on the same fresh episodes.
     let fresh_seed = learner::core::eval_seed(&cfg) ^ 0x5eed_f00d;
-    let eval = evaluate(&cfg, &policy, 100, fresh_seed, None).unwrap();
+    let run = dir.path().join("smoke");
+    let on_fresh = |policy_dir: &Path| {
+        let bytes = learner::checkpoint::load_policy(policy_dir).expect("policy");
+        let policy = Policy::from_bytes(&cfg.agent, &cfg.env.info(), &bytes).unwrap();
+        evaluate(&cfg, &policy, 100, fresh_seed, None).unwrap()
+    };
+    let eval = on_fresh(&run);
+    let best = on_fresh(&run.join(learner::core::BEST_DIR));
     eprintln!(
-        "random {:.2} (home {:?}); best policy on fresh seeds {:.2} (home {:?}); final evaluation {:.2} (home {:?}); {} updates",
+        "random {:.2} (home {:?}); final policy on fresh seeds {:.2} (home {:?}); best policy on fresh seeds {:.2} (home {:?}); the run's final evaluation {:.2} (home {:?}); {} updates",
         random.mean_team_return,
         random.success_rate,
         eval.mean_team_return,
         eval.success_rate,
+        best.mean_team_return,
+        best.success_rate,
         last.mean_team_return,
         last.success_rate,
         summary.updates
@@ -71,7 +76,7 @@ fn comix_learns_two_agent_switch() {
     );
     let home = eval.success_rate.expect("Switch reports success");
     assert!(
-        home >= 0.5,
+        home >= 0.8,
         "both agents home in only {:.0} %",
         home * 100.0
     );

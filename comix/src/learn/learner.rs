@@ -323,7 +323,16 @@ impl Learner {
                 // The target network's own unroll over obs[0..=C] from hidden0, with its own
                 // messages and the shared (target-less) Coordinator in argmax mode. // [n, R, A]
                 // for steps 1..=C
-                let target_q_next = side.target.join().map_err(|_| side_failed())?;
+                let target_q_all = side.target.join().map_err(|_| side_failed())?;
+                // With advantage learning the unroll also kept step 0: split off steps 0..C−1.
+                let (target_q_now, target_q_next) = if this.train.advantage_alpha > 0.0 {
+                    (
+                        Some(target_q_all.clone().narrow(1, 0, rows)),
+                        target_q_all.narrow(1, b, rows),
+                    )
+                } else {
+                    (None, target_q_all)
+                };
                 // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took
                 // the online argmax there (a_star row t·B + j is step t+1's). // [R]
                 let greedy = match (
@@ -356,7 +365,7 @@ impl Learner {
                             what: "target Q_tot".into(),
                             message: format!("{e:?}"),
                         })?;
-                let (y, n_step_len) = n_step_targets(
+                let (mut y, n_step_len) = n_step_targets(
                     &inp.host_reward,
                     &inp.host_not_terminal,
                     &inp.host_valid,
@@ -365,6 +374,29 @@ impl Learner {
                     (c, b),
                     (this.train.gamma, this.train.n_step),
                 );
+                // Advantage learning (Baird 1999; Bellemare et al. 2016, "Increasing the action
+                // gap"): y ← y − α (Q'_tot(s_t, a*) − Q'_tot(s_t, a_t)), a* the target's greedy
+                // joint action. It keeps the greedy policy and widens the gap of every other
+                // action by 1/(1 − α) (docs/design.md, "Action gap").
+                if let Some(q_now) = target_q_now {
+                    let alive_t = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
+                    let chosen = q_now
+                        .clone()
+                        .gather(2, inp.actions.clone())
+                        .reshape([n, rows])
+                        * alive_t.clone();
+                    let best = q_now.max_dim(2).reshape([n, rows]) * alive_t;
+                    let s_now = inp.states.clone().narrow(0, 0, rows);
+                    let gap = this
+                        .target_mixer
+                        .forward(best.swap_dims(0, 1), s_now.clone())
+                        - this.target_mixer.forward(chosen.swap_dims(0, 1), s_now); // [R]
+                    let gap = model::to_vec(gap);
+                    let alpha = this.train.advantage_alpha;
+                    for (y, g) in y.iter_mut().zip(&gap) {
+                        *y -= alpha * g;
+                    }
+                }
                 let y =
                     Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
 
@@ -705,6 +737,7 @@ impl Learner {
         let (obs, h0, hc0) = (inp.obs.clone(), inp.h0.clone(), inp.hc0.clone());
         let (alive, present) = (inp.alive.clone(), inp.present.clone());
         let (send, rest) = std::sync::mpsc::sync_channel(1);
+        let advantage = self.train.advantage_alpha > 0.0;
         let target = std::thread::spawn(move || {
             serial(move || {
                 let rest_end = match (&coord, rest_inputs) {
@@ -716,7 +749,19 @@ impl Learner {
                 // The receiver may have returned early (an error); nothing then waits for it.
                 let _ = send.send(rest_end);
                 let x = target_q.features(obs);
-                greedy_unroll(&target_q, coord.as_ref(), x, h0, hc0, alive, present, b, 1)
+                // Steps 1..=C; from step 0 on with advantage learning (it needs Q'(s_t, ·)).
+                let keep_from = usize::from(!advantage);
+                greedy_unroll(
+                    &target_q,
+                    coord.as_ref(),
+                    x,
+                    h0,
+                    hc0,
+                    alive,
+                    present,
+                    b,
+                    keep_from,
+                )
             })
         });
         SidePasses { rest, target }
@@ -1023,6 +1068,29 @@ fn step_module<M: Module>(
     }
     *module = with_values(module.clone(), values);
     moved
+}
+
+/// [`greedy_unroll`] of `net` over every step `0..=C` of `inp`, as the target pass runs it
+/// (tests: the greedy actions a target equal to `net` takes).
+#[cfg(test)]
+pub(crate) fn greedy_unroll_for_tests(
+    net: &CoMixNet,
+    x: Tensor<3>,
+    inp: &Inputs,
+    b: usize,
+) -> Tensor<3> {
+    let plain = net.valid();
+    greedy_unroll(
+        &plain.q,
+        plain.coord.as_ref(),
+        x,
+        inp.h0.clone(),
+        inp.hc0.clone(),
+        inp.alive.clone(),
+        inp.present.clone(),
+        b,
+        0,
+    )
 }
 
 /// A side pass that panicked (a bug: its inputs are the update's own, already checked).

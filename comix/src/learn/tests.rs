@@ -859,3 +859,53 @@ fn the_polyak_average_is_what_acts_and_what_resumes() {
         .unwrap_err();
     assert!(err.to_string().contains("ema"), "{err}");
 }
+
+#[test]
+fn advantage_learning_lowers_the_targets_of_non_greedy_actions_only() {
+    let cfg = config(true, Combine::Additive);
+    let batch = acted_batch(&cfg, &info(3), 4, 2, 31);
+    let plain = Learner::new(&cfg, &info(3)).update(&batch).unwrap();
+    let mut al_cfg = cfg.clone();
+    al_cfg.train.advantage_alpha = 0.5;
+    let al = Learner::new(&al_cfg, &info(3)).update(&batch).unwrap();
+    // The same weights and data: the online side is unchanged, the target only falls.
+    assert_eq!(al.q_tot_mean, plain.q_tot_mean);
+    assert!(
+        al.target_mean < plain.target_mean,
+        "{} vs {}",
+        al.target_mean,
+        plain.target_mean
+    );
+    // A batch of the target's own greedy actions has no gap: the targets are the plain ones.
+    let mut learner = Learner::new(&al_cfg, &info(3));
+    let greedy = greedy_batch(&learner, &batch);
+    let with_al = learner.update(&greedy).unwrap();
+    let without = Learner::new(&cfg, &info(3)).update(&greedy).unwrap();
+    assert!(
+        (with_al.target_mean - without.target_mean).abs() < 1e-5,
+        "{} vs {}",
+        with_al.target_mean,
+        without.target_mean
+    );
+}
+
+/// `batch` with every stored action replaced by the (fresh) target network's greedy action,
+/// replayed the way the learner's target unroll sees it.
+fn greedy_batch(learner: &Learner, batch: &Batch) -> Batch {
+    let dims = learner.dims();
+    let inp = Inputs::new(batch, &dims, 0, true, &default_device()).unwrap();
+    let (n, b, c) = (dims.n_agents, batch.b, batch.c);
+    let target = learner.online().q.valid();
+    let x = target.features(inp.obs.clone());
+    let q = super::learner::greedy_unroll_for_tests(learner.online(), x, &inp, b); // [n, (C+1)·B, A]
+    let a: Vec<i64> = q.argmax(2).into_data().try_into_vec_as::<i64>().unwrap();
+    let mut out = batch.clone();
+    for t in 0..c {
+        for bi in 0..b {
+            for i in 0..n {
+                out.actions[(bi * c + t) * n + i] = a[i * (c + 1) * b + t * b + bi];
+            }
+        }
+    }
+    out
+}
