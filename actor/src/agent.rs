@@ -8,13 +8,9 @@
 
 use std::time::{Duration, Instant};
 
+use bus::topic::Next;
+use bus::{Qos, Queue, Receiver, Sender, Session};
 use proto::{Intent, RunId, keys};
-use tracing::warn;
-use zenoh::Wait;
-use zenoh::handlers::{FifoChannel, FifoChannelHandler};
-use zenoh::pubsub::{Publisher, Subscriber};
-use zenoh::qos::{CongestionControl, Priority};
-use zenoh::sample::Sample;
 
 use crate::Error;
 
@@ -29,30 +25,16 @@ pub struct StepId {
 /// One decentralised agent of an actor: agent index `i` of every env row the actor hosts.
 pub struct Agent {
     index: u16,
-    publisher: Publisher<'static>,
+    sender: Sender<Intent>,
     sent: u64,
 }
 
 impl Agent {
-    pub fn new(
-        session: &zenoh::Session,
-        run: &RunId,
-        actor: u32,
-        index: u16,
-    ) -> Result<Self, Error> {
-        let publisher = session
-            .declare_publisher(keys::a2a(run, actor, index))
-            .congestion_control(CongestionControl::Block)
-            .priority(Priority::InteractiveHigh)
-            .express(true)
-            .wait()
-            .map_err(|e| Error::Bus {
-                what: "declaring an intent publisher",
-                message: e.to_string(),
-            })?;
+    pub fn new(session: &Session, run: &RunId, actor: u32, index: u16) -> Result<Self, Error> {
+        let sender = session.sender(keys::a2a(run, actor, index), Qos::INTENT)?;
         Ok(Self {
             index,
-            publisher,
+            sender,
             sent: 0,
         })
     }
@@ -63,7 +45,7 @@ impl Agent {
 
     /// Publish m_i for every env row: `messages [E, n, P]`, `greedy [E, n]`, `alive [E, n]`
     /// are the whole step's tables; this agent sends its own rows (zeros where it is done).
-    /// An agent done in every env sends nothing (SPEC §2: a done agent sends nothing; no
+    /// An agent done in every env sends nothing (docs/design.md "Acting and exploration": a done agent sends nothing; no
     /// peer waits for it) and this returns `false`.
     pub fn publish_intent(
         &mut self,
@@ -106,11 +88,7 @@ impl Agent {
             rows,
             greedy_actions: actions,
         };
-        let bytes = proto::encode(&intent)?;
-        self.publisher.put(bytes).wait().map_err(|e| Error::Bus {
-            what: "publishing an intent",
-            message: e.to_string(),
-        })?;
+        self.sender.put(&intent)?;
         self.sent += 1;
         Ok(true)
     }
@@ -139,22 +117,15 @@ pub struct Received {
 
 /// Subscribes to `comix/<run>/a2a/<actor>/*` and gathers each step's intents.
 pub struct Inbox {
-    subscriber: Subscriber<FifoChannelHandler<Sample>>,
+    receiver: Receiver<Intent>,
     pub counters: InboxCounters,
 }
 
 impl Inbox {
-    pub fn new(session: &zenoh::Session, run: &RunId, actor: u32) -> Result<Self, Error> {
-        let subscriber = session
-            .declare_subscriber(keys::a2a_actor(run, actor))
-            .with(FifoChannel::new(4096))
-            .wait()
-            .map_err(|e| Error::Bus {
-                what: "declaring the intent subscriber",
-                message: e.to_string(),
-            })?;
+    pub fn new(session: &Session, run: &RunId, actor: u32) -> Result<Self, Error> {
+        let receiver = session.receiver(keys::a2a_actor(run, actor), Queue::Fifo(4096))?;
         Ok(Self {
-            subscriber,
+            receiver,
             counters: InboxCounters::default(),
         })
     }
@@ -180,21 +151,10 @@ impl Inbox {
             if left.is_zero() {
                 break;
             }
-            let sample = match self.subscriber.recv_timeout(left) {
-                Ok(Some(s)) => s,
-                Ok(None) => break,
-                Err(e) => {
-                    warn!(error = %e, "intent subscriber closed");
-                    break;
-                }
-            };
-            let intent = match proto::decode::<Intent>(&sample.payload().to_bytes()) {
-                Ok(i) => i,
-                Err(e) => {
-                    self.counters.decode_errors += 1;
-                    warn!(key = %sample.key_expr(), error = %e, "dropped a bad intent");
-                    continue;
-                }
+            // A bad frame is counted and skipped by the receiver.
+            let intent = match self.receiver.next_timeout(left) {
+                Next::Msg(d) => d.msg,
+                Next::Timeout | Next::Closed => break,
             };
             if intent.actor != at.actor || intent.epoch != at.epoch || intent.step < at.step {
                 self.counters.late += 1;
@@ -224,6 +184,7 @@ impl Inbox {
                 }
             }
         }
+        self.counters.decode_errors = self.receiver.decode_errors();
         self.counters.missing += expect
             .iter()
             .zip(&arrived)
@@ -242,16 +203,8 @@ mod tests {
 
     /// A session on its own (peer mode, nothing to connect to): Zenoh routes its publications
     /// to its own subscribers, which is all an actor's agents and inbox need here.
-    fn session() -> zenoh::Session {
-        let mut c = zenoh::Config::default();
-        for (k, v) in [
-            ("mode", "\"peer\""),
-            ("scouting/multicast/enabled", "false"),
-            ("listen/endpoints", "[]"),
-        ] {
-            c.insert_json5(k, v).unwrap();
-        }
-        zenoh::open(c).wait().unwrap()
+    fn session() -> Session {
+        Session::open_isolated().unwrap()
     }
 
     #[test]

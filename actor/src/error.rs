@@ -2,12 +2,16 @@
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Joining, publishing or subscribing failed.
     #[error(transparent)]
-    Comix(#[from] comix::Error),
-    #[error(transparent)]
-    Proto(#[from] proto::ProtoError),
-    #[error("bus: {what}: {message}")]
-    Bus { what: &'static str, message: String },
+    Bus(#[from] bus::BusError),
+    /// The learner's weights do not load into this actor's network.
     #[error("weights version {version} do not fit this actor's network: {message}")]
     Weights { version: u64, message: String },
+    /// The algorithm library refused (a config it cannot run).
+    #[error(transparent)]
+    Comix(#[from] comix::Error),
+    /// A key or message could not be built.
+    #[error(transparent)]
+    Proto(#[from] proto::ProtoError),
 }

@@ -5,20 +5,15 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use bus::wire::{Origin, chunk_to_wire, episode_stats};
+use bus::{Presence, Qos, Queue, Receiver, Sender, Session, Token};
 use comix::config::Config;
 use comix::explore::ActionSelection;
 use comix::model::Policy;
-use comix::replay::Chunk;
-use comix::runner::{FinishedEpisode, Runner};
+use comix::runner::{Runner, StepReport, heard_over_bus};
 use proto::bus::SessionSettings;
 use proto::{Control, EpisodeStats, Role, RunId, Status, TransitionChunk, Weights, keys};
 use tracing::{info, warn};
-use zenoh::Wait;
-use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
-use zenoh::liveliness::LivelinessToken;
-use zenoh::pubsub::{Publisher, Subscriber};
-use zenoh::qos::CongestionControl;
-use zenoh::sample::{Sample, SampleKind};
 
 use crate::Error;
 use crate::agent::{Agent, Inbox, InboxCounters, StepId};
@@ -73,72 +68,34 @@ fn new_epoch(id: u32) -> u64 {
     (x ^ (x >> 31)) & 0x000f_ffff_ffff_ffff
 }
 
-struct Bus {
-    session: zenoh::Session,
+/// The actor's topics on the bus (the A2A ones belong to its [`Agent`]s and [`Inbox`]).
+struct Links {
+    session: Session,
     run: RunId,
     id: u32,
-    transitions: Publisher<'static>,
-    episodes: Publisher<'static>,
-    weights: Subscriber<FifoChannelHandler<Sample>>,
-    control: Subscriber<FifoChannelHandler<Sample>>,
-    learners: Subscriber<FifoChannelHandler<Sample>>,
+    transitions: Sender<TransitionChunk>,
+    episodes: Sender<EpisodeStats>,
+    weights: Receiver<Weights>,
+    control: Receiver<Control>,
+    presence: Presence,
     /// The learner's status (actors alive, waiting for data); only the latest matter.
-    status: Subscriber<RingChannelHandler<Sample>>,
-    token: Option<LivelinessToken>,
+    status: Receiver<Status>,
+    token: Option<Token>,
 }
 
-fn bus_err(what: &'static str) -> impl Fn(zenoh::Error) -> Error {
-    move |e| Error::Bus {
-        what,
-        message: e.to_string(),
-    }
-}
-
-impl Bus {
+impl Links {
     fn open(run: &RunId, id: u32, learner: &str) -> Result<Self, Error> {
-        let session = crate::open_session(&SessionSettings::member(learner))?;
-        let transitions = session
-            .declare_publisher(keys::transitions(run, id))
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(bus_err("declaring the transitions publisher"))?;
-        let episodes = session
-            .declare_publisher(keys::episodes(run, id))
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(bus_err("declaring the episodes publisher"))?;
-        let weights = session
-            .declare_subscriber(keys::weights(run))
-            .with(FifoChannel::new(8))
-            .wait()
-            .map_err(bus_err("subscribing to weights"))?;
-        let control = session
-            .declare_subscriber(keys::control(run))
-            .with(FifoChannel::new(64))
-            .wait()
-            .map_err(bus_err("subscribing to control"))?;
-        let learners = session
-            .liveliness()
-            .declare_subscriber(keys::alive_all(run))
-            .history(true)
-            .with(FifoChannel::new(256))
-            .wait()
-            .map_err(bus_err("subscribing to liveliness"))?;
-        let status = session
-            .declare_subscriber(keys::status(run))
-            .with(RingChannel::new(4))
-            .wait()
-            .map_err(bus_err("subscribing to status"))?;
+        let session = Session::open(&SessionSettings::member(learner))?;
         Ok(Self {
+            transitions: session.sender(keys::transitions(run, id), Qos::RELIABLE)?,
+            episodes: session.sender(keys::episodes(run, id), Qos::RELIABLE)?,
+            weights: session.receiver(keys::weights(run), Queue::Fifo(8))?,
+            control: session.receiver(keys::control(run), Queue::Fifo(64))?,
+            presence: session.presence(keys::alive_all(run), 256)?,
+            status: session.receiver(keys::status(run), Queue::Latest(4))?,
             session,
             run: run.clone(),
             id,
-            transitions,
-            episodes,
-            weights,
-            control,
-            learners,
-            status,
             token: None,
         })
     }
@@ -147,33 +104,39 @@ impl Bus {
     fn announce(&mut self, epoch: u64) -> Result<(), Error> {
         self.token = None;
         let key = keys::alive(&self.run, Role::Actor, format!("{}-{epoch}", self.id))?;
-        let token = self
-            .session
-            .liveliness()
-            .declare_token(key)
-            .wait()
-            .map_err(bus_err("declaring liveliness"))?;
-        self.token = Some(token);
+        self.token = Some(self.session.announce(key)?);
         Ok(())
     }
 
-    /// Ask the learner's queryable for the latest weights.
-    fn fetch_latest(&self, timeout: Duration) -> Option<Weights> {
-        let replies = self
-            .session
-            .get(keys::weights_latest(&self.run))
-            .timeout(timeout)
-            .wait()
-            .ok()?;
-        while let Ok(reply) = replies.recv() {
-            if let Ok(sample) = reply.result() {
-                match proto::decode::<Weights>(&sample.payload().to_bytes()) {
-                    Ok(w) => return Some(w),
-                    Err(e) => warn!(error = %e, "bad weights reply"),
-                }
+    /// Poll the learner's queryable with backoff until weights come back (or stop / timeout).
+    fn wait_for_weights(
+        &self,
+        join_timeout: Option<Duration>,
+        stop: &AtomicBool,
+    ) -> Option<Weights> {
+        let start = Instant::now();
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return None;
             }
+            let key = keys::weights_latest(&self.run);
+            if let Some(w) = self.session.fetch_latest(key, Duration::from_millis(1000)) {
+                return Some(w);
+            }
+            if join_timeout.is_some_and(|t| start.elapsed() > t) {
+                return None;
+            }
+            std::thread::sleep(backoff);
+            // Capped at 500 ms: a learner that comes back is seen within half a second (the
+            // query itself returns at once while no route to the learner exists).
+            backoff = (backoff * 2).min(Duration::from_millis(500));
         }
-        None
+    }
+
+    fn close(mut self) {
+        drop(self.token.take());
+        self.session.close();
     }
 }
 
@@ -185,21 +148,17 @@ struct LearnerWatch {
 }
 
 impl LearnerWatch {
-    fn poll(&mut self, sub: &Subscriber<FifoChannelHandler<Sample>>) {
-        while let Ok(Some(s)) = sub.try_recv() {
-            if !matches!(
-                keys::parse_alive(s.key_expr().as_str()),
-                Some((Role::Learner, _))
-            ) {
+    fn poll(&mut self, presence: &Presence) {
+        while let Some(ev) = presence.try_next() {
+            if ev.role != Role::Learner {
                 continue;
             }
-            match s.kind() {
-                SampleKind::Put => self.present += 1,
-                SampleKind::Delete => {
-                    self.present = self.present.saturating_sub(1);
-                    if self.present == 0 {
-                        self.lost = true;
-                    }
+            if ev.joined {
+                self.present += 1;
+            } else {
+                self.present = self.present.saturating_sub(1);
+                if self.present == 0 {
+                    self.lost = true;
                 }
             }
         }
@@ -213,370 +172,410 @@ struct LearnerView {
     actors: u32,
     /// When a status last said the learner was waiting for data.
     hungry_at: Option<Instant>,
-    decode_errors: u64,
 }
 
 impl LearnerView {
     /// Read the statuses that arrived; returns the learner's latest intake, if any came.
-    fn poll(&mut self, sub: &Subscriber<RingChannelHandler<Sample>>) -> Option<u64> {
+    fn poll(&mut self, status: &mut Receiver<Status>) -> Option<u64> {
         let mut ingested = None;
-        while let Ok(Some(s)) = sub.try_recv() {
-            match proto::decode::<Status>(&s.payload().to_bytes()) {
-                Ok(st) => {
-                    self.actors = st.actors;
-                    ingested = Some(st.env_steps);
-                    if st.waiting_for_data {
-                        self.hungry_at = Some(Instant::now());
-                    }
-                }
-                Err(e) => {
-                    self.decode_errors += 1;
-                    warn!(error = %e, "dropped a bad status message");
-                }
+        while let Some(d) = status.try_next() {
+            self.actors = d.msg.actors;
+            ingested = Some(d.msg.env_steps);
+            if d.msg.waiting_for_data {
+                self.hungry_at = Some(Instant::now());
             }
         }
         ingested
     }
 }
 
+/// Per env row: the counters its chunks and episode summaries carry.
+#[derive(Clone, Copy, Debug, Default)]
+struct Slot {
+    /// Episodes this row finished (the current one's number).
+    episode: u64,
+    /// Steps of the current episode so far.
+    steps: u64,
+    /// Alive pairs of the current episode whose intent did not arrive.
+    missing_pairs: u64,
+}
+
+/// Whether the actor may step now (see [`Pacer`]).
+enum Pace {
+    Go,
+    Wait,
+}
+
+/// One actor process joined to a learner: its bus links, agents, policy, envs and pacing.
+struct ActorNode<'a> {
+    cfg: &'a Config,
+    opts: &'a ActorOptions,
+    stop: &'a AtomicBool,
+    links: Links,
+    agents: Vec<Agent>,
+    inbox: Inbox,
+    policy: Policy,
+    runner: Runner,
+    /// The actor's epoch: new on every (re)join, so sequences never splice across one.
+    epoch: u64,
+    /// Version of the weights acting now, and the learner's env steps when they were made.
+    version: u64,
+    learner_env_steps: u64,
+    /// Chunks sent in this epoch; steps taken.
+    seq: u64,
+    step: u64,
+    slots: Vec<Slot>,
+    /// `[E, n, P]` the intents of the step; `[E, n, n]` who heard whom.
+    table: Vec<f32>,
+    present: Vec<bool>,
+    pacer: Pacer,
+    view: LearnerView,
+    watch: LearnerWatch,
+    paused_since: Option<Instant>,
+    summary: ActorSummary,
+}
+
 /// Run an actor until Stop, Ctrl-C (`stop`) or a join timeout.
 pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, Error> {
-    let run = RunId::new(cfg.name.clone())?;
-    let info = cfg.env.info();
-    let n = info.n_agents;
-    let mut bus = Bus::open(&run, opts.id, &opts.learner)?;
-    let mut agents: Vec<Agent> = (0..n)
-        .map(|i| Agent::new(&bus.session, &run, opts.id, i as u16))
-        .collect::<Result<_, _>>()?;
-    let mut inbox = Inbox::new(&bus.session, &run, opts.id)?;
-    let deadline = Duration::from_millis(cfg.cluster.step_deadline_ms);
-    let mut summary = ActorSummary::default();
-    let mut watch = LearnerWatch::default();
-
-    // Join: wait for the learner's weights (with backoff), then build the policy from them.
-    let mut epoch = new_epoch(opts.id);
-    bus.announce(epoch)?;
-    summary.epochs = 1;
-    let Some(first) = wait_for_weights(&bus, opts, stop) else {
-        summary.stop_reason = "no learner answered".into();
-        return Ok(summary);
+    let mut node = match ActorNode::join(cfg, opts, stop)? {
+        Ok(node) => node,
+        Err(summary) => return Ok(summary),
     };
-    let mut policy =
-        Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(|e| Error::Weights {
-            version: first.version,
-            message: e.to_string(),
-        })?;
-    let mut version = first.version;
-    let mut learner_env_steps = first.env_steps;
-    summary.weights_version = version;
-    info!(actor = opts.id, epoch, version, "joined the learner");
-
-    let mut cfg_env = cfg.clone();
-    if let Some(e) = opts.n_envs {
-        cfg_env.train.n_envs = e;
-    }
-    let seed = cfg.seed ^ (u64::from(opts.id) + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ epoch;
-    let mut runner = Runner::for_training(&cfg_env, &policy, seed);
-    let e_count = runner.n_envs();
-    let p = policy.msg_dim();
-    let mut table = vec![0.0f32; e_count * n * p];
-    let mut present = vec![false; e_count * n * n];
-    let mut missing_pairs = vec![0u64; e_count];
-    let mut seq = 0u64;
-    let mut step = 0u64;
-    let mut episodes_per_slot = vec![0u64; e_count];
-    let mut pacer = Pacer::new(cfg, e_count);
-    let mut learner_view = LearnerView::default();
-    pacer.learner_ingested(first.env_steps, learner_view.actors);
-    pacer.reopen();
-    let mut paused_since: Option<Instant> = None;
-
-    loop {
+    let reason = loop {
         if stop.load(Ordering::Relaxed) {
-            summary.stop_reason = "interrupted".into();
-            break;
+            break "interrupted".to_string();
         }
-        if let Some(reason) = poll_control(&bus, &mut summary) {
-            summary.stop_reason = reason;
-            break;
+        if let Some(reason) = node.poll_control() {
+            break reason;
         }
-        // Newest weights between steps.
-        while let Ok(Some(s)) = bus.weights.try_recv() {
-            match proto::decode::<Weights>(&s.payload().to_bytes()) {
-                Ok(w) if w.version > version => match policy.load_bytes(&w.record) {
-                    Ok(()) => {
-                        version = w.version;
-                        learner_env_steps = w.env_steps;
-                        summary.weights_applied += 1;
-                        pacer.learner_ingested(w.env_steps, learner_view.actors);
-                    }
-                    Err(e) => {
-                        summary.weights_rejected += 1;
-                        warn!(version = w.version, error = %e, "weights do not fit; kept the current ones");
-                    }
-                },
-                Ok(_) => {}
-                Err(e) => {
-                    summary.weights_rejected += 1;
-                    warn!(error = %e, "dropped bad weights");
-                }
-            }
+        node.apply_weights();
+        if node.learner_lost()
+            && let Some(reason) = node.rejoin()?
+        {
+            break reason;
         }
-        // Learner gone: stop streaming, rejoin with a new epoch and the latest weights.
-        watch.poll(&bus.learners);
-        if watch.lost {
-            watch.lost = false;
-            warn!(
-                actor = opts.id,
-                epoch, "learner vanished; waiting to rejoin"
-            );
-            runner.discard_open_chunks();
-            epoch = new_epoch(opts.id);
-            seq = 0;
-            bus.announce(epoch)?;
-            summary.epochs += 1;
-            let Some(w) = wait_for_weights(&bus, opts, stop) else {
-                summary.stop_reason = if stop.load(Ordering::Relaxed) {
-                    "interrupted"
-                } else {
-                    "learner did not come back"
-                }
-                .into();
-                break;
-            };
-            if let Err(e) = policy.load_bytes(&w.record) {
-                return Err(Error::Weights {
-                    version: w.version,
-                    message: e.to_string(),
-                });
-            }
-            version = w.version;
-            learner_env_steps = w.env_steps;
-            pacer.learner_ingested(w.env_steps, learner_view.actors);
-            pacer.reopen();
-            info!(actor = opts.id, epoch, version, "rejoined the learner");
+        if let Pace::Wait = node.pace() {
+            std::thread::sleep(Duration::from_millis(2));
+            continue;
         }
+        let report = node.step()?;
+        node.publish(report)?;
+    };
+    Ok(node.finish(reason))
+}
 
-        // Pacing: once this actor's share of the version is sent, wait (bounded) for newer
-        // weights or for a learner that says it waits for data; the loop's top polls both.
-        if let Some(ingested) = learner_view.poll(&bus.status) {
-            pacer.learner_ingested(ingested, learner_view.actors);
+impl<'a> ActorNode<'a> {
+    /// Open the bus, announce an epoch, wait for the learner's weights and build the policy
+    /// and the envs from them; `Err(summary)` when no learner answered.
+    fn join(
+        cfg: &'a Config,
+        opts: &'a ActorOptions,
+        stop: &'a AtomicBool,
+    ) -> Result<Result<Self, ActorSummary>, Error> {
+        let run = RunId::new(cfg.name.clone())?;
+        let info = cfg.env.info();
+        let mut links = Links::open(&run, opts.id, &opts.learner)?;
+        let agents: Vec<Agent> = (0..info.n_agents)
+            .map(|i| Agent::new(&links.session, &run, opts.id, i as u16))
+            .collect::<Result<_, _>>()?;
+        let inbox = Inbox::new(&links.session, &run, opts.id)?;
+        let epoch = new_epoch(opts.id);
+        links.announce(epoch)?;
+        let Some(first) = links.wait_for_weights(opts.join_timeout, stop) else {
+            return Ok(Err(ActorSummary {
+                epochs: 1,
+                stop_reason: "no learner answered".into(),
+                ..ActorSummary::default()
+            }));
+        };
+        let policy =
+            Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(|e| Error::Weights {
+                version: first.version,
+                message: e.to_string(),
+            })?;
+        info!(
+            actor = opts.id,
+            epoch,
+            version = first.version,
+            "joined the learner"
+        );
+        let mut cfg_env = cfg.clone();
+        if let Some(e) = opts.n_envs {
+            cfg_env.train.n_envs = e;
         }
-        if pacer.must_wait(learner_view.actors) {
-            let since = *paused_since.get_or_insert_with(|| {
-                summary.pace_waits += 1;
-                Instant::now()
-            });
-            let hungry = learner_view.hungry_at.is_some_and(|t| t > since);
-            let timed_out = since.elapsed() >= Duration::from_millis(cfg.cluster.pace_wait_ms);
-            if !(hungry || timed_out) {
-                std::thread::sleep(Duration::from_millis(2));
+        let seed = cfg.seed ^ (u64::from(opts.id) + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ epoch;
+        let runner = Runner::for_training(&cfg_env, &policy, seed);
+        let (e_count, n, p) = (runner.n_envs(), info.n_agents, policy.msg_dim());
+        let mut pacer = Pacer::new(cfg, e_count);
+        pacer.learner_ingested(first.env_steps, 0);
+        pacer.reopen();
+        Ok(Ok(Self {
+            cfg,
+            opts,
+            stop,
+            links,
+            agents,
+            inbox,
+            policy,
+            runner,
+            epoch,
+            version: first.version,
+            learner_env_steps: first.env_steps,
+            seq: 0,
+            step: 0,
+            slots: vec![Slot::default(); e_count],
+            table: vec![0.0; e_count * n * p],
+            present: vec![false; e_count * n * n],
+            pacer,
+            view: LearnerView::default(),
+            watch: LearnerWatch::default(),
+            paused_since: None,
+            summary: ActorSummary {
+                epochs: 1,
+                weights_version: first.version,
+                ..ActorSummary::default()
+            },
+        }))
+    }
+
+    /// A `Control::Stop`, if one came (other control messages are for other processes).
+    fn poll_control(&mut self) -> Option<String> {
+        let mut reason = None;
+        while let Some(d) = self.links.control.try_next() {
+            if let Control::Stop { reason: r } = d.msg {
+                reason = Some(format!("stop: {r}"));
+                break;
+            }
+        }
+        self.summary.control_decode_errors = self.links.control.decode_errors();
+        reason
+    }
+
+    /// Hot-swap to the newest weights that arrived (between steps).
+    fn apply_weights(&mut self) {
+        while let Some(frame) = self.links.weights.try_frame() {
+            let Some(w) = self.links.weights.decode(&frame) else {
+                self.summary.weights_rejected += 1;
+                continue;
+            };
+            if w.version <= self.version {
                 continue;
             }
-            if hungry {
-                pacer.reopen();
-            } else {
-                summary.pace_timeouts += 1;
-                pacer.grant(learner_view.actors);
+            match self.policy.load_bytes(&w.record) {
+                Ok(()) => {
+                    self.version = w.version;
+                    self.learner_env_steps = w.env_steps;
+                    self.summary.weights_applied += 1;
+                    self.pacer.learner_ingested(w.env_steps, self.view.actors);
+                }
+                Err(e) => {
+                    self.summary.weights_rejected += 1;
+                    warn!(version = w.version, error = %e, "weights do not fit; kept the current ones");
+                }
             }
         }
-        if let Some(since) = paused_since.take() {
-            summary.pace_wait_s += since.elapsed().as_secs_f64();
-        }
+    }
 
-        // One step: phase 1 → intents out over the bus → peers' intents in → phase 2 → env.
-        let at = StepId {
-            actor: opts.id,
-            epoch,
-            step,
+    /// Whether the learner's presence went away since the last look.
+    fn learner_lost(&mut self) -> bool {
+        self.watch.poll(&self.links.presence);
+        std::mem::take(&mut self.watch.lost)
+    }
+
+    /// The learner went away: stop streaming, rejoin with a new epoch and the latest
+    /// weights. `Some(reason)` when it did not come back (or this process was stopped).
+    fn rejoin(&mut self) -> Result<Option<String>, Error> {
+        warn!(
+            actor = self.opts.id,
+            epoch = self.epoch,
+            "learner vanished; waiting to rejoin"
+        );
+        self.runner.discard_open_chunks();
+        self.epoch = new_epoch(self.opts.id);
+        self.seq = 0;
+        self.links.announce(self.epoch)?;
+        self.summary.epochs += 1;
+        let Some(w) = self
+            .links
+            .wait_for_weights(self.opts.join_timeout, self.stop)
+        else {
+            let reason = if self.stop.load(Ordering::Relaxed) {
+                "interrupted"
+            } else {
+                "learner did not come back"
+            };
+            return Ok(Some(reason.into()));
         };
+        self.policy
+            .load_bytes(&w.record)
+            .map_err(|e| Error::Weights {
+                version: w.version,
+                message: e.to_string(),
+            })?;
+        self.version = w.version;
+        self.learner_env_steps = w.env_steps;
+        self.pacer.learner_ingested(w.env_steps, self.view.actors);
+        self.pacer.reopen();
+        info!(
+            actor = self.opts.id,
+            epoch = self.epoch,
+            version = self.version,
+            "rejoined the learner"
+        );
+        Ok(None)
+    }
+
+    /// Pacing: once this actor's share of the version is sent, wait (bounded) for newer
+    /// weights or for a learner that says it waits for data; the loop's top polls both.
+    fn pace(&mut self) -> Pace {
+        if let Some(ingested) = self.view.poll(&mut self.links.status) {
+            self.pacer.learner_ingested(ingested, self.view.actors);
+        }
+        if self.pacer.must_wait(self.view.actors) {
+            let since = *self.paused_since.get_or_insert_with(|| {
+                self.summary.pace_waits += 1;
+                Instant::now()
+            });
+            let hungry = self.view.hungry_at.is_some_and(|t| t > since);
+            let timed_out = since.elapsed() >= Duration::from_millis(self.cfg.cluster.pace_wait_ms);
+            if !(hungry || timed_out) {
+                return Pace::Wait;
+            }
+            if hungry {
+                self.pacer.reopen();
+            } else {
+                self.summary.pace_timeouts += 1;
+                self.pacer.grant(self.view.actors);
+            }
+        }
+        if let Some(since) = self.paused_since.take() {
+            self.summary.pace_wait_s += since.elapsed().as_secs_f64();
+        }
+        Pace::Go
+    }
+
+    /// One step: phase 1 → intents out over the bus → peers' intents in → phase 2 → env.
+    fn step(&mut self) -> Result<StepReport, Error> {
+        let at = StepId {
+            actor: self.opts.id,
+            epoch: self.epoch,
+            step: self.step,
+        };
+        let (e_count, n, p) = (
+            self.runner.n_envs(),
+            self.agents.len(),
+            self.policy.msg_dim(),
+        );
         // burn's kernels inline on this thread (see `comix::model::serial`): the actors share
         // the cores with each other and the learner.
-        let own = comix::model::serial(|| runner.begin_step(&policy));
-        let alive = runner.alive_before().to_vec();
-        for agent in &mut agents {
+        let own = comix::model::serial(|| self.runner.begin_step(&self.policy));
+        let alive = self.runner.alive_before().to_vec();
+        for agent in &mut self.agents {
             // An agent done in every env publishes nothing, and nobody waits for it.
-            agent.publish_intent(at, version, n, own.messages(), own.greedy(), &alive)?;
+            agent.publish_intent(at, self.version, n, own.messages(), own.greedy(), &alive)?;
         }
         let expect: Vec<bool> = (0..n)
             .map(|j| (0..e_count).any(|e| alive[e * n + j]))
             .collect();
-        let got = inbox.collect(at, &expect, e_count, p, deadline, &mut table);
-        for e in 0..e_count {
-            for i in 0..n {
-                let row = (e * n + i) * p;
-                table[row..row + p].copy_from_slice(&own.messages()[row..row + p]);
-                for j in 0..n {
-                    let heard = i != j && alive[e * n + i] && alive[e * n + j] && got.arrived[j];
-                    present[(e * n + i) * n + j] = heard;
-                    if i != j && alive[e * n + i] && alive[e * n + j] && !got.arrived[j] {
-                        missing_pairs[e] += 1;
-                    }
-                }
-            }
+        let deadline = Duration::from_millis(self.cfg.cluster.step_deadline_ms);
+        let got = self
+            .inbox
+            .collect(at, &expect, e_count, p, deadline, &mut self.table);
+        let missing = heard_over_bus(
+            own.messages(),
+            &alive,
+            &got.arrived,
+            &mut self.table,
+            &mut self.present,
+        );
+        for (slot, m) in self.slots.iter_mut().zip(missing) {
+            slot.missing_pairs += m;
+            slot.steps += 1;
         }
-        let how = ActionSelection::training(&cfg.agent, learner_env_steps, cfg.train.env_steps);
+        let how = ActionSelection::training(
+            &self.cfg.agent,
+            self.learner_env_steps,
+            self.cfg.train.env_steps,
+        );
+        let sampling = self.cfg.agent.coord_sampling;
         let report = comix::model::serial(|| {
-            runner.finish_step(
-                &policy,
+            self.runner.finish_step(
+                &self.policy,
                 &own,
-                &table,
-                &present,
+                &self.table,
+                &self.present,
                 how,
-                cfg.agent.coord_sampling,
+                sampling,
             )
         });
-        step += 1;
-        summary.env_steps += e_count as u64;
-        pacer.sent(e_count as u64);
+        self.step += 1;
+        self.summary.env_steps += e_count as u64;
+        self.pacer.sent(e_count as u64);
+        Ok(report)
+    }
 
-        for (slot, chunk) in report.chunks {
-            let msg = to_wire(
-                &chunk,
-                opts.id,
-                epoch,
-                seq,
-                version,
-                slot,
-                episodes_per_slot[slot],
-            );
-            seq += 1;
-            let bytes = proto::encode(&msg)?;
-            match bus.transitions.put(bytes).wait() {
-                Ok(()) => summary.chunks_sent += 1,
+    /// Stream the step's finished chunks and episode summaries to the learner.
+    fn publish(&mut self, report: StepReport) -> Result<(), Error> {
+        let n_actions = self.cfg.env.info().n_actions;
+        for (env_slot, chunk) in report.chunks {
+            let slot = self.slots[env_slot];
+            let t0 = slot.steps.saturating_sub(chunk.len as u64) as u32;
+            let msg = chunk_to_wire(&chunk, self.origin(env_slot), self.seq, t0, n_actions);
+            self.seq += 1;
+            match self.links.transitions.put(&msg) {
+                Ok(()) => self.summary.chunks_sent += 1,
                 Err(e) => warn!(error = %e, "could not publish a chunk"),
             }
         }
         for ep in report.finished {
-            episodes_per_slot[ep.env_slot] += 1;
-            summary.episodes += 1;
             let stats = episode_stats(
                 &ep,
-                opts.id,
-                epoch,
-                version,
-                missing_pairs[ep.env_slot],
-                inbox.counters.late,
+                self.origin(ep.env_slot),
+                self.inbox.counters.late,
+                self.slots[ep.env_slot].missing_pairs,
             );
-            missing_pairs[ep.env_slot] = 0;
-            let bytes = proto::encode(&stats)?;
-            if let Err(e) = bus.episodes.put(bytes).wait() {
+            let slot = &mut self.slots[ep.env_slot];
+            *slot = Slot {
+                episode: slot.episode + 1,
+                ..Slot::default()
+            };
+            self.summary.episodes += 1;
+            if let Err(e) = self.links.episodes.put(&stats) {
                 warn!(error = %e, "could not publish episode stats");
             }
         }
+        Ok(())
     }
-    summary.inbox = inbox.counters;
-    summary.status_decode_errors = learner_view.decode_errors;
-    summary.weights_version = version;
-    info!(
-        actor = opts.id,
-        env_steps = summary.env_steps,
-        chunks = summary.chunks_sent,
-        pace_waits = summary.pace_waits,
-        pace_timeouts = summary.pace_timeouts,
-        pace_wait_s = format!("{:.1}", summary.pace_wait_s),
-        reason = %summary.stop_reason,
-        "actor stopped"
-    );
-    drop(bus.token.take());
-    let _ = bus.session.close().wait();
-    Ok(summary)
-}
 
-fn poll_control(bus: &Bus, summary: &mut ActorSummary) -> Option<String> {
-    while let Ok(Some(s)) = bus.control.try_recv() {
-        match proto::decode::<Control>(&s.payload().to_bytes()) {
-            Ok(Control::Stop { reason }) => return Some(format!("stop: {reason}")),
-            Ok(_) => {}
-            Err(e) => {
-                summary.control_decode_errors += 1;
-                warn!(error = %e, "dropped a bad control message");
-            }
+    fn origin(&self, env_slot: usize) -> Origin {
+        Origin {
+            actor: self.opts.id,
+            epoch: self.epoch,
+            policy_version: self.version,
+            env_slot,
+            episode: self.slots[env_slot].episode,
         }
     }
-    None
-}
 
-/// Poll the learner's queryable with backoff until weights come back (or stop / timeout).
-fn wait_for_weights(bus: &Bus, opts: &ActorOptions, stop: &AtomicBool) -> Option<Weights> {
-    let start = Instant::now();
-    let mut backoff = Duration::from_millis(100);
-    loop {
-        if stop.load(Ordering::Relaxed) {
-            return None;
-        }
-        if let Some(w) = bus.fetch_latest(Duration::from_millis(1000)) {
-            return Some(w);
-        }
-        if opts.join_timeout.is_some_and(|t| start.elapsed() > t) {
-            return None;
-        }
-        std::thread::sleep(backoff);
-        // Capped at 500 ms: a learner that comes back is seen within half a second (the
-        // query itself returns at once while no route to the learner exists).
-        backoff = (backoff * 2).min(Duration::from_millis(500));
-    }
-}
-
-fn to_wire(
-    c: &Chunk,
-    actor: u32,
-    epoch: u64,
-    seq: u64,
-    version: u64,
-    slot: usize,
-    episode: u64,
-) -> TransitionChunk {
-    TransitionChunk {
-        actor,
-        epoch,
-        seq,
-        policy_version: version,
-        env_slot: slot as u32,
-        episode,
-        t0: 0,
-        n_agents: c.n_agents as u16,
-        obs_dim: c.obs_dim as u16,
-        n_actions: 5,
-        len: c.len as u16,
-        hidden_len: c.hidden_len as u32,
-        msg_dim: c.msg_dim as u16,
-        obs: c.obs.clone(),
-        actions: c.actions.clone(),
-        rewards: c.rewards.clone(),
-        alive: c.alive.clone(),
-        messages: c.messages.clone(),
-        listen: c.listen.clone(),
-        heard: c.heard.clone(),
-        terminated: c.terminated.clone(),
-        truncated: c.truncated.clone(),
-        hidden: c.hidden.clone(),
-    }
-}
-
-fn episode_stats(
-    ep: &FinishedEpisode,
-    actor: u32,
-    epoch: u64,
-    version: u64,
-    missing: u64,
-    late: u64,
-) -> EpisodeStats {
-    let s = &ep.summary;
-    EpisodeStats {
-        actor,
-        epoch,
-        policy_version: version,
-        env_slot: ep.env_slot as u32,
-        episode: 0,
-        length: s.length as u32,
-        team_return: s.team_return,
-        agent_returns: s.agent_returns.clone(),
-        success: s.success,
-        captures: s.captures,
-        listened_pairs: ep.listened_pairs,
-        alive_pairs: ep.alive_pairs,
-        intents_late: late,
-        intents_missing: missing,
+    /// Leave the bus and say what this actor did.
+    fn finish(mut self, reason: String) -> ActorSummary {
+        let mut summary = std::mem::take(&mut self.summary);
+        summary.stop_reason = reason;
+        summary.inbox = self.inbox.counters;
+        summary.status_decode_errors = self.links.status.decode_errors();
+        summary.control_decode_errors = self.links.control.decode_errors();
+        summary.weights_version = self.version;
+        info!(
+            actor = self.opts.id,
+            env_steps = summary.env_steps,
+            chunks = summary.chunks_sent,
+            pace_waits = summary.pace_waits,
+            pace_timeouts = summary.pace_timeouts,
+            pace_wait_s = format!("{:.1}", summary.pace_wait_s),
+            reason = %summary.stop_reason,
+            "actor stopped"
+        );
+        self.links.close();
+        summary
     }
 }

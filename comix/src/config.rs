@@ -41,13 +41,13 @@ impl Default for Config {
     }
 }
 
-/// How an agent's self value and coordinated value are combined (SPEC §2.5).
+/// How an agent's self value and coordinated value are combined (docs/design.md "The agent network").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Combine {
     /// Thesis eq. 3.1: `Q_i = Q_self_i + head2_i(GRU2_i(mean intents, h'_i))`.
     Additive,
-    /// Release §2.5: `Q_i = Q_self_i ⊙ (1 + σ(F_i([h'_i, mean intents])))`.
+    /// docs/design.md "The agent network": `Q_i = Q_self_i ⊙ (1 + σ(F_i([h'_i, mean intents])))`.
     Gated,
 }
 
@@ -61,7 +61,7 @@ pub enum CoordSampling {
     Argmax,
 }
 
-/// Action exploration while training (SPEC §2.6).
+/// Action exploration while training (docs/design.md "Acting and exploration").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Exploration {
@@ -71,7 +71,7 @@ pub enum Exploration {
     Boltzmann,
 }
 
-/// The CoMix agent network and its acting behaviour (SPEC §2, REFERENCE §2).
+/// The CoMix agent network and its acting behaviour (docs/design.md "The agent network", "Acting and exploration").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AgentConfig {
@@ -126,7 +126,7 @@ impl Default for AgentConfig {
     }
 }
 
-/// TD loss on `Q_tot − y` (SPEC §3).
+/// TD loss on `Q_tot − y` (docs/design.md "The update").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TdLoss {
@@ -168,7 +168,7 @@ pub enum WeightDecayMode {
     Decoupled,
 }
 
-/// Coordinator loss variants (thesis eq. 3.8 and §3.6 of the reference).
+/// Coordinator loss variants (thesis eq. 3.8 and docs/design.md "The update").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CoordLoss {
@@ -180,7 +180,7 @@ pub enum CoordLoss {
     True,
 }
 
-/// Training: losses, optimisers, replay and schedule (SPEC §3).
+/// Training: losses, optimisers, replay and schedule (docs/design.md "The update").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
@@ -199,7 +199,7 @@ pub struct TrainConfig {
     pub n_step_cut: bool,
     /// Double Q (thesis "as in standard DDQN"); `false` = target's own max (release).
     pub double_q: bool,
-    /// Bootstrap from the final observation at a time-limit end (SPEC §3, default). `false`
+    /// Bootstrap from the final observation at a time-limit end (docs/design.md "The update", default). `false`
     /// treats it as terminal, as the release does — the right target when the observation
     /// holds t/T (Switch): the time-augmented state at t = T is then a true terminal, and
     /// bootstrapping from it reads a value no transition ever trains (measured in
@@ -332,7 +332,7 @@ pub struct EvalConfig {
     pub epsilon: f32,
     /// Env seeds for evaluation are derived from `seed + seed_offset`, apart from training's.
     pub seed_offset: u64,
-    /// Whom agents listen to in evaluation. `coordinator` (the default) is the evaluation SPEC §5
+    /// Whom agents listen to in evaluation. `coordinator` (the default) is the evaluation docs/design.md "Evaluation and the random floor"
     /// measures; `all` and `none` override the Coordinator's decisions, as a diagnostic of what
     /// those decisions are worth (`comix eval --checkpoint runs/<name> --set eval.listen=all`).
     pub listen: EvalListen,
@@ -459,13 +459,8 @@ impl Config {
 
     /// Every problem of the resolved config, each naming its key; empty = valid.
     pub fn validate(&self) -> Vec<String> {
-        let mut p = self.env.validate();
-        let mut check = |ok: bool, msg: String| {
-            if !ok {
-                p.push(msg);
-            }
-        };
-        check(
+        let mut r = Rules(self.env.validate());
+        r.check(
             !self.name.is_empty()
                 && self.name.len() <= 64
                 && self
@@ -477,254 +472,11 @@ impl Config {
                 self.name
             ),
         );
-        let a = &self.agent;
-        check(
-            (1..=4096).contains(&a.hidden),
-            format!("agent.hidden: must be in 1..=4096, got {}", a.hidden),
-        );
-        check(
-            (1..=4096).contains(&a.coord_hidden),
-            format!(
-                "agent.coord_hidden: must be in 1..=4096, got {}",
-                a.coord_hidden
-            ),
-        );
-        check(
-            (1..=1024).contains(&a.mixer_hidden),
-            format!(
-                "agent.mixer_hidden: must be in 1..=1024, got {}",
-                a.mixer_hidden
-            ),
-        );
-        check(
-            matches!(a.fe_layers, 2 | 3),
-            format!("agent.fe_layers: must be 2 or 3, got {}", a.fe_layers),
-        );
-        check(
-            a.gumbel_tau > 0.0,
-            format!("agent.gumbel_tau: must be > 0, got {}", a.gumbel_tau),
-        );
-        check(
-            (0.0..=1.0).contains(&a.eps_start) && (0.0..=1.0).contains(&a.eps_end),
-            format!(
-                "agent.eps_start/eps_end: must be in [0, 1], got {} / {}",
-                a.eps_start, a.eps_end
-            ),
-        );
-        check(
-            (0.0..=1.0).contains(&a.eps_anneal_frac),
-            format!(
-                "agent.eps_anneal_frac: must be in [0, 1], got {}",
-                a.eps_anneal_frac
-            ),
-        );
-        check(
-            (0.0..=64.0).contains(&a.eps_ladder),
-            format!("agent.eps_ladder: must be in [0, 64], got {}", a.eps_ladder),
-        );
-        check(
-            a.boltzmann_tau > 0.0,
-            format!("agent.boltzmann_tau: must be > 0, got {}", a.boltzmann_tau),
-        );
-        let t = &self.train;
-        check(t.env_steps >= 1, "train.env_steps: must be ≥ 1".into());
-        check(
-            (1..=4096).contains(&t.n_envs),
-            format!("train.n_envs: must be in 1..=4096, got {}", t.n_envs),
-        );
-        check(
-            (1..=t.chunk_len.max(1)).contains(&t.n_step),
-            format!(
-                "train.n_step: must be in 1..=chunk_len ({}), got {}",
-                t.chunk_len, t.n_step
-            ),
-        );
-        check(
-            !t.n_step_cut || t.double_q,
-            "train.n_step_cut: needs train.double_q = true (the cut compares with its argmax)"
-                .into(),
-        );
-        check(
-            (0.0..=1.0).contains(&t.gamma),
-            format!("train.gamma: must be in [0, 1], got {}", t.gamma),
-        );
-        check(
-            t.huber_delta > 0.0,
-            format!("train.huber_delta: must be > 0, got {}", t.huber_delta),
-        );
-        check(
-            t.lambda_q > 0.0,
-            format!("train.lambda_q: must be > 0, got {}", t.lambda_q),
-        );
-        check(
-            t.target_tau > 0.0 && t.target_tau <= 1.0,
-            format!("train.target_tau: must be in (0, 1], got {}", t.target_tau),
-        );
-        check(
-            t.hard_target_every >= 1,
-            "train.hard_target_every: must be ≥ 1".into(),
-        );
-        check(
-            t.lr_q > 0.0 && t.lr_q < 1.0,
-            format!("train.lr_q: must be in (0, 1), got {}", t.lr_q),
-        );
-        check(
-            t.lr_coord >= 0.0 && t.lr_coord < 1.0,
-            format!("train.lr_coord: must be in [0, 1), got {}", t.lr_coord),
-        );
-        check(
-            t.lr_final_frac > 0.0 && t.lr_final_frac <= 1.0,
-            format!(
-                "train.lr_final_frac: must be in (0, 1], got {}",
-                t.lr_final_frac
-            ),
-        );
-        check(
-            (0.0..1.0).contains(&t.lr_decay_start),
-            format!(
-                "train.lr_decay_start: must be in [0, 1), got {}",
-                t.lr_decay_start
-            ),
-        );
-        check(
-            (0.0..=1.0).contains(&t.coord_lr_final_frac),
-            format!(
-                "train.coord_lr_final_frac: must be in [0, 1], got {}",
-                t.coord_lr_final_frac
-            ),
-        );
-        check(
-            (0.0..=1.0).contains(&t.coord_lr_decay_start)
-                && (t.coord_lr_decay_start..=1.0).contains(&t.coord_lr_decay_end),
-            format!(
-                "train.coord_lr_decay_start, train.coord_lr_decay_end: must satisfy 0 ≤ start ≤ end ≤ 1, got {} and {}",
-                t.coord_lr_decay_start, t.coord_lr_decay_end
-            ),
-        );
-        check(
-            t.weight_decay >= 0.0,
-            format!("train.weight_decay: must be ≥ 0, got {}", t.weight_decay),
-        );
-        check(
-            (0.0..1.0).contains(&t.advantage_alpha),
-            format!(
-                "train.advantage_alpha: must be in [0, 1), got {}",
-                t.advantage_alpha
-            ),
-        );
-        check(
-            (0.0..=1.0).contains(&t.ema_tau),
-            format!("train.ema_tau: must be in [0, 1], got {}", t.ema_tau),
-        );
-        check(
-            t.adam_eps > 0.0 && t.adam_eps < 1.0,
-            format!("train.adam_eps: must be in (0, 1), got {}", t.adam_eps),
-        );
-        check(
-            t.grad_clip > 0.0,
-            format!("train.grad_clip: must be > 0, got {}", t.grad_clip),
-        );
-        check(
-            (1..=1000).contains(&t.chunk_len),
-            format!("train.chunk_len: must be in 1..=1000, got {}", t.chunk_len),
-        );
-        check(
-            t.burn_in < t.chunk_len,
-            format!(
-                "train.burn_in: must be < chunk_len ({}), got {}",
-                t.chunk_len, t.burn_in
-            ),
-        );
-        check(
-            (1..=4096).contains(&t.batch_size),
-            format!(
-                "train.batch_size: must be in 1..=4096, got {}",
-                t.batch_size
-            ),
-        );
-        check(
-            t.buffer_capacity >= t.chunk_len * t.batch_size,
-            format!(
-                "train.buffer_capacity: must hold at least batch_size × chunk_len = {} steps, got {}",
-                t.chunk_len * t.batch_size,
-                t.buffer_capacity
-            ),
-        );
-        check(
-            t.warmup_steps <= t.buffer_capacity,
-            format!(
-                "train.warmup_steps: must be ≤ buffer_capacity ({}), got {}",
-                t.buffer_capacity, t.warmup_steps
-            ),
-        );
-        check(
-            t.replay_ratio > 0.0 && t.replay_ratio <= 100.0,
-            format!(
-                "train.replay_ratio: must be in (0, 100], got {}",
-                t.replay_ratio
-            ),
-        );
-        check(t.log_every >= 1, "train.log_every: must be ≥ 1".into());
-        check(
-            t.checkpoint_every >= 1,
-            "train.checkpoint_every: must be ≥ 1".into(),
-        );
-        check(
-            (1..=100_000).contains(&self.eval.episodes),
-            format!(
-                "eval.episodes: must be in 1..=100000, got {}",
-                self.eval.episodes
-            ),
-        );
-        check(
-            (0.0..=1.0).contains(&self.eval.epsilon),
-            format!("eval.epsilon: must be in [0, 1], got {}", self.eval.epsilon),
-        );
-        let c = &self.cluster;
-        check(
-            (1..=60_000).contains(&c.step_deadline_ms),
-            format!(
-                "cluster.step_deadline_ms: must be in 1..=60000, got {}",
-                c.step_deadline_ms
-            ),
-        );
-        check(
-            c.weights_every >= 1,
-            "cluster.weights_every: must be ≥ 1".into(),
-        );
-        check(
-            c.max_policy_lag >= 1,
-            "cluster.max_policy_lag: must be ≥ 1".into(),
-        );
-        check(
-            c.learner_endpoint.starts_with("tcp/"),
-            format!(
-                "cluster.learner_endpoint: must be a Zenoh TCP endpoint like tcp/127.0.0.1:7447, got {:?}",
-                c.learner_endpoint
-            ),
-        );
-        check(
-            c.pace_slack.is_finite() && (1.0..=1000.0).contains(&c.pace_slack),
-            format!(
-                "cluster.pace_slack: must be in [1, 1000], got {}",
-                c.pace_slack
-            ),
-        );
-        check(
-            (1..=600_000).contains(&c.pace_wait_ms),
-            format!(
-                "cluster.pace_wait_ms: must be in 1..=600000, got {}",
-                c.pace_wait_ms
-            ),
-        );
-        check(
-            (10..=3_600_000).contains(&c.system_log_ms),
-            format!(
-                "cluster.system_log_ms: must be in 10..=3600000, got {}",
-                c.system_log_ms
-            ),
-        );
-        p
+        self.agent.validate(&mut r);
+        self.train.validate(&mut r);
+        self.eval.validate(&mut r);
+        self.cluster.validate(&mut r);
+        r.0
     }
 
     /// The resolved config as TOML (what `comix config show` prints and runs save).
@@ -776,6 +528,229 @@ fn parse_value(raw: &str) -> toml::Value {
             .remove("v")
             .unwrap_or_else(|| toml::Value::String(raw.to_string())),
         Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+/// Every problem found, one message each naming its key ([`Config::validate`]).
+struct Rules(Vec<String>);
+
+impl Rules {
+    fn check(&mut self, ok: bool, msg: String) {
+        if !ok {
+            self.0.push(msg);
+        }
+    }
+
+    /// `key` must lie in `allowed`: an interval `"[a, b]"`, `"(a, b]"`, `"[a, b)"`, `"(a, b)"`
+    /// or a bound `"> a"`, `"≥ a"`; the message says so with the value.
+    fn real(&mut self, key: &str, value: f64, shown: &dyn std::fmt::Display, allowed: &str) {
+        if !within(value, allowed) {
+            let how = if allowed.starts_with(['[', '(']) {
+                "must be in "
+            } else {
+                "must be "
+            };
+            self.0.push(format!("{key}: {how}{allowed}, got {shown}"));
+        }
+    }
+
+    /// `key` must lie in `lo..=hi`.
+    fn count(&mut self, key: &str, value: usize, lo: usize, hi: usize) {
+        if !(lo..=hi).contains(&value) {
+            self.0
+                .push(format!("{key}: must be in {lo}..={hi}, got {value}"));
+        }
+    }
+
+    /// `key` must be ≥ 1.
+    fn at_least_one(&mut self, key: &str, value: u64) {
+        self.check(value >= 1, format!("{key}: must be ≥ 1"));
+    }
+}
+
+/// Whether `v` lies in the interval or bound written as text (see [`Rules::real`]).
+fn within(v: f64, allowed: &str) -> bool {
+    let num = |t: &str| t.trim().parse::<f64>().unwrap_or(f64::NAN);
+    if let Some(lo) = allowed.strip_prefix("> ") {
+        return v > num(lo);
+    }
+    if let Some(lo) = allowed.strip_prefix("≥ ") {
+        return v >= num(lo);
+    }
+    let (open_lo, open_hi) = (allowed.starts_with('('), allowed.ends_with(')'));
+    let inner = &allowed[1..allowed.len() - 1];
+    let Some((lo, hi)) = inner.split_once(',') else {
+        return false;
+    };
+    let (lo, hi) = (num(lo), num(hi));
+    let above = if open_lo { v > lo } else { v >= lo };
+    let below = if open_hi { v < hi } else { v <= hi };
+    above && below
+}
+
+/// One rule per row: key, value, what is allowed (see [`Rules::real`]).
+macro_rules! reals {
+    ($r:expr, $( ($key:literal, $v:expr, $allowed:literal) ),* $(,)?) => {
+        $( $r.real($key, f64::from($v), &$v, $allowed); )*
+    };
+}
+
+impl AgentConfig {
+    fn validate(&self, r: &mut Rules) {
+        r.count("agent.hidden", self.hidden, 1, 4096);
+        r.count("agent.coord_hidden", self.coord_hidden, 1, 4096);
+        r.count("agent.mixer_hidden", self.mixer_hidden, 1, 1024);
+        r.check(
+            matches!(self.fe_layers, 2 | 3),
+            format!("agent.fe_layers: must be 2 or 3, got {}", self.fe_layers),
+        );
+        r.check(
+            (0.0..=1.0).contains(&self.eps_start) && (0.0..=1.0).contains(&self.eps_end),
+            format!(
+                "agent.eps_start/eps_end: must be in [0, 1], got {} / {}",
+                self.eps_start, self.eps_end
+            ),
+        );
+        reals!(
+            r,
+            ("agent.gumbel_tau", self.gumbel_tau, "> 0"),
+            ("agent.eps_anneal_frac", self.eps_anneal_frac, "[0, 1]"),
+            ("agent.eps_ladder", self.eps_ladder, "[0, 64]"),
+            ("agent.boltzmann_tau", self.boltzmann_tau, "> 0"),
+        );
+    }
+}
+
+impl TrainConfig {
+    fn validate(&self, r: &mut Rules) {
+        r.at_least_one("train.env_steps", self.env_steps);
+        r.count("train.n_envs", self.n_envs, 1, 4096);
+        r.check(
+            (1..=self.chunk_len.max(1)).contains(&self.n_step),
+            format!(
+                "train.n_step: must be in 1..=chunk_len ({}), got {}",
+                self.chunk_len, self.n_step
+            ),
+        );
+        r.check(
+            !self.n_step_cut || self.double_q,
+            "train.n_step_cut: needs train.double_q = true (the cut compares with its argmax)"
+                .into(),
+        );
+        r.at_least_one("train.hard_target_every", self.hard_target_every);
+        reals!(
+            r,
+            ("train.gamma", self.gamma, "[0, 1]"),
+            ("train.huber_delta", self.huber_delta, "> 0"),
+            ("train.lambda_q", self.lambda_q, "> 0"),
+            ("train.target_tau", self.target_tau, "(0, 1]"),
+            ("train.lr_q", self.lr_q, "(0, 1)"),
+            ("train.lr_coord", self.lr_coord, "[0, 1)"),
+            ("train.lr_final_frac", self.lr_final_frac, "(0, 1]"),
+            ("train.lr_decay_start", self.lr_decay_start, "[0, 1)"),
+            (
+                "train.coord_lr_final_frac",
+                self.coord_lr_final_frac,
+                "[0, 1]"
+            ),
+        );
+        r.check(
+            (0.0..=1.0).contains(&self.coord_lr_decay_start)
+                && (self.coord_lr_decay_start..=1.0).contains(&self.coord_lr_decay_end),
+            format!(
+                "train.coord_lr_decay_start, train.coord_lr_decay_end: must satisfy 0 ≤ start ≤ end ≤ 1, got {} and {}",
+                self.coord_lr_decay_start, self.coord_lr_decay_end
+            ),
+        );
+        reals!(
+            r,
+            ("train.weight_decay", self.weight_decay, "≥ 0"),
+            ("train.advantage_alpha", self.advantage_alpha, "[0, 1)"),
+            ("train.ema_tau", self.ema_tau, "[0, 1]"),
+            ("train.adam_eps", self.adam_eps, "(0, 1)"),
+            ("train.grad_clip", self.grad_clip, "> 0"),
+        );
+        r.count("train.chunk_len", self.chunk_len, 1, 1000);
+        self.validate_replay(r);
+        r.at_least_one("train.log_every", self.log_every);
+        r.at_least_one("train.checkpoint_every", self.checkpoint_every);
+    }
+
+    /// The replay's sizes agree with each other.
+    fn validate_replay(&self, r: &mut Rules) {
+        r.check(
+            self.burn_in < self.chunk_len,
+            format!(
+                "train.burn_in: must be < chunk_len ({}), got {}",
+                self.chunk_len, self.burn_in
+            ),
+        );
+        r.count("train.batch_size", self.batch_size, 1, 4096);
+        r.check(
+            self.buffer_capacity >= self.chunk_len * self.batch_size,
+            format!(
+                "train.buffer_capacity: must hold at least batch_size × chunk_len = {} steps, got {}",
+                self.chunk_len * self.batch_size,
+                self.buffer_capacity
+            ),
+        );
+        r.check(
+            self.warmup_steps <= self.buffer_capacity,
+            format!(
+                "train.warmup_steps: must be ≤ buffer_capacity ({}), got {}",
+                self.buffer_capacity, self.warmup_steps
+            ),
+        );
+        reals!(r, ("train.replay_ratio", self.replay_ratio, "(0, 100]"));
+    }
+}
+
+impl EvalConfig {
+    fn validate(&self, r: &mut Rules) {
+        r.count("eval.episodes", self.episodes, 1, 100_000);
+        reals!(r, ("eval.epsilon", self.epsilon, "[0, 1]"));
+    }
+}
+
+impl ClusterConfig {
+    fn validate(&self, r: &mut Rules) {
+        r.check(
+            (1..=60_000).contains(&self.step_deadline_ms),
+            format!(
+                "cluster.step_deadline_ms: must be in 1..=60000, got {}",
+                self.step_deadline_ms
+            ),
+        );
+        r.at_least_one("cluster.weights_every", self.weights_every);
+        r.at_least_one("cluster.max_policy_lag", self.max_policy_lag);
+        r.check(
+            self.learner_endpoint.starts_with("tcp/"),
+            format!(
+                "cluster.learner_endpoint: must be a Zenoh TCP endpoint like tcp/127.0.0.1:7447, got {:?}",
+                self.learner_endpoint
+            ),
+        );
+        r.check(
+            self.pace_slack.is_finite() && (1.0..=1000.0).contains(&self.pace_slack),
+            format!(
+                "cluster.pace_slack: must be in [1, 1000], got {}",
+                self.pace_slack
+            ),
+        );
+        r.check(
+            (1..=600_000).contains(&self.pace_wait_ms),
+            format!(
+                "cluster.pace_wait_ms: must be in 1..=600000, got {}",
+                self.pace_wait_ms
+            ),
+        );
+        r.check(
+            (10..=3_600_000).contains(&self.system_log_ms),
+            format!(
+                "cluster.system_log_ms: must be in 10..=3600000, got {}",
+                self.system_log_ms
+            ),
+        );
     }
 }
 

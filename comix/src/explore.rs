@@ -1,4 +1,4 @@
-//! Exploration (SPEC §2.6): ε-greedy with a linear schedule (thesis) or Boltzmann sampling
+//! Exploration (docs/design.md "Acting and exploration"): ε-greedy with a linear schedule (thesis) or Boltzmann sampling
 //! (release), applied to the final Q values of every alive agent. Done agents always stay.
 
 use rand::Rng;

@@ -254,6 +254,39 @@ impl Runner {
     }
 }
 
+/// Who heard whom when the intents travel over the bus (the actor's step, ARCHITECTURE.md
+/// "glossary": receiver i *heard* sender j when i ≠ j, both are alive and j's intent of the
+/// step arrived before the deadline). `own [E, n, P]` are the step's own messages, `alive
+/// [E, n]`, `arrived [n]` the senders whose intent came; `table [E, n, P]` gets every agent's
+/// row of `own` (the agents of a row are hosted together) and `present [E, n, n]` the heard
+/// matrix. Returns, per env row, the alive pairs whose intent did not arrive.
+pub fn heard_over_bus(
+    own: &[f32],
+    alive: &[bool],
+    arrived: &[bool],
+    table: &mut [f32],
+    present: &mut [bool],
+) -> Vec<u64> {
+    let n = arrived.len();
+    let e_count = alive.len() / n;
+    let p = own.len() / alive.len().max(1);
+    let mut missing = vec![0u64; e_count];
+    for e in 0..e_count {
+        for i in 0..n {
+            let row = (e * n + i) * p;
+            table[row..row + p].copy_from_slice(&own[row..row + p]);
+            for j in 0..n {
+                let pair = i != j && alive[e * n + i] && alive[e * n + j];
+                present[(e * n + i) * n + j] = pair && arrived[j];
+                if pair && !arrived[j] {
+                    missing[e] += 1;
+                }
+            }
+        }
+    }
+    missing
+}
+
 /// Who hears whom when every alive peer's message arrives: `present[i·n + j]` = i ≠ j and both
 /// alive. `alive` is [n], `present` [n, n].
 pub fn fill_present(alive: &[bool], n: usize, present: &mut [bool]) {

@@ -186,10 +186,10 @@ pub struct SummarizeArgs {
     /// Env seed of every re-evaluation (the same for every run; apart from training's).
     #[arg(long, default_value_t = 12345)]
     pub seed: u64,
-    /// Team return an evaluation must reach to be at the target (SPEC §5 Switch: 36).
+    /// Team return an evaluation must reach to be at the target (docs/design.md "Evaluation and the random floor" Switch: 36).
     #[arg(long, default_value_t = 36.0)]
     pub target_return: f64,
-    /// Share of episodes with every agent home it must reach (Switch; SPEC §5: 0.95).
+    /// Share of episodes with every agent home it must reach (Switch; docs/design.md "Evaluation and the random floor": 0.95).
     #[arg(long, default_value_t = 0.95)]
     pub target_success: f64,
     /// Only the per-config lines, not one line per run.

@@ -16,8 +16,8 @@ pub enum Error {
     },
     #[error("checkpoint {path}: {reason}")]
     Checkpoint { path: PathBuf, reason: String },
-    #[error("bus: {what}: {message}")]
-    Bus { what: &'static str, message: String },
+    #[error(transparent)]
+    Bus(#[from] bus::BusError),
     #[error("run directory {path}: {reason}")]
     RunDir { path: PathBuf, reason: String },
 }

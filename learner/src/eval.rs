@@ -1,4 +1,4 @@
-//! Greedy evaluation (SPEC §5): a fixed number of episodes on env seeds apart from training's,
+//! Greedy evaluation (docs/design.md "Evaluation and the random floor"): a fixed number of episodes on env seeds apart from training's,
 //! argmax actions (ε = `eval.epsilon`, 0 by default) and argmax Coordinator decisions
 //! (`eval.listen = all | none` overrides them, as a diagnostic).
 

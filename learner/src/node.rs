@@ -8,21 +8,16 @@
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use bus::wire::{ChunkShape, chunk_from_wire};
+use bus::{Encoded, Frame, LatestServer, Presence, Qos, Queue, Receiver, Sender, Session, Token};
 use comix::config::Config;
 use comix::replay::Chunk;
 use proto::bus::SessionSettings;
 use proto::{Control, EpisodeStats, Role, RunId, Status, TransitionChunk, Weights, keys};
 use serde::Serialize;
 use tracing::{info, warn};
-use zenoh::Wait;
-use zenoh::handlers::{FifoChannel, FifoChannelHandler};
-use zenoh::pubsub::{Publisher, Subscriber};
-use zenoh::qos::CongestionControl;
-use zenoh::query::Queryable;
-use zenoh::sample::{Sample, SampleKind};
 
 use crate::Error;
 use crate::core::{Core, EpisodeRecord, TrainSummary};
@@ -64,427 +59,451 @@ struct ActorInfo {
     chunks: u64,
 }
 
-fn bus_err(what: &'static str) -> impl Fn(zenoh::Error) -> Error {
-    move |e| Error::Bus {
-        what,
-        message: e.to_string(),
-    }
+/// The learner's topics on the bus.
+struct Links {
+    session: Session,
+    transitions: Receiver<TransitionChunk>,
+    episodes: Receiver<EpisodeStats>,
+    presence: Presence,
+    control_in: Receiver<Control>,
+    weights: Sender<Weights>,
+    control: Sender<Control>,
+    status: Sender<Status>,
+    latest: LatestServer<Weights>,
+    _token: Token,
 }
 
-/// Open a Zenoh session from bus settings.
-fn open_session(settings: &SessionSettings) -> Result<zenoh::Session, Error> {
-    let mut config = zenoh::Config::default();
-    for (key, value) in settings.json5_pairs() {
-        config.insert_json5(key, &value).map_err(|e| Error::Bus {
-            what: "configuring the session",
-            message: format!("{key} = {value}: {e}"),
-        })?;
-    }
-    zenoh::open(config)
-        .wait()
-        .map_err(bus_err("opening the session"))
-}
-
-struct Bus {
-    session: zenoh::Session,
-    transitions: Subscriber<FifoChannelHandler<Sample>>,
-    episodes: Subscriber<FifoChannelHandler<Sample>>,
-    alive: Subscriber<FifoChannelHandler<Sample>>,
-    control_in: Subscriber<FifoChannelHandler<Sample>>,
-    weights: Publisher<'static>,
-    control: Publisher<'static>,
-    status: Publisher<'static>,
-    latest: Arc<Mutex<Option<Vec<u8>>>>,
-    _queryable: Queryable<()>,
-    _token: zenoh::liveliness::LivelinessToken,
-}
-
-impl Bus {
+impl Links {
     fn open(run: &RunId, listen: &str) -> Result<Self, Error> {
-        let session = open_session(&SessionSettings::learner(listen))?;
-        let transitions = session
-            .declare_subscriber(keys::transitions_all(run))
-            .with(FifoChannel::new(256))
-            .wait()
-            .map_err(bus_err("subscribing to transitions"))?;
-        let episodes = session
-            .declare_subscriber(keys::episodes_all(run))
-            .with(FifoChannel::new(1024))
-            .wait()
-            .map_err(bus_err("subscribing to episodes"))?;
-        let alive = session
-            .liveliness()
-            .declare_subscriber(keys::alive_all(run))
-            .history(true)
-            .with(FifoChannel::new(1024))
-            .wait()
-            .map_err(bus_err("subscribing to liveliness"))?;
-        let control_in = session
-            .declare_subscriber(keys::control(run))
-            .with(FifoChannel::new(64))
-            .wait()
-            .map_err(bus_err("subscribing to control"))?;
-        let weights = session
-            .declare_publisher(keys::weights(run))
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(bus_err("declaring the weights publisher"))?;
-        let control = session
-            .declare_publisher(keys::control(run))
-            .congestion_control(CongestionControl::Block)
-            .wait()
-            .map_err(bus_err("declaring the control publisher"))?;
-        let status = session
-            .declare_publisher(keys::status(run))
-            .wait()
-            .map_err(bus_err("declaring status"))?;
-        let latest: Arc<Mutex<Option<Vec<u8>>>> = Arc::new(Mutex::new(None));
-        let served = latest.clone();
-        let queryable = session
-            .declare_queryable(keys::weights_latest(run))
-            .callback(move |query| {
-                // The lock is held only to clone the bytes; no await happens under it.
-                let bytes = served.lock().ok().and_then(|g| g.clone());
-                if let Some(bytes) = bytes
-                    && let Err(e) = query.reply(query.key_expr().clone(), bytes).wait()
-                {
-                    warn!(error = %e, "could not answer a weights query");
-                }
-            })
-            .wait()
-            .map_err(bus_err("declaring the weights queryable"))?;
-        let token = session
-            .liveliness()
-            .declare_token(keys::alive(run, Role::Learner, "0")?)
-            .wait()
-            .map_err(bus_err("declaring liveliness"))?;
+        let session = Session::open(&SessionSettings::learner(listen))?;
         Ok(Self {
+            transitions: session.receiver(keys::transitions_all(run), Queue::Fifo(256))?,
+            episodes: session.receiver(keys::episodes_all(run), Queue::Fifo(1024))?,
+            presence: session.presence(keys::alive_all(run), 1024)?,
+            control_in: session.receiver(keys::control(run), Queue::Fifo(64))?,
+            weights: session.sender(keys::weights(run), Qos::RELIABLE)?,
+            control: session.sender(keys::control(run), Qos::RELIABLE)?,
+            status: session.sender(keys::status(run), Qos::DROPPABLE)?,
+            latest: session.serve_latest(keys::weights_latest(run))?,
+            _token: session.announce(keys::alive(run, Role::Learner, "0")?)?,
             session,
-            transitions,
-            episodes,
-            alive,
-            control_in,
-            weights,
-            control,
-            status,
-            latest,
-            _queryable: queryable,
-            _token: token,
         })
     }
-}
-
-/// Turn a validated wire chunk into a replay chunk, checking it fits this run's network.
-pub fn chunk_from_wire(
-    m: &TransitionChunk,
-    n_agents: usize,
-    obs_dim: usize,
-    msg_dim: usize,
-    hidden_len: usize,
-) -> Result<Chunk, String> {
-    let fits = usize::from(m.n_agents) == n_agents
-        && usize::from(m.obs_dim) == obs_dim
-        && usize::from(m.msg_dim) == msg_dim
-        && m.hidden_len as usize == hidden_len;
-    if !fits {
-        return Err(format!(
-            "shape n={} d={} P={} hidden={} does not match the run's n={n_agents} d={obs_dim} P={msg_dim} hidden={hidden_len}",
-            m.n_agents, m.obs_dim, m.msg_dim, m.hidden_len
-        ));
-    }
-    let c = Chunk {
-        len: usize::from(m.len),
-        n_agents,
-        obs_dim,
-        msg_dim,
-        hidden_len,
-        obs: m.obs.clone(),
-        actions: m.actions.clone(),
-        rewards: m.rewards.clone(),
-        alive: m.alive.clone(),
-        terminated: m.terminated.clone(),
-        truncated: m.truncated.clone(),
-        messages: m.messages.clone(),
-        listen: m.listen.clone(),
-        heard: m.heard.clone(),
-        hidden: m.hidden.clone(),
-    };
-    c.check_shapes()?;
-    Ok(c)
-}
-
-/// Run the learner until its budget is spent, `Control::Stop` arrives, or `stop` is raised.
-pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainSummary, Error> {
-    let run = RunId::new(cfg.name.clone()).map_err(|e| Error::RunDir {
-        path: opts.run_dir.clone(),
-        reason: e.to_string(),
-    })?;
-    let mut core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
-    let bus = Bus::open(&run, &opts.listen)?;
-    let dims = core.learner.dims();
-    let (n, d, p, hl) = (
-        dims.n_agents,
-        dims.obs_dim,
-        dims.msg_dim(),
-        dims.hidden_len(),
-    );
-    let mut version = weights_version(&core);
-    publish_weights(&bus, &mut core, version)?;
-    info!(listen = %opts.listen, run = %run, version, "learner up");
-
-    let mut counters = IngestCounters::default();
-    let mut actors: BTreeMap<u32, ActorInfo> = BTreeMap::new();
-    let mut live: HashSet<(u32, u64)> = HashSet::new();
-    let mut lags: Vec<u64> = Vec::new();
-    let mut last_status = Instant::now();
-    let mut last_system = Instant::now();
-    let weights_every = cfg.cluster.weights_every;
-    let mut staged: VecDeque<Sample> = VecDeque::new();
-    let mut staged_bytes = 0usize;
-
-    let stop_reason: String = loop {
-        if stop.load(Ordering::Relaxed) {
-            break "interrupted".to_string();
-        }
-        if core.budget_spent() {
-            break "budget spent".to_string();
-        }
-        if let Ok(Some(s)) = bus.control_in.try_recv()
-            && let Ok(Control::Stop { reason }) = proto::decode::<Control>(&s.payload().to_bytes())
-        {
-            break format!("stop: {reason}");
-        }
-
-        // Presence: actors joining and leaving (token id = "<actor>-<epoch>").
-        while let Ok(Some(s)) = bus.alive.try_recv() {
-            let Some((Role::Actor, id)) = keys::parse_alive(s.key_expr().as_str()) else {
-                continue;
-            };
-            let Some((a, e)) = id
-                .split_once('-')
-                .and_then(|(a, e)| Some((a.parse::<u32>().ok()?, e.parse::<u64>().ok()?)))
-            else {
-                continue;
-            };
-            match s.kind() {
-                SampleKind::Put => {
-                    info!(actor = a, epoch = e, "actor joined");
-                    live.insert((a, e));
-                    actors.entry(a).or_default().epochs.insert(e);
-                }
-                SampleKind::Delete => {
-                    info!(actor = a, epoch = e, "actor left");
-                    live.remove(&(a, e));
-                }
-            }
-        }
-
-        // Episode summaries → metrics.
-        while let Ok(Some(s)) = bus.episodes.try_recv() {
-            match proto::decode::<EpisodeStats>(&s.payload().to_bytes()) {
-                Ok(m) => {
-                    counters.episodes_received += 1;
-                    let rec = EpisodeRecord {
-                        team_return: m.team_return,
-                        length: m.length as usize,
-                        agent_returns: m.agent_returns,
-                        success: m.success,
-                        captures: m.captures,
-                        listened_pairs: m.listened_pairs,
-                        alive_pairs: m.alive_pairs,
-                        actor: Some(m.actor),
-                        intents_missing: m.intents_missing,
-                    };
-                    let lag = version.saturating_sub(m.policy_version) as f64;
-                    core.record_episode(&rec, &[("lag/episode", lag)])?;
-                }
-                Err(e) => {
-                    counters.episode_decode_errors += 1;
-                    warn!(key = %s.key_expr(), error = %e, "dropped bad episode stats");
-                }
-            }
-        }
-
-        // Arrivals go to a staging queue at once, so the bus never backs up into the
-        // transport while the learner is busy; the staged chunks enter the replay only as fast
-        // as the replay ratio allows (the oldest are dropped, and counted, past the bound).
-        while let Ok(Some(s)) = bus.transitions.try_recv() {
-            stage(&mut staged, &mut staged_bytes, s, &mut counters);
-        }
-        // Updates owed by the replay ratio come first; otherwise take in data.
-        if core.update_due() {
-            if core.update_once()?.is_some() && core.st.updates.is_multiple_of(weights_every) {
-                version = weights_version(&core);
-                publish_weights(&bus, &mut core, version)?;
-            }
-        } else if let Some(s) = staged.pop_front() {
-            staged_bytes -= s.payload().len();
-            ingest(
-                &s,
-                &mut core,
-                &mut counters,
-                &mut actors,
-                &live,
-                &mut lags,
-                version,
-                cfg,
-                (n, d, p, hl),
-            );
-        } else {
-            match bus.transitions.recv_timeout(Duration::from_millis(20)) {
-                Ok(Some(s)) => stage(&mut staged, &mut staged_bytes, s, &mut counters),
-                Ok(None) => counters.waits_for_data += 1,
-                Err(e) => {
-                    warn!(error = %e, "transitions subscriber closed");
-                    break "bus closed".to_string();
-                }
-            }
-        }
-
-        if last_status.elapsed() >= Duration::from_millis(500) {
-            last_status = Instant::now();
-            let status = status_of(&core, version, &live, &lags, &counters, staged.is_empty());
-            if let Ok(bytes) = proto::encode(&status) {
-                let _ = bus.status.put(bytes).wait();
-            }
-            let extra = format!(
-                " | actors {} | lag {}/{:.1}/{} | dropped {} | bad {}",
-                live.len(),
-                status.lag_min,
-                status.lag_mean,
-                status.lag_max,
-                counters.too_old + counters.unknown_epoch + counters.shape_errors,
-                counters.decode_errors
-            );
-            core.maybe_progress(&extra);
-        }
-        if last_system.elapsed() >= Duration::from_millis(cfg.cluster.system_log_ms) {
-            last_system = Instant::now();
-            log_system(
-                &mut core,
-                version,
-                &live,
-                &mut lags,
-                &counters,
-                &actors,
-                staged.len(),
-            )?;
-        }
-    };
-
-    info!(reason = %stop_reason, updates = core.st.updates, "learner stopping");
-    if let Ok(bytes) = proto::encode(&Control::Stop {
-        reason: stop_reason.clone(),
-    }) {
-        let _ = bus.control.put(bytes).wait();
-    }
-    log_system(
-        &mut core,
-        version,
-        &live,
-        &mut lags,
-        &counters,
-        &actors,
-        staged.len(),
-    )?;
-    let counters_path = opts.run_dir.join("ingest.json");
-    let text = serde_json::to_string_pretty(&counters).unwrap_or_default();
-    crate::checkpoint::write_atomic(&counters_path, text.as_bytes())?;
-    let interrupted = !core.budget_spent();
-    let summary = core.finish(interrupted)?;
-    let _ = bus.session.close().wait();
-    Ok(summary)
 }
 
 /// Bound of the staging queue, in payload bytes.
 const STAGING_BYTES: usize = 256 << 20;
 
-fn stage(
-    staged: &mut VecDeque<Sample>,
-    bytes: &mut usize,
-    s: Sample,
-    counters: &mut IngestCounters,
-) {
-    *bytes += s.payload().len();
-    staged.push_back(s);
-    while *bytes > STAGING_BYTES {
-        match staged.pop_front() {
-            Some(old) => {
-                *bytes -= old.payload().len();
-                counters.backlog_dropped += 1;
-            }
-            None => break,
+/// The ingest path: arrivals staged at once, then checked one by one (known actor epoch, the
+/// actor's own key, policy lag, shape, sequence) before they enter the replay.
+struct Intake {
+    shape: ChunkShape,
+    max_policy_lag: u64,
+    counters: IngestCounters,
+    actors: BTreeMap<u32, ActorInfo>,
+    /// Actor epochs whose liveliness token is up.
+    live: HashSet<(u32, u64)>,
+    /// Policy lags of the chunks taken in since the last system record.
+    lags: Vec<u64>,
+    staged: VecDeque<Frame>,
+    staged_bytes: usize,
+}
+
+impl Intake {
+    fn new(shape: ChunkShape, max_policy_lag: u64) -> Self {
+        Self {
+            shape,
+            max_policy_lag,
+            counters: IngestCounters::default(),
+            actors: BTreeMap::new(),
+            live: HashSet::new(),
+            lags: Vec::new(),
+            staged: VecDeque::new(),
+            staged_bytes: 0,
         }
+    }
+
+    /// Queue a frame; past the bound the oldest are dropped (and counted).
+    fn stage(&mut self, frame: Frame) {
+        self.staged_bytes += frame.len();
+        self.staged.push_back(frame);
+        while self.staged_bytes > STAGING_BYTES {
+            match self.staged.pop_front() {
+                Some(old) => {
+                    self.staged_bytes -= old.len();
+                    self.counters.backlog_dropped += 1;
+                }
+                None => break,
+            }
+        }
+    }
+
+    fn unstage(&mut self) -> Option<Frame> {
+        let frame = self.staged.pop_front()?;
+        self.staged_bytes -= frame.len();
+        Some(frame)
+    }
+
+    /// An actor epoch joined or left (token id = "<actor>-<epoch>").
+    fn presence(&mut self, actor: u32, epoch: u64, joined: bool) {
+        if joined {
+            info!(actor, epoch, "actor joined");
+            self.live.insert((actor, epoch));
+            self.actors.entry(actor).or_default().epochs.insert(epoch);
+        } else {
+            info!(actor, epoch, "actor left");
+            self.live.remove(&(actor, epoch));
+        }
+    }
+
+    /// Check one staged chunk against the run at weights `version`: the replay stream and
+    /// chunk it makes, or `None` (counted and logged) when it must be dropped.
+    fn admit(
+        &mut self,
+        frame: &Frame,
+        rx: &mut Receiver<TransitionChunk>,
+        version: u64,
+    ) -> Option<(u64, Chunk)> {
+        let c = &mut self.counters;
+        c.chunks_received += 1;
+        let Some(m) = rx.decode(frame) else {
+            c.decode_errors += 1;
+            return None;
+        };
+        if keys::parse_actor_from_transitions(frame.key()) != Some(m.actor) {
+            c.shape_errors += 1;
+            warn!(key = %frame.key(), actor = m.actor, "chunk published under another actor's key");
+            return None;
+        }
+        let known = self.live.contains(&(m.actor, m.epoch))
+            || self
+                .actors
+                .get(&m.actor)
+                .is_some_and(|a| a.epochs.contains(&m.epoch));
+        if !known {
+            c.unknown_epoch += 1;
+            warn!(
+                actor = m.actor,
+                epoch = m.epoch,
+                "dropped a chunk from an unknown actor epoch"
+            );
+            return None;
+        }
+        let lag = version.saturating_sub(m.policy_version);
+        if lag > self.max_policy_lag {
+            c.too_old += 1;
+            return None;
+        }
+        let chunk = match chunk_from_wire(&m, self.shape) {
+            Ok(chunk) => chunk,
+            Err(reason) => {
+                c.shape_errors += 1;
+                warn!(actor = m.actor, %reason, "dropped a chunk that does not fit");
+                return None;
+            }
+        };
+        let info = self.actors.entry(m.actor).or_default();
+        let next = info.next_seq.entry(m.epoch).or_insert(0);
+        if m.seq > *next {
+            c.seq_gaps += m.seq - *next;
+        }
+        *next = m.seq + 1;
+        info.env_steps += chunk.len as u64;
+        info.chunks += 1;
+        self.lags.push(lag);
+        c.chunks_used += 1;
+        // One stream per actor epoch and env row: its chunks arrive in episode order.
+        let stream = (u64::from(m.actor) << 48) ^ (m.epoch << 16) ^ u64::from(m.env_slot);
+        Some((stream, chunk))
+    }
+
+    /// `(min, mean, max)` of the lags since the last system record.
+    fn lag_stats(&self) -> (u64, f32, u64) {
+        let min = self.lags.iter().copied().min().unwrap_or(0);
+        let max = self.lags.iter().copied().max().unwrap_or(0);
+        let mean = if self.lags.is_empty() {
+            0.0
+        } else {
+            self.lags.iter().sum::<u64>() as f32 / self.lags.len() as f32
+        };
+        (min, mean, max)
+    }
+
+    /// Chunks dropped by a check (not the decode errors).
+    fn dropped(&self) -> u64 {
+        let c = &self.counters;
+        c.too_old + c.unknown_epoch + c.shape_errors
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn ingest(
-    s: &Sample,
-    core: &mut Core,
-    counters: &mut IngestCounters,
-    actors: &mut BTreeMap<u32, ActorInfo>,
-    live: &HashSet<(u32, u64)>,
-    lags: &mut Vec<u64>,
+/// The learner process: its [`Core`] (replay, updates, records), bus links and intake.
+struct LearnerNode<'a> {
+    cfg: &'a Config,
+    opts: &'a NodeOptions,
+    core: Core,
+    links: Links,
+    intake: Intake,
+    /// Version of the weights last published.
     version: u64,
-    cfg: &Config,
-    (n, d, p, hl): (usize, usize, usize, usize),
-) {
-    counters.chunks_received += 1;
-    let m = match proto::decode::<TransitionChunk>(&s.payload().to_bytes()) {
-        Ok(m) => m,
-        Err(e) => {
-            counters.decode_errors += 1;
-            warn!(key = %s.key_expr(), error = %e, "dropped a bad chunk");
-            return;
+    last_status: Instant,
+    last_system: Instant,
+}
+
+/// Run the learner until its budget is spent, `Control::Stop` arrives, or `stop` is raised.
+pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainSummary, Error> {
+    let mut node = LearnerNode::start(cfg, opts)?;
+    let reason = loop {
+        if stop.load(Ordering::Relaxed) {
+            break "interrupted".to_string();
         }
-    };
-    if keys::parse_actor_from_transitions(s.key_expr().as_str()) != Some(m.actor) {
-        counters.shape_errors += 1;
-        warn!(key = %s.key_expr(), actor = m.actor, "chunk published under another actor's key");
-        return;
-    }
-    let known = live.contains(&(m.actor, m.epoch))
-        || actors
-            .get(&m.actor)
-            .is_some_and(|a| a.epochs.contains(&m.epoch));
-    if !known {
-        counters.unknown_epoch += 1;
-        warn!(
-            actor = m.actor,
-            epoch = m.epoch,
-            "dropped a chunk from an unknown actor epoch"
-        );
-        return;
-    }
-    let lag = version.saturating_sub(m.policy_version);
-    if lag > cfg.cluster.max_policy_lag {
-        counters.too_old += 1;
-        return;
-    }
-    let chunk = match chunk_from_wire(&m, n, d, p, hl) {
-        Ok(c) => c,
-        Err(reason) => {
-            counters.shape_errors += 1;
-            warn!(actor = m.actor, %reason, "dropped a chunk that does not fit");
-            return;
+        if node.core.budget_spent() {
+            break "budget spent".to_string();
         }
+        if let Some(reason) = node.poll_control() {
+            break reason;
+        }
+        node.poll_presence();
+        node.take_episodes()?;
+        node.stage_arrivals();
+        if let Some(reason) = node.work()? {
+            break reason;
+        }
+        node.report()?;
     };
-    let info = actors.entry(m.actor).or_default();
-    let next = info.next_seq.entry(m.epoch).or_insert(0);
-    if m.seq > *next {
-        counters.seq_gaps += m.seq - *next;
+    node.finish(reason)
+}
+
+impl<'a> LearnerNode<'a> {
+    /// Open (or resume) the run, join the bus as its router and publish the first weights.
+    fn start(cfg: &'a Config, opts: &'a NodeOptions) -> Result<Self, Error> {
+        let run = RunId::new(cfg.name.clone()).map_err(|e| Error::RunDir {
+            path: opts.run_dir.clone(),
+            reason: e.to_string(),
+        })?;
+        let core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
+        let links = Links::open(&run, &opts.listen)?;
+        let dims = core.learner.dims();
+        let shape = ChunkShape {
+            n_agents: dims.n_agents,
+            obs_dim: dims.obs_dim,
+            msg_dim: dims.msg_dim(),
+            hidden_len: dims.hidden_len(),
+        };
+        let mut node = Self {
+            cfg,
+            opts,
+            version: weights_version(&core),
+            core,
+            links,
+            intake: Intake::new(shape, cfg.cluster.max_policy_lag),
+            last_status: Instant::now(),
+            last_system: Instant::now(),
+        };
+        node.publish_weights()?;
+        info!(listen = %opts.listen, run = %run, version = node.version, "learner up");
+        Ok(node)
     }
-    *next = m.seq + 1;
-    info.env_steps += chunk.len as u64;
-    info.chunks += 1;
-    lags.push(lag);
-    counters.chunks_used += 1;
-    let steps = chunk.len as u64;
-    // One stream per actor epoch and env row: its chunks arrive in episode order.
-    let stream = (u64::from(m.actor) << 48) ^ (m.epoch << 16) ^ u64::from(m.env_slot);
-    core.push_chunk(stream, chunk);
-    core.add_env_steps(steps);
+
+    /// A `Control::Stop`, if one came (one message per turn of the loop).
+    fn poll_control(&mut self) -> Option<String> {
+        match self.links.control_in.try_next()?.msg {
+            Control::Stop { reason } => Some(format!("stop: {reason}")),
+            _ => None,
+        }
+    }
+
+    /// Presence: actors joining and leaving.
+    fn poll_presence(&mut self) {
+        while let Some(ev) = self.links.presence.try_next() {
+            if let Some((actor, epoch)) = ev.actor_epoch() {
+                self.intake.presence(actor, epoch, ev.joined);
+            }
+        }
+    }
+
+    /// Episode summaries → metrics.
+    fn take_episodes(&mut self) -> Result<(), Error> {
+        while let Some(d) = self.links.episodes.try_next() {
+            let m = d.msg;
+            self.intake.counters.episodes_received += 1;
+            let rec = EpisodeRecord {
+                team_return: m.team_return,
+                length: m.length as usize,
+                agent_returns: m.agent_returns,
+                success: m.success,
+                captures: m.captures,
+                listened_pairs: m.listened_pairs,
+                alive_pairs: m.alive_pairs,
+                actor: Some(m.actor),
+                intents_missing: m.intents_missing,
+            };
+            let lag = self.version.saturating_sub(m.policy_version) as f64;
+            self.core.record_episode(&rec, &[("lag/episode", lag)])?;
+        }
+        self.intake.counters.episode_decode_errors = self.links.episodes.decode_errors();
+        Ok(())
+    }
+
+    /// Arrivals go to the staging queue at once, so the bus never backs up into the
+    /// transport while the learner is busy; they enter the replay only as fast as the replay
+    /// ratio allows.
+    fn stage_arrivals(&mut self) {
+        while let Some(frame) = self.links.transitions.try_frame() {
+            self.intake.stage(frame);
+        }
+    }
+
+    /// Updates owed by the replay ratio come first; otherwise take in one staged chunk, or
+    /// wait briefly for one. `Some(reason)` when the bus closed.
+    fn work(&mut self) -> Result<Option<String>, Error> {
+        if self.core.update_due() {
+            if self.core.update_once()?.is_some()
+                && self
+                    .core
+                    .st
+                    .updates
+                    .is_multiple_of(self.cfg.cluster.weights_every)
+            {
+                self.version = weights_version(&self.core);
+                self.publish_weights()?;
+            }
+        } else if let Some(frame) = self.intake.unstage() {
+            let admitted = self
+                .intake
+                .admit(&frame, &mut self.links.transitions, self.version);
+            if let Some((stream, chunk)) = admitted {
+                let steps = chunk.len as u64;
+                self.core.push_chunk(stream, chunk);
+                self.core.add_env_steps(steps);
+            }
+        } else {
+            match self
+                .links
+                .transitions
+                .frame_timeout(Duration::from_millis(20))
+            {
+                Ok(Some(frame)) => self.intake.stage(frame),
+                Ok(None) => self.intake.counters.waits_for_data += 1,
+                Err(e) => {
+                    warn!(error = %e, "transitions subscriber closed");
+                    return Ok(Some("bus closed".to_string()));
+                }
+            }
+        }
+        Ok(None)
+    }
+
+    /// The status for actors and the launcher every 500 ms, a `system` record on its period.
+    fn report(&mut self) -> Result<(), Error> {
+        if self.last_status.elapsed() >= Duration::from_millis(500) {
+            self.last_status = Instant::now();
+            let status = self.status();
+            if let Err(e) = self.links.status.put(&status) {
+                warn!(error = %e, "could not publish the status");
+            }
+            let extra = format!(
+                " | actors {} | lag {}/{:.1}/{} | dropped {} | bad {}",
+                self.intake.live.len(),
+                status.lag_min,
+                status.lag_mean,
+                status.lag_max,
+                self.intake.dropped(),
+                self.intake.counters.decode_errors
+            );
+            self.core.maybe_progress(&extra);
+        }
+        if self.last_system.elapsed() >= Duration::from_millis(self.cfg.cluster.system_log_ms) {
+            self.last_system = Instant::now();
+            self.log_system()?;
+        }
+        Ok(())
+    }
+
+    /// Encode the online policy once; publish it and serve it to joining actors.
+    fn publish_weights(&mut self) -> Result<(), Error> {
+        let record = self.core.learner.policy_bytes()?;
+        let st = &self.core.st;
+        let w = Weights::new(self.version, st.updates, st.env_steps, record);
+        let frame = Encoded::new(&w)?;
+        self.links.latest.set(&frame);
+        Ok(self.links.weights.put_encoded(&frame)?)
+    }
+
+    fn status(&self) -> Status {
+        let (lag_min, lag_mean, lag_max) = self.intake.lag_stats();
+        let core = &self.core;
+        let wall = core.wall().max(1e-9);
+        Status {
+            updates: core.st.updates,
+            env_steps: core.st.env_steps,
+            weights_version: self.version,
+            actors: self.intake.live.len() as u32,
+            lag_min,
+            lag_mean,
+            lag_max,
+            env_steps_per_s: (core.st.env_steps as f64 / wall) as f32,
+            updates_per_s: (core.st.updates as f64 / wall) as f32,
+            last_return: core.last_return.map(|r| r as f32),
+            chunks_dropped: self.intake.dropped(),
+            decode_errors: self.intake.counters.decode_errors,
+            // Owed no update and nothing staged to take in: the next data is wanted now.
+            waiting_for_data: !core.update_due() && self.intake.staged.is_empty(),
+        }
+    }
+
+    fn log_system(&mut self) -> Result<(), Error> {
+        let s = self.status();
+        let c = &self.intake.counters;
+        let mut vals: Vec<(String, f64)> = vec![
+            ("system/weights_version".into(), self.version as f64),
+            ("system/actors".into(), f64::from(s.actors)),
+            ("lag/min".into(), s.lag_min as f64),
+            ("lag/mean".into(), f64::from(s.lag_mean)),
+            ("lag/max".into(), s.lag_max as f64),
+            ("system/chunks_received".into(), c.chunks_received as f64),
+            ("system/chunks_used".into(), c.chunks_used as f64),
+            ("system/decode_errors".into(), c.decode_errors as f64),
+            ("system/shape_errors".into(), c.shape_errors as f64),
+            ("system/unknown_epoch".into(), c.unknown_epoch as f64),
+            ("system/too_old".into(), c.too_old as f64),
+            ("system/seq_gaps".into(), c.seq_gaps as f64),
+            ("system/waits_for_data".into(), c.waits_for_data as f64),
+            (
+                "system/episode_decode_errors".into(),
+                c.episode_decode_errors as f64,
+            ),
+            ("system/backlog_dropped".into(), c.backlog_dropped as f64),
+            (
+                "system/staged_chunks".into(),
+                self.intake.staged.len() as f64,
+            ),
+        ];
+        for (a, info) in &self.intake.actors {
+            vals.push((format!("system/actor_{a}_env_steps"), info.env_steps as f64));
+            vals.push((format!("system/actor_{a}_chunks"), info.chunks as f64));
+        }
+        let refs: Vec<(&str, f64)> = vals.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        self.core.log_system(&refs)?;
+        self.intake.lags.clear();
+        Ok(())
+    }
+
+    /// Tell every process to stop, write the last records and the ingest counters, evaluate
+    /// and leave the bus.
+    fn finish(mut self, reason: String) -> Result<TrainSummary, Error> {
+        info!(reason = %reason, updates = self.core.st.updates, "learner stopping");
+        if let Err(e) = self.links.control.put(&Control::Stop { reason }) {
+            warn!(error = %e, "could not tell the actors to stop");
+        }
+        self.log_system()?;
+        let counters_path = self.opts.run_dir.join("ingest.json");
+        let text = serde_json::to_string_pretty(&self.intake.counters).unwrap_or_default();
+        crate::checkpoint::write_atomic(&counters_path, text.as_bytes())?;
+        let interrupted = !self.core.budget_spent();
+        let summary = self.core.finish(interrupted)?;
+        self.links.session.close();
+        Ok(summary)
+    }
 }
 
 /// The version of the weights after the current update: the update count plus one, with the
@@ -492,97 +511,4 @@ fn ingest(
 /// from an older checkpoint. Policy lag is therefore measured in updates.
 fn weights_version(core: &Core) -> u64 {
     (core.st.resumes << 40) + core.st.updates + 1
-}
-
-fn publish_weights(bus: &Bus, core: &mut Core, version: u64) -> Result<(), Error> {
-    let record = core.learner.policy_bytes()?;
-    let w = Weights::new(version, core.st.updates, core.st.env_steps, record);
-    let bytes = proto::encode(&w).map_err(|e| Error::Bus {
-        what: "encoding weights",
-        message: e.to_string(),
-    })?;
-    if let Ok(mut g) = bus.latest.lock() {
-        *g = Some(bytes.clone());
-    }
-    bus.weights
-        .put(bytes)
-        .wait()
-        .map_err(bus_err("publishing weights"))
-}
-
-fn status_of(
-    core: &Core,
-    version: u64,
-    live: &HashSet<(u32, u64)>,
-    lags: &[u64],
-    c: &IngestCounters,
-    nothing_staged: bool,
-) -> Status {
-    let (lag_min, lag_max) = (
-        lags.iter().copied().min().unwrap_or(0),
-        lags.iter().copied().max().unwrap_or(0),
-    );
-    let lag_mean = if lags.is_empty() {
-        0.0
-    } else {
-        lags.iter().sum::<u64>() as f32 / lags.len() as f32
-    };
-    let wall = core.wall().max(1e-9);
-    Status {
-        updates: core.st.updates,
-        env_steps: core.st.env_steps,
-        weights_version: version,
-        actors: live.len() as u32,
-        lag_min,
-        lag_mean,
-        lag_max,
-        env_steps_per_s: (core.st.env_steps as f64 / wall) as f32,
-        updates_per_s: (core.st.updates as f64 / wall) as f32,
-        last_return: core.last_return.map(|r| r as f32),
-        chunks_dropped: c.too_old + c.unknown_epoch + c.shape_errors,
-        decode_errors: c.decode_errors,
-        // Owed no update and nothing staged to take in: the next data is wanted now.
-        waiting_for_data: !core.update_due() && nothing_staged,
-    }
-}
-
-fn log_system(
-    core: &mut Core,
-    version: u64,
-    live: &HashSet<(u32, u64)>,
-    lags: &mut Vec<u64>,
-    c: &IngestCounters,
-    actors: &BTreeMap<u32, ActorInfo>,
-    staged: usize,
-) -> Result<(), Error> {
-    let s = status_of(core, version, live, lags, c, staged == 0);
-    let mut vals: Vec<(String, f64)> = vec![
-        ("system/weights_version".into(), version as f64),
-        ("system/actors".into(), f64::from(s.actors)),
-        ("lag/min".into(), s.lag_min as f64),
-        ("lag/mean".into(), f64::from(s.lag_mean)),
-        ("lag/max".into(), s.lag_max as f64),
-        ("system/chunks_received".into(), c.chunks_received as f64),
-        ("system/chunks_used".into(), c.chunks_used as f64),
-        ("system/decode_errors".into(), c.decode_errors as f64),
-        ("system/shape_errors".into(), c.shape_errors as f64),
-        ("system/unknown_epoch".into(), c.unknown_epoch as f64),
-        ("system/too_old".into(), c.too_old as f64),
-        ("system/seq_gaps".into(), c.seq_gaps as f64),
-        ("system/waits_for_data".into(), c.waits_for_data as f64),
-        (
-            "system/episode_decode_errors".into(),
-            c.episode_decode_errors as f64,
-        ),
-        ("system/backlog_dropped".into(), c.backlog_dropped as f64),
-        ("system/staged_chunks".into(), staged as f64),
-    ];
-    for (a, info) in actors {
-        vals.push((format!("system/actor_{a}_env_steps"), info.env_steps as f64));
-        vals.push((format!("system/actor_{a}_chunks"), info.chunks as f64));
-    }
-    let refs: Vec<(&str, f64)> = vals.iter().map(|(k, v)| (k.as_str(), *v)).collect();
-    core.log_system(&refs)?;
-    lags.clear();
-    Ok(())
 }

@@ -18,7 +18,7 @@ use crate::core::BEST_DIR;
 use crate::eval::{EvalSummary, evaluate};
 use crate::metrics::read_records;
 
-/// When an evaluation counts as at the target (SPEC §5 for Switch: return ≥ 36 and every
+/// When an evaluation counts as at the target (docs/design.md "Evaluation and the random floor" for Switch: return ≥ 36 and every
 /// agent home in ≥ 95 % of the episodes).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Target {

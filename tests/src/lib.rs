@@ -1,7 +1,7 @@
 //! Cross-process and end-to-end tests of comix, plus the test-only tools they share.
 //!
 //! The main tool is [`trace_check`]: an independent re-implementation of the Switch and
-//! Predator-Prey rules (SPEC §1, REFERENCE-IMPLEMENTATION §1.1–1.3) that replays a JSON-lines
+//! Predator-Prey rules (docs/design.md "Environments", "Switch", "Predator-Prey") that replays a JSON-lines
 //! episode trace written by `comix::env` and reports the first line where the env disagrees with
 //! the rules. Start with [`trace_check::check_trace`] and [`trace_check::Expect`]; the
 //! integration test `tests/traces.rs` feeds it traces of random rollouts of every preset.

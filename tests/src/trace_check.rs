@@ -1,6 +1,6 @@
 //! Independent replay of JSON-lines episode traces against the Switch and Predator-Prey rules.
 //!
-//! The rules are re-derived from SPEC §1 and REFERENCE-IMPLEMENTATION §1.1–1.3, not from the
+//! The rules are re-derived from docs/design.md "Environments", "Switch", "Predator-Prey", not from the
 //! code in `comix::env`, so that a bug there shows up as a disagreement here. [`check_trace`]
 //! reads a trace line by line, re-simulates every step from the previous line's state and the
 //! logged actions, and stops at the first line that disagrees, naming the line, episode, step,
@@ -24,22 +24,22 @@ use serde::Deserialize;
 /// A grid cell `(x, y)`; signed so that a logged position outside the grid can be reported.
 pub type Cell = (i64, i64);
 
-/// Switch goals ("switches") of agents 0..3 (§1.2): each agent must cross to the other room.
+/// Switch goals ("switches") of agents 0..3 (docs/design.md "Switch"): each agent must cross to the other room.
 pub const SWITCH_GOALS: [Cell; 4] = [(6, 0), (0, 0), (6, 2), (0, 2)];
 
-/// Switch start cells of agents 0..3 when starts are not random (`random_init=False`, §1.2).
+/// Switch start cells of agents 0..3 when starts are not random (`random_init=False`, docs/design.md "Switch").
 pub const SWITCH_FIXED_STARTS: [Cell; 4] = [(1, 0), (5, 0), (1, 2), (5, 2)];
 
 /// Switch grid: 7 columns × 3 rows.
 pub const SWITCH_GRID: (i64, i64) = (7, 3);
 
-/// Capture reward paid to every agent on a neighbour cell of a captured prey (§1.3).
+/// Capture reward paid to every agent on a neighbour cell of a captured prey (docs/design.md "Predator-Prey").
 pub const CAPTURE_REWARD: f64 = 5.0;
 
-/// Tag reward paid to every agent standing on a live prey at its turn (§1.3).
+/// Tag reward paid to every agent standing on a live prey at its turn (docs/design.md "Predator-Prey").
 pub const TAG_REWARD: f64 = 0.1;
 
-/// Displacement of an action (§1.1): 0 = x+1, 1 = y−1, 2 = x−1, 3 = y+1, 4 = stay.
+/// Displacement of an action (docs/design.md "Environments"): 0 = x+1, 1 = y−1, 2 = x−1, 3 = y+1, 4 = stay.
 pub fn action_delta(action: i64) -> Option<Cell> {
     match action {
         0 => Some((1, 0)),
@@ -511,6 +511,75 @@ impl Grid {
         self.in_bounds(c) && !self.wall[self.idx(c)]
     }
 }
+/// A reset's header: env name, t = 0, horizon and grid as expected.
+fn check_header(expect: &Expect, ctx: Ctx, raw: &RawLine) -> Result<(), TraceError> {
+    let env = ctx.field("env", raw.env.clone())?;
+    if env != expect.env.trace_name() {
+        return Err(ctx.err(Check::Header, "env", expect.env.trace_name(), env));
+    }
+    if raw.t != 0 {
+        return Err(ctx.err(Check::Header, "t at reset", 0, raw.t));
+    }
+    let horizon = ctx.field("horizon", raw.horizon)?;
+    if horizon != expect.horizon {
+        return Err(ctx.err(Check::Header, "horizon", expect.horizon, horizon));
+    }
+    let grid = ctx.field("grid", raw.grid)?;
+    if (grid[0], grid[1]) != expect.grid {
+        return Err(ctx.err(
+            Check::Header,
+            "grid",
+            format!("{:?}", expect.grid),
+            format!("{:?}", (grid[0], grid[1])),
+        ));
+    }
+    Ok(())
+}
+
+/// A reset's walls: inside the grid and exactly the expected ones (Switch: with the one open
+/// corridor row they show). Returns the grid with its walls and that row (0 for
+/// Predator-Prey).
+fn check_walls(
+    expect: &Expect,
+    ctx: Ctx,
+    walls: Option<Vec<[i64; 2]>>,
+) -> Result<(Grid, i64), TraceError> {
+    let (w, h) = expect.grid;
+    let bounds = Grid::new(w, h, []);
+    let mut walls: Vec<Cell> = ctx.field("walls", walls)?.into_iter().map(cell).collect();
+    if let Some(&c) = walls.iter().find(|&&c| !bounds.in_bounds(c)) {
+        return Err(ctx.err(Check::Walls, "wall cell", "inside the grid", show(c)));
+    }
+    walls.sort_unstable();
+    let corridor_row = match expect.env {
+        EnvKind::Switch => {
+            let open: Vec<i64> = (0..h)
+                .filter(|&y| (2..=4).all(|x| walls.binary_search(&(x, y)).is_err()))
+                .collect();
+            if open.len() != 1 {
+                return Err(ctx.err(
+                    Check::Walls,
+                    "open corridor rows (cells (2..=4, y) all free)",
+                    "exactly one",
+                    format!("{open:?}"),
+                ));
+            }
+            open[0]
+        }
+        EnvKind::PredatorPrey => 0,
+    };
+    let want_walls = expected_walls(expect, corridor_row);
+    if walls != want_walls {
+        return Err(ctx.err(
+            Check::Walls,
+            "walls",
+            show_cells(&want_walls),
+            show_cells(&walls),
+        ));
+    }
+    let grid = Grid::new(w, h, walls.iter().copied());
+    Ok((grid, corridor_row))
+}
 
 /// Expected wall cells of a preset, sorted.
 fn expected_walls(expect: &Expect, corridor_row: i64) -> Vec<Cell> {
@@ -623,67 +692,8 @@ impl<'a> Checker<'a> {
             self.report.first_episode = Some(raw.episode);
         }
 
-        // Header.
-        let env = ctx.field("env", raw.env)?;
-        if env != expect.env.trace_name() {
-            return Err(ctx.err(Check::Header, "env", expect.env.trace_name(), env));
-        }
-        if raw.t != 0 {
-            return Err(ctx.err(Check::Header, "t at reset", 0, raw.t));
-        }
-        let horizon = ctx.field("horizon", raw.horizon)?;
-        if horizon != expect.horizon {
-            return Err(ctx.err(Check::Header, "horizon", expect.horizon, horizon));
-        }
-        let grid = ctx.field("grid", raw.grid)?;
-        if (grid[0], grid[1]) != expect.grid {
-            return Err(ctx.err(
-                Check::Header,
-                "grid",
-                format!("{:?}", expect.grid),
-                format!("{:?}", (grid[0], grid[1])),
-            ));
-        }
-        let (w, h) = expect.grid;
-        let bounds = Grid::new(w, h, []);
-
-        // Walls.
-        let mut walls: Vec<Cell> = ctx
-            .field("walls", raw.walls)?
-            .into_iter()
-            .map(cell)
-            .collect();
-        if let Some(&c) = walls.iter().find(|&&c| !bounds.in_bounds(c)) {
-            return Err(ctx.err(Check::Walls, "wall cell", "inside the grid", show(c)));
-        }
-        walls.sort_unstable();
-        let corridor_row = match expect.env {
-            EnvKind::Switch => {
-                let open: Vec<i64> = (0..h)
-                    .filter(|&y| (2..=4).all(|x| walls.binary_search(&(x, y)).is_err()))
-                    .collect();
-                if open.len() != 1 {
-                    return Err(ctx.err(
-                        Check::Walls,
-                        "open corridor rows (cells (2..=4, y) all free)",
-                        "exactly one",
-                        format!("{open:?}"),
-                    ));
-                }
-                open[0]
-            }
-            EnvKind::PredatorPrey => 0,
-        };
-        let want_walls = expected_walls(expect, corridor_row);
-        if walls != want_walls {
-            return Err(ctx.err(
-                Check::Walls,
-                "walls",
-                show_cells(&want_walls),
-                show_cells(&walls),
-            ));
-        }
-        let grid = Grid::new(w, h, walls.iter().copied());
+        check_header(expect, ctx, &raw)?;
+        let (grid, corridor_row) = check_walls(expect, ctx, raw.walls.clone())?;
 
         // Agents.
         ctx.len("agents", n, raw.agents.len())?;
@@ -921,7 +931,7 @@ struct StepLine {
     prey: Option<Vec<Option<[i64; 2]>>>,
 }
 
-/// Sequential moves in index order (§1.1): each agent sees the new positions of lower-index
+/// Sequential moves in index order (docs/design.md "Environments"): each agent sees the new positions of lower-index
 /// agents; `blocked_by_agents` makes any other agent's cell a blocker (Switch).
 fn move_agents(
     grid: &Grid,
@@ -969,7 +979,7 @@ fn check_positions(
     Ok(())
 }
 
-/// Switch step (§1.2). Updates positions and done flags; returns expected rewards and
+/// Switch step (docs/design.md "Switch"). Updates positions and done flags; returns expected rewards and
 /// `terminated`.
 fn switch_step(
     expect: &Expect,
@@ -1073,7 +1083,7 @@ fn pp_reset(
     Ok(())
 }
 
-/// Predator-Prey step (§1.3): agents move (walls and edge block, stacking allowed), then each
+/// Predator-Prey step (docs/design.md "Predator-Prey"): agents move (walls and edge block, stacking allowed), then each
 /// live prey in index order is captured, or tags the agents on it and moves. Prey moves are
 /// random, so the logged position is taken once it is shown legal; later prey see it.
 fn pp_step(
@@ -1329,7 +1339,7 @@ mod tests {
 
     /// Two agents, T = 8, corridor row 1. Agent 0 walks (1,1) → (6,1) → (6,0) and arrives at t = 6
     /// (reward 5 + round2(5·2/8) = 6.25); agent 1 waits at (6,2); the episode is truncated at t = 8.
-    /// Every number below is worked out by hand from §1.2.
+    /// Every number below is worked out by hand from docs/design.md "Switch".
     fn switch_episode(e: u64) -> Vec<Value> {
         let mut lines = vec![json!({
             "kind": "reset", "episode": e, "env": "switch", "t": 0, "horizon": 8, "grid": [7, 3],
@@ -1593,7 +1603,7 @@ mod tests {
 
     const Z: [u8; 9] = [0; 9];
 
-    /// 5×5, no walls, 2 agents, 2 prey, view 1, T = 3; hand-worked from §1.3.
+    /// 5×5, no walls, 2 agents, 2 prey, view 1, T = 3; hand-worked from docs/design.md "Predator-Prey".
     /// t = 1: agents (1,1) → (0,1) and (1,0) surround prey 0 in the corner (0,0): captured, +5
     ///        each; prey 1 (no agent on it) moves (2,2) → (2,1).
     /// t = 2: agent 1 → (2,0); prey 1 is not surrounded, untagged, moves onto (2,0).

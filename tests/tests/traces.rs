@@ -226,7 +226,7 @@ fn switch_run(rel: &str, horizon: usize, episodes: usize) -> Result<()> {
         "{rel}: corridor rows drawn {:?} times over {episodes} episodes",
         report.corridor_rows
     );
-    // Random play gets some agents home (REFERENCE §7: ≈ 3 of 4 at T = 500).
+    // Random play gets some agents home (docs/design.md "Evaluation and the random floor": ≈ 3 of 4 at T = 500).
     ensure!(report.arrivals > 0, "{rel}: no agent ever arrived");
     eprintln!(
         "{rel}: {} episodes, {} steps, {} arrivals, success {:.3}, mean team return {:.2}, \
@@ -306,7 +306,7 @@ fn rollouts_are_deterministic_per_seed() -> Result<()> {
     Ok(())
 }
 
-/// SPEC §1 presets: (file, agents, grid, view, central wall, spawn rule).
+/// docs/design.md "Environments" presets: (file, agents, grid, view, central wall, spawn rule).
 const PP_PRESETS: [(&str, usize, usize, usize, bool, PreyStart); 6] = [
     ("predator_prey_4.toml", 4, 16, 3, false, PreyStart::Uniform),
     ("predator_prey_8.toml", 8, 18, 3, false, PreyStart::Uniform),

@@ -2,7 +2,7 @@
 //!
 //! Every `Default` is the thesis preset; [`SwitchConfig::reference`] and
 //! [`PredatorPreyConfig::reference`] give the settings of the authors' Python release
-//! (REFERENCE-IMPLEMENTATION §1.2–1.3). [`EnvConfig::validate`] reports every problem at once,
+//! (docs/design.md "Environments"). [`EnvConfig::validate`] reports every problem at once,
 //! each message naming its key (`env.grid: …`).
 
 use serde::{Deserialize, Serialize};
@@ -14,9 +14,9 @@ use super::{EnvInfo, N_ACTIONS};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum EnvConfig {
-    /// The Switch corridor task (SPEC §1, Switch).
+    /// The Switch corridor task (docs/design.md "Switch").
     Switch(SwitchConfig),
-    /// The Predator-Prey pursuit task (SPEC §1, Predator-Prey).
+    /// The Predator-Prey pursuit task (docs/design.md "Predator-Prey").
     PredatorPrey(PredatorPreyConfig),
 }
 
@@ -41,7 +41,7 @@ pub enum SwitchStarts {
     Fixed,
 }
 
-/// Switch: 7×3 grid, two rooms joined by a one-cell corridor (REFERENCE §1.2).
+/// Switch: 7×3 grid, two rooms joined by a one-cell corridor (docs/design.md "Switch").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SwitchConfig {
@@ -55,7 +55,7 @@ pub struct SwitchConfig {
     pub step_cost: f32,
     /// Seed of the per-run start cells (`starts = "per_run"`): one draw shared by every env of
     /// the run — all training slots, every actor and the evaluation env — so that "drawn once
-    /// per run" (SPEC §1.2) holds however many envs there are. Unset in a file: a loaded
+    /// per run" (docs/design.md "Switch") holds however many envs there are. Unset in a file: a loaded
     /// [`Config`](crate::config::Config) fills in the run's `seed`. `None` here: each env
     /// draws its starts from its own seed.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -110,7 +110,7 @@ pub enum PreyStart {
     Release,
 }
 
-/// Predator-Prey: predators chase randomly moving prey on a square grid (REFERENCE §1.3).
+/// Predator-Prey: predators chase randomly moving prey on a square grid (docs/design.md "Predator-Prey").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PredatorPreyConfig {

@@ -1,7 +1,7 @@
 //! # Multi-agent grid environments
 //!
-//! The two benchmark tasks of the thesis, implemented exactly as SPEC §1 and
-//! REFERENCE-IMPLEMENTATION §1.1–1.3 describe them, behind one trait:
+//! The two benchmark tasks of the thesis, implemented exactly as docs/design.md
+//! ("Environments", "Switch", "Predator-Prey") describes them, behind one trait:
 //!
 //! * [`MultiAgentEnv`] — the one environment interface: `reset(seed)`, `step(&actions)` returning
 //!   per-agent rewards and done flags with **`terminated` and `truncated` kept apart**, per-agent
@@ -118,7 +118,7 @@ impl EpisodeSummary {
     }
 }
 
-/// The one environment interface (SPEC §1).
+/// The one environment interface (docs/design.md "Environments").
 ///
 /// Lifecycle: a freshly built env is already reset (in the state `reset(Some(seed))` with its
 /// construction seed leaves); call `step` until [`StepOutcome::episode_over`], then `reset(None)`

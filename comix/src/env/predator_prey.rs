@@ -1,4 +1,4 @@
-//! Predator-Prey (REFERENCE §1.3): n predators and a fixed number of randomly moving prey on an
+//! Predator-Prey (docs/design.md "Predator-Prey"): n predators and a fixed number of randomly moving prey on an
 //! X×X grid (optionally with a central wall block). A prey whose in-bounds, non-wall 4-neighbour
 //! cells are all occupied by predators is captured (+5 to every predator on those cells); a
 //! predator standing on a live prey is paid a small "tag" (+0.1).
@@ -24,7 +24,7 @@ const CAPTURE_REWARD: f64 = 5.0;
 /// Tag reward, paid to every agent standing on a live prey (once per prey).
 const TAG_REWARD: f64 = 0.1;
 
-/// The Predator-Prey environment (SPEC §1, Predator-Prey).
+/// The Predator-Prey environment (docs/design.md "Predator-Prey").
 pub struct PredatorPrey {
     cfg: PredatorPreyConfig,
     n: usize,
@@ -875,7 +875,7 @@ mod tests {
         );
     }
 
-    /// The observation of agent i read directly off SPEC §1 from the positions alone.
+    /// The observation of agent i read directly off docs/design.md "Predator-Prey" from the positions alone.
     fn oracle_obs(e: &PredatorPrey, i: usize) -> Vec<f32> {
         let (g, v) = (e.g as i64, e.v as i64);
         let agents = e.agent_positions();
@@ -910,7 +910,7 @@ mod tests {
         o
     }
 
-    /// Checks one step against SPEC §1 read directly: agent moves, then per prey in index order
+    /// Checks one step against docs/design.md "Predator-Prey" read directly: agent moves, then per prey in index order
     /// (at its pre-move cell) capture with +5 to agents on N(p), else +0.1 to agents on it.
     fn check_step(
         e: &PredatorPrey,

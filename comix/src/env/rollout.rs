@@ -1,4 +1,4 @@
-//! A uniform-random policy run: the random floor of SPEC §5, and a trace/frame dump for
+//! A uniform-random policy run: the random floor of docs/design.md "Evaluation and the random floor", and a trace/frame dump for
 //! replaying and debugging an environment.
 
 use std::io::Write;
@@ -251,7 +251,7 @@ mod tests {
 
     #[test]
     fn random_floors_are_plausible() {
-        // Switch, thesis preset: random ≈ 11 team return (SPEC §5), rarely all home.
+        // Switch, thesis preset: random ≈ 11 team return (docs/design.md "Evaluation and the random floor"), rarely all home.
         let s = rollout_random(
             &EnvConfig::default(),
             &RolloutOptions {
@@ -265,7 +265,7 @@ mod tests {
         assert!((5.0..20.0).contains(&s.mean_team_return), "{s:?}");
         assert!(s.success_rate.expect("switch") < 0.2);
         assert!(s.mean_captures.is_none());
-        // Predator-Prey reference 12×12 / 4 agents: 0.55 ± 0.80 captures (REFERENCE §7).
+        // Predator-Prey reference 12×12 / 4 agents: 0.55 ± 0.80 captures (docs/design.md "Evaluation and the random floor").
         let cfg = EnvConfig::PredatorPrey(PredatorPreyConfig::reference(4));
         let s = rollout_random(
             &cfg,

@@ -1,4 +1,4 @@
-//! Switch (REFERENCE §1.2): a 7×3 grid, rooms at x ∈ {0,1} and x ∈ {5,6}, joined by a
+//! Switch (docs/design.md "Switch"): a 7×3 grid, rooms at x ∈ {0,1} and x ∈ {5,6}, joined by a
 //! one-cell-wide corridor whose row is redrawn at every reset. Agents 0 and 2 start in the left
 //! room and must reach (6,0) and (6,2); agents 1 and 3 start in the right room and must reach
 //! (0,0) and (0,2). Only one agent fits through the corridor at a time, and an agent that reached
@@ -64,7 +64,7 @@ fn draw_starts(rng: &mut Xoshiro256PlusPlus) -> [usize; MAX_AGENTS] {
     [LEFT_ROOM[a], RIGHT_ROOM[c], LEFT_ROOM[b], RIGHT_ROOM[d]].map(|(x, y)| idx(x, y))
 }
 
-/// The Switch environment (SPEC §1, Switch).
+/// The Switch environment (docs/design.md "Switch").
 pub struct Switch {
     n: usize,
     horizon: usize,
@@ -111,7 +111,7 @@ impl Switch {
         let n = cfg.n_agents;
         let mut pos_obs = [[[0f32; 4]; NP]; MAX_AGENTS];
         for (table, &(gx, gy)) in pos_obs.iter_mut().zip(GOALS.iter()) {
-            // REFERENCE §1.2: distances are differences of already-rounded numbers, not re-rounded.
+            // docs/design.md "Switch": distances are differences of already-rounded numbers, not re-rounded.
             let (rgx, rgy) = (round2(gx as f64 / 6.0), round2(gy as f64 / 2.0));
             for x in 0..W {
                 for y in 0..H {

@@ -53,6 +53,8 @@ pub(crate) struct Inputs {
 }
 
 impl Inputs {
+    /// Lay `batch` out for the update: time-major observations, agent-major flags and
+    /// tables, the chunk-start states; the steps before `burn_in` carry no loss.
     pub(crate) fn new(
         batch: &Batch,
         dims: &NetDims,
@@ -62,118 +64,36 @@ impl Inputs {
     ) -> Result<Self, Error> {
         batch.check(dims)?;
         let (b, c, n, d) = (batch.b, batch.c, dims.n_agents, dims.obs_dim);
-        let (p, h, hc, len) = (
-            dims.msg_dim(),
-            dims.hidden,
-            dims.coord_hidden,
-            dims.hidden_len(),
-        );
-        let rows = c * b;
-        let rows1 = (c + 1) * b;
-
-        // Time-major observations [(C+1)·B, n, d] (also the mixer states [(C+1)·B, n·d]).
-        let mut obs = Vec::with_capacity(batch.obs.len());
-        for t in 0..=c {
-            for bi in 0..b {
-                let at = (bi * (c + 1) + t) * n * d;
-                obs.extend_from_slice(&batch.obs[at..at + n * d]);
-            }
-        }
-
-        // Alive with the truncation rule, then agent-major [n, (C+1)·B].
-        let mut alive = batch.alive.clone(); // [B, C+1, n]
-        for bi in 0..b {
-            for t in 0..c {
-                let s = bi * c + t;
-                let next = (bi * (c + 1) + t + 1) * n;
-                let none_left = alive[next..next + n].iter().all(|&v| v == 0.0);
-                if batch.valid[s] > 0.0 && batch.terminated[s] == 0.0 && none_left {
-                    let now = (bi * (c + 1) + t) * n;
-                    let before: Vec<f32> = alive[now..now + n].to_vec();
-                    alive[next..next + n].copy_from_slice(&before);
-                }
-            }
-        }
-        let mut alive_am = vec![0.0f32; n * rows1];
-        let mut present = vec![0.0f32; n * rows1 * n];
-        for t in 0..=c {
-            for bi in 0..b {
-                let r = t * b + bi;
-                let a = &alive[(bi * (c + 1) + t) * n..(bi * (c + 1) + t + 1) * n];
-                // What acting heard at a real step; padding and step C have no record.
-                let s = bi * c + t;
-                let heard = (t < c && batch.valid[s] > 0.0)
-                    .then(|| &batch.heard[s * n * n..(s + 1) * n * n]);
-                for i in 0..n {
-                    alive_am[i * rows1 + r] = a[i];
-                    for j in 0..n {
-                        let arrived = heard.is_none_or(|h| h[i * n + j] > 0.0);
-                        if i != j && a[i] > 0.0 && a[j] > 0.0 && arrived {
-                            present[(i * rows1 + r) * n + j] = 1.0;
-                        }
-                    }
-                }
-            }
-        }
-
-        // Per step t < C: actions, team reward, flags, messages, masks.
-        let mut actions = vec![0i64; n * rows];
-        let mut team_reward = vec![0.0f32; rows];
-        let mut not_terminal = vec![0.0f32; rows];
-        let mut step_mask = vec![0.0f32; rows];
-        let mut valid = vec![0.0f32; rows];
-        let mut table = Vec::with_capacity(rows * n * p);
-        let mut own = vec![0.0f32; n * rows * p];
-        let mut listen = vec![0.0f32; n * rows * n];
-        for t in 0..c {
-            for bi in 0..b {
-                let (r, s) = (t * b + bi, bi * c + t);
-                team_reward[r] = batch.rewards[s * n..(s + 1) * n].iter().sum();
-                let ends = if bootstrap_truncation {
-                    batch.terminated[s]
-                } else {
-                    batch.terminated[s].max(batch.truncated[s])
-                };
-                not_terminal[r] = 1.0 - ends;
-                valid[r] = batch.valid[s];
-                step_mask[r] = if t >= burn_in { batch.valid[s] } else { 0.0 };
-                let msgs = &batch.messages[s * n * p..(s + 1) * n * p];
-                table.extend_from_slice(msgs);
-                for i in 0..n {
-                    actions[i * rows + r] = batch.actions[s * n + i];
-                    own[(i * rows + r) * p..(i * rows + r + 1) * p]
-                        .copy_from_slice(&msgs[i * p..(i + 1) * p]);
-                    listen[(i * rows + r) * n..(i * rows + r + 1) * n]
-                        .copy_from_slice(&batch.listen[(s * n + i) * n..(s * n + i + 1) * n]);
-                }
-            }
-        }
-        let mask_sum: f32 = step_mask.iter().sum();
+        let (p, h, hc) = (dims.msg_dim(), dims.hidden, dims.coord_hidden);
+        let (rows, rows1) = (c * b, (c + 1) * b);
+        let obs = time_major_obs(batch, n, d);
+        let alive = alive_with_truncation(batch, n);
+        let (alive_am, present) = alive_and_present(batch, &alive, n);
+        let steps = StepColumns::new(batch, n, p, burn_in, bootstrap_truncation);
+        let mask_sum: f32 = steps.step_mask.iter().sum();
         if mask_sum <= 0.0 {
             return Err(Error::Shape {
                 what: "batch.valid".into(),
                 message: format!("no valid step after burn-in ({burn_in})"),
             });
         }
-
-        // Chunk-start states, agent-major.
-        let mut h0 = Vec::with_capacity(n * b * h);
-        let mut hc0 = Vec::with_capacity(n * b * 2 * hc);
-        for i in 0..n {
-            for bi in 0..b {
-                let at = (bi * n + i) * len;
-                h0.extend_from_slice(&batch.hidden0[at..at + h]);
-                if dims.comm {
-                    hc0.extend_from_slice(&batch.hidden0[at + h..at + h + 2 * hc]);
-                }
-            }
-        }
+        let (h0, hc0) = chunk_start_states(batch, dims);
 
         let f3 = |v: Vec<f32>, s: [usize; 3]| Tensor::<3>::from_data(TensorData::new(v, s), device);
         let f1 = |v: Vec<f32>| {
             let len = v.len();
             Tensor::<1>::from_data(TensorData::new(v, [len]), device)
         };
+        let StepColumns {
+            actions,
+            team_reward,
+            not_terminal,
+            step_mask,
+            valid,
+            table,
+            own,
+            listen,
+        } = steps;
         Ok(Self {
             b,
             c,
@@ -197,6 +117,152 @@ impl Inputs {
             hc0: dims.comm.then(|| f3(hc0, [n, b, 2 * hc])),
         })
     }
+}
+
+/// Time-major observations `[(C+1)·B, n, d]` (also the mixer states `[(C+1)·B, n·d]`).
+fn time_major_obs(batch: &Batch, n: usize, d: usize) -> Vec<f32> {
+    let (b, c) = (batch.b, batch.c);
+    let mut obs = Vec::with_capacity(batch.obs.len());
+    for t in 0..=c {
+        for bi in 0..b {
+            let at = (bi * (c + 1) + t) * n * d;
+            obs.extend_from_slice(&batch.obs[at..at + n * d]);
+        }
+    }
+    obs
+}
+
+/// Alive `[B, C+1, n]` with the truncation rule of [`Batch`]: after a valid, non-terminal
+/// step that left nobody alive (a time-limit end), the agents alive before stay alive.
+fn alive_with_truncation(batch: &Batch, n: usize) -> Vec<f32> {
+    let (b, c) = (batch.b, batch.c);
+    let mut alive = batch.alive.clone();
+    for bi in 0..b {
+        for t in 0..c {
+            let s = bi * c + t;
+            let next = (bi * (c + 1) + t + 1) * n;
+            let none_left = alive[next..next + n].iter().all(|&v| v == 0.0);
+            if batch.valid[s] > 0.0 && batch.terminated[s] == 0.0 && none_left {
+                let now = (bi * (c + 1) + t) * n;
+                let before: Vec<f32> = alive[now..now + n].to_vec();
+                alive[next..next + n].copy_from_slice(&before);
+            }
+        }
+    }
+    alive
+}
+
+/// Agent-major alive `[n, (C+1)·B]` and the Coordinator's peers `[n, (C+1)·B, n]`: i ≠ j,
+/// both alive and, at a real step, j's intent heard by i when acting (docs/design.md, "Who
+/// heard whom"); padding and step C have no record, so every alive peer counts there.
+fn alive_and_present(batch: &Batch, alive: &[f32], n: usize) -> (Vec<f32>, Vec<f32>) {
+    let (b, c) = (batch.b, batch.c);
+    let rows1 = (c + 1) * b;
+    let mut alive_am = vec![0.0f32; n * rows1];
+    let mut present = vec![0.0f32; n * rows1 * n];
+    for t in 0..=c {
+        for bi in 0..b {
+            let r = t * b + bi;
+            let a = &alive[(bi * (c + 1) + t) * n..(bi * (c + 1) + t + 1) * n];
+            let s = bi * c + t;
+            let heard =
+                (t < c && batch.valid[s] > 0.0).then(|| &batch.heard[s * n * n..(s + 1) * n * n]);
+            for i in 0..n {
+                alive_am[i * rows1 + r] = a[i];
+                for j in 0..n {
+                    let arrived = heard.is_none_or(|h| h[i * n + j] > 0.0);
+                    if i != j && a[i] > 0.0 && a[j] > 0.0 && arrived {
+                        present[(i * rows1 + r) * n + j] = 1.0;
+                    }
+                }
+            }
+        }
+    }
+    (alive_am, present)
+}
+
+/// The per-step columns of steps t < C, `R = C·B` rows time-major.
+struct StepColumns {
+    /// `[n, R]`
+    actions: Vec<i64>,
+    /// `[R]` Σ_i r_{t,i}
+    team_reward: Vec<f32>,
+    /// `[R]` 1 − (terminated, or truncated without truncation bootstrapping)
+    not_terminal: Vec<f32>,
+    /// `[R]` valid and t ≥ burn-in
+    step_mask: Vec<f32>,
+    /// `[R]`
+    valid: Vec<f32>,
+    /// `[R, n, P]` stored message tables
+    table: Vec<f32>,
+    /// `[n, R, P]` each receiver's own stored message
+    own: Vec<f32>,
+    /// `[n, R, n]` stored masks
+    listen: Vec<f32>,
+}
+
+impl StepColumns {
+    fn new(batch: &Batch, n: usize, p: usize, burn_in: usize, bootstrap_truncation: bool) -> Self {
+        let (b, c) = (batch.b, batch.c);
+        let rows = c * b;
+        let mut cols = Self {
+            actions: vec![0i64; n * rows],
+            team_reward: vec![0.0f32; rows],
+            not_terminal: vec![0.0f32; rows],
+            step_mask: vec![0.0f32; rows],
+            valid: vec![0.0f32; rows],
+            table: Vec::with_capacity(rows * n * p),
+            own: vec![0.0f32; n * rows * p],
+            listen: vec![0.0f32; n * rows * n],
+        };
+        for t in 0..c {
+            for bi in 0..b {
+                let (r, s) = (t * b + bi, bi * c + t);
+                cols.team_reward[r] = batch.rewards[s * n..(s + 1) * n].iter().sum();
+                let ends = if bootstrap_truncation {
+                    batch.terminated[s]
+                } else {
+                    batch.terminated[s].max(batch.truncated[s])
+                };
+                cols.not_terminal[r] = 1.0 - ends;
+                cols.valid[r] = batch.valid[s];
+                cols.step_mask[r] = if t >= burn_in { batch.valid[s] } else { 0.0 };
+                let msgs = &batch.messages[s * n * p..(s + 1) * n * p];
+                cols.table.extend_from_slice(msgs);
+                for i in 0..n {
+                    cols.actions[i * rows + r] = batch.actions[s * n + i];
+                    cols.own[(i * rows + r) * p..(i * rows + r + 1) * p]
+                        .copy_from_slice(&msgs[i * p..(i + 1) * p]);
+                    cols.listen[(i * rows + r) * n..(i * rows + r + 1) * n]
+                        .copy_from_slice(&batch.listen[(s * n + i) * n..(s * n + i + 1) * n]);
+                }
+            }
+        }
+        cols
+    }
+}
+
+/// Chunk-start states, agent-major: GRU `[n, B, h]` and, with comm, Coordinator
+/// `[n, B, 2hc]` (empty without).
+fn chunk_start_states(batch: &Batch, dims: &NetDims) -> (Vec<f32>, Vec<f32>) {
+    let (n, h, hc, len) = (
+        dims.n_agents,
+        dims.hidden,
+        dims.coord_hidden,
+        dims.hidden_len(),
+    );
+    let mut h0 = Vec::with_capacity(n * batch.b * h);
+    let mut hc0 = Vec::with_capacity(n * batch.b * 2 * hc);
+    for i in 0..n {
+        for bi in 0..batch.b {
+            let at = (bi * n + i) * len;
+            h0.extend_from_slice(&batch.hidden0[at..at + h]);
+            if dims.comm {
+                hc0.extend_from_slice(&batch.hidden0[at + h..at + h + 2 * hc]);
+            }
+        }
+    }
+    (h0, hc0)
 }
 
 /// n-step TD targets over time-major `[C·B]` rows (row = t·B + chunk):

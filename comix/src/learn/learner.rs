@@ -1,4 +1,4 @@
-//! [`Learner::update`]: one QMIX + Coordinator update on a replayed batch (SPEC §3).
+//! [`Learner::update`]: one QMIX + Coordinator update on a replayed batch (docs/design.md "The update").
 
 use burn::module::Module;
 use burn::optim::GradientsParams;
@@ -9,10 +9,10 @@ use std::sync::mpsc::{Receiver, SyncSender};
 use burn::tensor::{Bytes, Device, Int, Tensor, TensorData};
 
 use super::batch::{Inputs, greedy_steps, n_step_targets};
-use super::diagnostics::{action_gaps, module_norms, weight_norms};
+use super::diagnostics::{action_gaps, weight_norms};
 use super::optim::{
-    HostOptimizer, blend, clip_scale, coord_optimizer, global_norm, host_grads, host_values,
-    param_sizes, q_optimizer, with_values,
+    HostOptimizer, blend, coord_optimizer, global_norm, host_grads, host_values, param_sizes,
+    q_optimizer, with_values,
 };
 use crate::Error;
 use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
@@ -71,25 +71,25 @@ pub struct UpdateStats {
 /// The learner: online CoMix network and mixer (autodiff), their targets (plain device),
 /// two optimisers over disjoint parameter sets, and the update counter.
 pub struct Learner {
-    dims: NetDims,
-    train: TrainConfig,
+    pub(super) dims: NetDims,
+    pub(super) train: TrainConfig,
     /// Plain device of the targets and every no-gradient computation.
-    plain: Device,
-    online: CoMixNet,
-    mixer: Mixer,
-    target_q: QNet,
-    target_mixer: Mixer,
+    pub(super) plain: Device,
+    pub(super) online: CoMixNet,
+    pub(super) mixer: Mixer,
+    pub(super) target_q: QNet,
+    pub(super) target_mixer: Mixer,
     /// Adam (or RMSprop) over the Q networks, and the same over the mixer.
-    opt_q: HostOptimizer,
-    opt_m: HostOptimizer,
+    pub(super) opt_q: HostOptimizer,
+    pub(super) opt_m: HostOptimizer,
     /// Adam over the Coordinator.
-    opt_c: HostOptimizer,
-    updates: u64,
+    pub(super) opt_c: HostOptimizer,
+    pub(super) updates: u64,
     /// ‖Δθ‖ of each module in the last update that measured it (every `log_every`-th).
-    step_norms: Vec<(&'static str, f32)>,
+    pub(super) step_norms: Vec<(&'static str, f32)>,
     /// Polyak average of the online agent network (plain device; `train.ema_tau > 0`): what
     /// acting, evaluation and the published weights use instead of the online weights.
-    ema: Option<CoMixNet>,
+    pub(super) ema: Option<CoMixNet>,
 }
 
 impl Learner {
@@ -184,12 +184,18 @@ impl Learner {
         model::encode_net(self.ema.as_ref().unwrap_or(&self.online))
     }
 
-    /// One update on `batch` (SPEC §3). Steps:
-    /// 1. online unroll over the stored chunk from `hidden0`, with the stored messages and masks;
+    /// One update on `batch` (docs/design.md, "The update"; thesis §3.2, eq. 3.7–3.8). Steps:
+    /// 1. online unroll over the stored chunk from `hidden0`, with the stored messages and
+    ///    masks ([`Self::online_unroll`], [`Self::online_q_tot`]);
     /// 2. the Coordinator over the stored messages (with gradient; on the first `coord_batch`
-    ///    chunks), for L_C;
-    /// 3. TD targets from the target network's own unroll (fresh messages, argmax Coordinator);
-    /// 4. losses, one backward, clipped steps of both optimisers, target update.
+    ///    chunks), for L_C ([`Self::coord_branch`], gains from [`Self::lc_gains`]);
+    /// 3. TD targets from the target network's own unroll (fresh messages, argmax Coordinator)
+    ///    ([`Self::td_targets`]);
+    /// 4. losses and one backward per branch ([`Self::td_loss`], [`Self::q_backward`]), then
+    ///    clipped steps of both optimisers and the target update ([`Self::apply_steps`],
+    ///    [`Self::update_targets`]).
+    ///
+    /// Which thread runs which step is in `schedule.rs` ([`Self::gradients`]).
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
         let inp = Inputs::new(
             batch,
@@ -198,403 +204,357 @@ impl Learner {
             self.train.bootstrap_truncation,
             &self.plain,
         )?;
-        let d = self.dims;
-        let (n, b, c) = (d.n_agents, inp.b, inp.c);
-        let rows = c * b;
-        let online_plain = self.online.valid(); // the same weights, no gradient
+        // L_C runs on the first k chunks of the batch.
         let k = match self.train.coord_batch {
-            0 => b,
-            x => x.min(b),
+            0 => inp.b,
+            x => x.min(inp.b),
         };
-        let present_now = inp.present.clone().narrow(1, 0, rows); // [n, R, n]
+        let grads = self.gradients(&inp, k)?;
+        self.updates += 1;
+        let stats = self.update_stats(&grads, &inp);
+        // A non-finite loss or gradient (an overflow, or NaN in the batch) would poison the
+        // weights and both Adam states for good: skip the step instead.
+        if !grads.finite() {
+            return Ok(UpdateStats {
+                applied: false,
+                ..stats
+            });
+        }
+        self.apply_steps(grads);
+        self.update_targets();
+        Ok(stats)
+    }
 
-        // ---- 0. The no-gradient passes, on a second thread -------------------------------
-        // They depend only on the batch and the weights before this step, and on these small
-        // shapes most of the online pass is single-threaded op overhead, so they run beside it.
-        let side = self.spawn_side_passes(&inp, &online_plain, &present_now, k);
+    /// Step 1: the online unroll (gradient) from the stored chunk-start state, with the
+    /// stored messages and masks: the intents of the peers listened to when acting.
+    pub(super) fn online_unroll(&self, inp: &Inputs) -> OnlineUnroll {
+        let (b, c) = (inp.b, inp.c);
+        let q_net = &self.online.q;
+        // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
+        let x_all = q_net.features(inp.obs.clone());
+        // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
+        let mut h_t = inp.h0.clone();
+        let mut hs = Vec::with_capacity(c);
+        for t in 0..c {
+            h_t = q_net.recur(x_all.clone().narrow(1, t * b, b), h_t);
+            hs.push(h_t.clone());
+        }
+        let h_seq = Tensor::cat(hs, 1); // [n, R, h]
+        let q_self = q_net.q_self(h_seq.clone()); // [n, R, A]
+        let intents = q_net.intents(inp.table.clone()); // [n, R, n, h]
+        let (q, q_coord) = match &intents {
+            Some(u) => {
+                let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
+                let comb = q_net.combine(q_self.clone(), h_seq.clone(), mean, any);
+                (comb.q, comb.q_coord)
+            }
+            None => (q_self.clone(), q_self.zeros_like()),
+        };
+        OnlineUnroll {
+            x_all,
+            h_last: h_t,
+            h_seq,
+            q_self,
+            intents,
+            q,
+            q_coord,
+        }
+    }
 
-        // The Coordinator's branch (its replay with gradient, L_C, its backward) touches no
-        // parameter of the Q branch, so the two graphs are disjoint and run on two threads:
-        // the Q branch here, the Coordinator's on a scoped thread of its own.
-        let this = &*self;
-        let (inp, present_now, online_plain) = (&inp, &present_now, &online_plain);
-        let grads = serial(move || {
-            std::thread::scope(|scope| -> Result<Grads, Error> {
-                let (to_coord, from_main) = std::sync::mpsc::sync_channel::<Option<Tensor<3>>>(1);
-                let (to_main, from_coord) = std::sync::mpsc::sync_channel::<Tensor<3>>(1);
-                let coord_branch = match (&this.online.coord, &inp.hc0) {
-                    (Some(coord), Some(hc0)) => Some(scope.spawn(move || {
-                        serial(move || {
-                            this.coord_branch(coord, hc0, inp, present_now, k, (from_main, to_main))
-                        })
-                    })),
-                    _ => None,
-                };
-
-                // ---- 1. Online unroll (gradient) ---------------------------------------------
-                // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
-                let x_all = this.online.q.features(inp.obs.clone());
-                // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
-                let mut h_t = inp.h0.clone();
-                let mut hs = Vec::with_capacity(c);
-                for t in 0..c {
-                    h_t = this.online.q.recur(x_all.clone().narrow(1, t * b, b), h_t);
-                    hs.push(h_t.clone());
-                }
-                let h_seq = Tensor::cat(hs, 1); // [n, R, h]
-                let q_self = this.online.q.q_self(h_seq.clone()); // [n, R, A]
-                // Stored messages and masks: intents of the peers listened to when acting.
-                let intents = this.online.q.intents(inp.table.clone()); // [n, R, n, h]
-                let (q, q_coord) = match &intents {
-                    Some(u) => {
-                        let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
-                        let comb = this
-                            .online
-                            .q
-                            .combine(q_self.clone(), h_seq.clone(), mean, any);
-                        (comb.q, comb.q_coord)
-                    }
-                    None => (q_self.clone(), q_self.zeros_like()),
-                };
-                // L_C's gains (no gradient), computed here while the Coordinator's branch
-                // still replays: they need only this branch's outputs.
-                let _ = to_coord.send(intents.map(|u| {
-                    let online = OnlinePlain {
-                        u: u.without_autodiff(),
-                        q_self: q_self.clone().without_autodiff(),
-                        h: h_seq.clone().without_autodiff(),
-                        q: q.clone().without_autodiff(),
-                    };
-                    this.lc_gains(inp, present_now, online_plain, k, online)
-                }));
-                // chosen_q = Q_i(a_i), 0 where agent i is not alive. // [n, R]
-                let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
-                let chosen_q =
-                    q.clone().gather(2, inp.actions.clone()).reshape([n, rows]) * alive_now.clone();
-                let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
-                let q_tot = this.mixer.forward(
-                    chosen_q.swap_dims(0, 1),
-                    inp.states.clone().narrow(0, 0, rows),
-                ); // [R]
-
-                // ---- 2. The Coordinator's end state after step C−1 (no gradient): chunks 0..k
-                // from its branch, the rest (double Q only) from the side thread.
-                let hc_end = match &coord_branch {
-                    Some(_) => {
-                        let mut hc_end = from_coord.recv().map_err(|_| side_failed())?; // [n, k, 2hc]
-                        if let Some(rest) = side.rest.recv().map_err(|_| side_failed())? {
-                            hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
-                        }
-                        Some(hc_end)
-                    }
-                    None => None,
-                };
-
-                // ---- 3. TD target y = Σ_i r_i + γ (1 − terminated) Q'_tot(s_{t+1}) (n = 1) ------
-                let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
-                let present_next = inp.present.clone().narrow(1, b, rows);
-                let coord_plain = online_plain.coord.as_ref();
-                // Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the
-                // unroll (stored masks); step C needs one more online step with a fresh argmax
-                // Coordinator.
-                let online_next_action: Option<Tensor<3, Int>> = this.train.double_q.then(|| {
-                    let x_c = x_all.clone().narrow(1, c * b, b).without_autodiff();
-                    let q_c = greedy_unroll(
-                        &online_plain.q,
-                        coord_plain,
-                        x_c,
-                        h_t.clone().without_autodiff(),
-                        hc_end.clone(),
-                        alive_next.clone().narrow(1, (c - 1) * b, b),
-                        present_next.clone().narrow(1, (c - 1) * b, b),
-                        b,
-                        0,
-                    ); // [n, B, A]
-                    let q_online_next = if c > 1 {
-                        Tensor::cat(
-                            vec![q.clone().without_autodiff().narrow(1, b, (c - 1) * b), q_c],
-                            1,
-                        )
-                    } else {
-                        q_c
-                    }; // [n, R, A]
-                    q_online_next.argmax(2) // [n, R, 1]
-                });
-                // The target network's own unroll over obs[0..=C] from hidden0, with its own
-                // messages and the shared (target-less) Coordinator in argmax mode. // [n, R, A]
-                // for steps 1..=C
-                let target_q_all = side.target.join().map_err(|_| side_failed())?;
-                // With advantage learning the unroll also kept step 0: split off steps 0..C−1.
-                let (target_q_now, target_q_next) = if this.train.advantage_alpha > 0.0 {
-                    (
-                        Some(target_q_all.clone().narrow(1, 0, rows)),
-                        target_q_all.narrow(1, b, rows),
-                    )
-                } else {
-                    (None, target_q_all)
-                };
-                // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took
-                // the online argmax there (a_star row t·B + j is step t+1's). // [R]
-                let greedy = match (
-                    &online_next_action,
-                    this.train.n_step_cut && this.train.n_step > 1,
-                ) {
-                    (Some(a_star), true) => Some(greedy_steps(
-                        &host_ints(a_star.clone())?,
-                        &inp.host_actions,
-                        &inp.host_alive,
-                        (n, c, b),
-                    )),
-                    _ => None,
-                };
-                let target_chosen = match online_next_action {
-                    Some(a_star) => target_q_next.gather(2, a_star),
-                    None => target_q_next.max_dim(2),
-                }
+    /// Q_tot(s_t, a_t) of the online mixer over the chosen Q_i(a_i), 0 where agent i is not
+    /// alive (thesis eq. 3.7). // [R]
+    pub(super) fn online_q_tot(&self, inp: &Inputs, un: &OnlineUnroll) -> Tensor<1> {
+        let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
+        let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
+        let chosen_q =
+            un.q.clone()
+                .gather(2, inp.actions.clone())
                 .reshape([n, rows])
-                    * alive_next.clone().reshape([n, rows]); // [n, R]
-                let target_q_tot = this
-                    .target_mixer
-                    .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
-                // n-step: y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}) (host side, [R] values).
-                let boot: Vec<f32> =
-                    target_q_tot
-                        .into_data()
-                        .try_into_vec::<f32>()
-                        .map_err(|e| Error::Shape {
-                            what: "target Q_tot".into(),
-                            message: format!("{e:?}"),
-                        })?;
-                let (mut y, n_step_len) = n_step_targets(
-                    &inp.host_reward,
-                    &inp.host_not_terminal,
-                    &inp.host_valid,
-                    &boot,
-                    greedy.as_deref(),
-                    (c, b),
-                    (this.train.gamma, this.train.n_step),
-                );
-                // Advantage learning (Baird 1999; Bellemare et al. 2016, "Increasing the action
-                // gap"): y ← y − α (Q'_tot(s_t, a*) − Q'_tot(s_t, a_t)), a* the target's greedy
-                // joint action. It keeps the greedy policy and widens the gap of every other
-                // action by 1/(1 − α) (docs/design.md, "Action gap").
-                if let Some(q_now) = target_q_now {
-                    let alive_t = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
-                    let chosen = q_now
-                        .clone()
-                        .gather(2, inp.actions.clone())
-                        .reshape([n, rows])
-                        * alive_t.clone();
-                    let best = q_now.max_dim(2).reshape([n, rows]) * alive_t;
-                    let s_now = inp.states.clone().narrow(0, 0, rows);
-                    let gap = this
-                        .target_mixer
-                        .forward(best.swap_dims(0, 1), s_now.clone())
-                        - this.target_mixer.forward(chosen.swap_dims(0, 1), s_now); // [R]
-                    let gap = model::to_vec(gap);
-                    let alpha = this.train.advantage_alpha;
-                    for (y, g) in y.iter_mut().zip(&gap) {
-                        *y -= alpha * g;
-                    }
-                }
-                let y =
-                    Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device()); // [R]
+                * alive_now; // [n, R]
+        self.mixer.forward(
+            chosen_q.swap_dims(0, 1),
+            inp.states.clone().narrow(0, 0, rows),
+        )
+    }
 
-                // ---- 4a. TD loss (thesis eq. 3.7), masked to loss-carrying steps --------------
-                let td = q_tot.clone() - y.clone();
-                let err = match this.train.loss {
-                    TdLoss::L1 => td.abs(),
-                    TdLoss::Mse => td.square(),
-                    TdLoss::Huber => {
-                        let delta = this.train.huber_delta;
-                        let abs = td.abs();
-                        let quad = abs.clone().clamp_max(delta);
-                        quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
-                    }
-                };
-                let mask_sum = inp.mask_sum;
-                let td_loss = (err * inp.step_mask.clone())
-                    .sum()
-                    .mul_scalar(this.train.lambda_q / mask_sum);
+    /// Step 3: TD targets y_t = Σ_{k<m} γ^k r_{t+k} + γ^m (1 − terminated) Q'_tot(s_{t+m})
+    /// (`[R]`), and the mean number of rewards they sum. `hc_end` is the Coordinator's state
+    /// after step C−1 (double Q), `target_q_all` the target network's own unroll.
+    pub(super) fn td_targets(
+        &self,
+        inp: &Inputs,
+        un: &OnlineUnroll,
+        online_plain: &CoMixNet,
+        hc_end: Option<Tensor<3>>,
+        target_q_all: Tensor<3>,
+    ) -> Result<(Tensor<1>, f32), Error> {
+        let (n, b, c) = (self.dims.n_agents, inp.b, inp.c);
+        let rows = c * b;
+        let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
+        let online_next_action = self
+            .train
+            .double_q
+            .then(|| self.online_next_action(inp, un, online_plain, hc_end));
+        // With advantage learning the target unroll also kept step 0: split off steps 0..C−1.
+        let (target_q_now, target_q_next) = if self.train.advantage_alpha > 0.0 {
+            (
+                Some(target_q_all.clone().narrow(1, 0, rows)),
+                target_q_all.narrow(1, b, rows),
+            )
+        } else {
+            (None, target_q_all)
+        };
+        // Watkins's cut: greedy[(t+1)·B + j] = 1 when every agent alive at step t+1 took
+        // the online argmax there (a_star row t·B + j is step t+1's). // [R]
+        let greedy = match (
+            &online_next_action,
+            self.train.n_step_cut && self.train.n_step > 1,
+        ) {
+            (Some(a_star), true) => Some(greedy_steps(
+                &host_ints(a_star.clone())?,
+                &inp.host_actions,
+                &inp.host_alive,
+                (n, c, b),
+            )),
+            _ => None,
+        };
+        let target_chosen = match online_next_action {
+            Some(a_star) => target_q_next.gather(2, a_star),
+            None => target_q_next.max_dim(2),
+        }
+        .reshape([n, rows])
+            * alive_next.reshape([n, rows]); // [n, R]
+        let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
+        let target_q_tot = self
+            .target_mixer
+            .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
+        // n-step sums on the host ([R] values).
+        let boot: Vec<f32> = target_q_tot
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::Shape {
+                what: "target Q_tot".into(),
+                message: format!("{e:?}"),
+            })?;
+        let (mut y, n_step_len) = n_step_targets(
+            &inp.host_reward,
+            &inp.host_not_terminal,
+            &inp.host_valid,
+            &boot,
+            greedy.as_deref(),
+            (c, b),
+            (self.train.gamma, self.train.n_step),
+        );
+        if let Some(q_now) = target_q_now {
+            self.advantage_correction(inp, q_now, &mut y);
+        }
+        let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device());
+        Ok((y, n_step_len))
+    }
 
-                // ---- Statistics of the Q branch (one download) ---------------------------------
-                let valid_agent =
-                    alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
-                let agent_count = valid_agent.clone().sum().clamp_min(1.0);
-                let norm_of = |t: Tensor<3>| {
-                    (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
-                };
-                let masked_mean =
-                    |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(mask_sum);
-                let stats = model::to_vec(Tensor::cat(
-                    vec![
-                        td_loss.clone().without_autodiff(),
-                        masked_mean(q_tot.clone().without_autodiff()),
-                        masked_mean(y),
-                        norm_of(q_self.without_autodiff()),
-                        norm_of(q_coord.without_autodiff()),
-                        // Σ pair_mask over chunks 0..k: the rates' denominator (also without comm).
-                        coord_pairs(inp, present_now, k).sum(),
-                        // For the action gap: Q [n·R·A], then which (agent, row) counts [n·R].
-                        q.clone()
-                            .without_autodiff()
-                            .reshape([n * rows * d.n_actions]),
-                        valid_agent.clone().reshape([n * rows]),
-                    ],
-                    0,
-                ));
+    /// Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the unroll
+    /// (stored masks); step C needs one more online step with a fresh argmax Coordinator from
+    /// its state `hc_end`. // [n, R, 1]
+    fn online_next_action(
+        &self,
+        inp: &Inputs,
+        un: &OnlineUnroll,
+        online_plain: &CoMixNet,
+        hc_end: Option<Tensor<3>>,
+    ) -> Tensor<3, Int> {
+        let (b, c) = (inp.b, inp.c);
+        let rows = c * b;
+        let alive_next = inp.alive.clone().narrow(1, b, rows);
+        let present_next = inp.present.clone().narrow(1, b, rows);
+        let x_c = un.x_all.clone().narrow(1, c * b, b).without_autodiff();
+        let q_c = greedy_unroll(
+            &online_plain.q,
+            online_plain.coord.as_ref(),
+            x_c,
+            un.h_last.clone().without_autodiff(),
+            hc_end,
+            alive_next.narrow(1, (c - 1) * b, b),
+            present_next.narrow(1, (c - 1) * b, b),
+            b,
+            0,
+        ); // [n, B, A]
+        let q_online_next = if c > 1 {
+            Tensor::cat(
+                vec![
+                    un.q.clone().without_autodiff().narrow(1, b, (c - 1) * b),
+                    q_c,
+                ],
+                1,
+            )
+        } else {
+            q_c
+        }; // [n, R, A]
+        q_online_next.argmax(2)
+    }
 
-                // ---- 4c. The Q branch's backward; global-norm clip, agent network and mixer
-                // separately (release §3.4; `grad_clip` each).
-                let mut g = td_loss.backward();
-                let g_q = host_grads(
-                    &this.online.q,
-                    &mut GradientsParams::from_module(&mut g, &this.online.q),
-                );
-                let g_m = host_grads(
-                    &this.mixer,
-                    &mut GradientsParams::from_module(&mut g, &this.mixer),
-                );
-                let (norm_q, norm_m) = (global_norm(&g_q), global_norm(&g_m));
-                let coord = match coord_branch {
-                    Some(handle) => Some(handle.join().map_err(|_| side_failed())??),
-                    None => None,
-                };
-                Ok(Grads {
-                    g_q,
-                    g_m,
-                    norm_q,
-                    norm_m,
-                    coord,
-                    stats,
-                    n_step_len,
-                })
-            })
-        })?;
-        let Grads {
+    /// Advantage learning (Baird 1999; Bellemare et al. 2016, "Increasing the action gap"):
+    /// y ← y − α (Q'_tot(s_t, a*) − Q'_tot(s_t, a_t)), a* the target's greedy joint action,
+    /// from the target's Q at steps 0..C−1 (`q_now [n, R, A]`). It keeps the greedy policy and
+    /// widens the gap of every other action by 1/(1 − α) (docs/design.md, "Action gap").
+    fn advantage_correction(&self, inp: &Inputs, q_now: Tensor<3>, y: &mut [f32]) {
+        let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
+        let alive_t = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
+        let chosen = q_now
+            .clone()
+            .gather(2, inp.actions.clone())
+            .reshape([n, rows])
+            * alive_t.clone();
+        let best = q_now.max_dim(2).reshape([n, rows]) * alive_t;
+        let s_now = inp.states.clone().narrow(0, 0, rows);
+        let gap = self
+            .target_mixer
+            .forward(best.swap_dims(0, 1), s_now.clone())
+            - self.target_mixer.forward(chosen.swap_dims(0, 1), s_now); // [R]
+        let gap = model::to_vec(gap);
+        let alpha = self.train.advantage_alpha;
+        for (y, g) in y.iter_mut().zip(&gap) {
+            *y -= alpha * g;
+        }
+    }
+
+    /// Step 4a: the TD loss (thesis eq. 3.7), λ_q · the mean of ℓ(Q_tot − y) over the
+    /// loss-carrying steps.
+    pub(super) fn td_loss(&self, inp: &Inputs, q_tot: Tensor<1>, y: Tensor<1>) -> Tensor<1> {
+        let td = q_tot - y;
+        let err = match self.train.loss {
+            TdLoss::L1 => td.abs(),
+            TdLoss::Mse => td.square(),
+            TdLoss::Huber => {
+                let delta = self.train.huber_delta;
+                let abs = td.abs();
+                let quad = abs.clone().clamp_max(delta);
+                quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
+            }
+        };
+        (err * inp.step_mask.clone())
+            .sum()
+            .mul_scalar(self.train.lambda_q / inp.mask_sum)
+    }
+
+    /// Statistics of the Q branch in one download: `[TD loss, mean Q_tot, mean y, ‖Q_self‖,
+    /// ‖Q − Q_self‖, alive pairs of L_C]`, then Q `[n·R·A]` and the counted (agent, row)
+    /// flags `[n·R]` for the action gap.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn q_stats(
+        &self,
+        inp: &Inputs,
+        un: &OnlineUnroll,
+        td_loss: &Tensor<1>,
+        q_tot: Tensor<1>,
+        y: Tensor<1>,
+        present_now: &Tensor<3>,
+        k: usize,
+    ) -> Vec<f32> {
+        let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
+        let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
+        let valid_agent =
+            alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
+        let agent_count = valid_agent.clone().sum().clamp_min(1.0);
+        let norm_of = |t: Tensor<3>| {
+            (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
+        };
+        let masked_mean = |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(inp.mask_sum);
+        model::to_vec(Tensor::cat(
+            vec![
+                td_loss.clone().without_autodiff(),
+                masked_mean(q_tot.without_autodiff()),
+                masked_mean(y),
+                norm_of(un.q_self.clone().without_autodiff()),
+                norm_of(un.q_coord.clone().without_autodiff()),
+                // Σ pair_mask over chunks 0..k: the rates' denominator (also without comm).
+                coord_pairs(inp, present_now, k).sum(),
+                un.q.clone()
+                    .without_autodiff()
+                    .reshape([n * rows * self.dims.n_actions]),
+                valid_agent.reshape([n * rows]),
+            ],
+            0,
+        ))
+    }
+
+    /// Step 4c: the Q branch's backward; host gradients of the agent network and of the
+    /// mixer, with their global norms (each clipped separately, docs/design.md "The update").
+    pub(super) fn q_backward(&self, td_loss: Tensor<1>) -> QGrads {
+        let mut g = td_loss.backward();
+        let g_q = host_grads(
+            &self.online.q,
+            &mut GradientsParams::from_module(&mut g, &self.online.q),
+        );
+        let g_m = host_grads(
+            &self.mixer,
+            &mut GradientsParams::from_module(&mut g, &self.mixer),
+        );
+        QGrads {
+            norm_q: global_norm(&g_q),
+            norm_m: global_norm(&g_m),
             g_q,
             g_m,
-            norm_q,
-            norm_m,
-            coord,
-            stats: s,
-            n_step_len,
-        } = grads;
-        let (g_c, norm_c, [coord_loss, listened, good, entropy]) = match coord {
-            Some(cg) => (Some(cg.grads), cg.norm, cg.stats),
-            None => (None, 0.0, [0.0; 4]),
-        };
-        self.updates += 1;
+        }
+    }
+
+    /// What the update measured, from both branches' statistics.
+    fn update_stats(&self, grads: &Grads, inp: &Inputs) -> UpdateStats {
+        let (n, rows, a) = (self.dims.n_agents, inp.c * inp.b, self.dims.n_actions);
+        let s = &grads.stats;
+        let [coord_loss, listened, good, entropy] =
+            grads.coord.as_ref().map_or([0.0; 4], |c| c.stats);
         let pair_count = s[5];
-        let qa = n * rows * d.n_actions;
+        let qa = n * rows * a;
         let (action_gap, action_gap_p5) =
-            action_gaps(&s[6..6 + qa], &s[6 + qa..6 + qa + n * rows], d.n_actions);
-        let measure = self.updates.is_multiple_of(self.train.log_every.max(1));
-        let stats = |applied| UpdateStats {
+            action_gaps(&s[6..6 + qa], &s[6 + qa..6 + qa + n * rows], a);
+        let per_pair = |x: f32, empty: f32| {
+            if pair_count > 0.0 {
+                x / pair_count
+            } else {
+                empty
+            }
+        };
+        let (norm_q, norm_m) = (grads.q.norm_q, grads.q.norm_m);
+        UpdateStats {
             td_loss: s[0],
             coord_loss,
             q_tot_mean: s[1],
             target_mean: s[2],
             grad_norm: (norm_q * norm_q + norm_m * norm_m).sqrt(),
-            coord_grad_norm: norm_c,
-            n_step_len,
+            coord_grad_norm: grads.coord.as_ref().map_or(0.0, |c| c.norm),
+            n_step_len: grads.n_step_len,
             coord_rate: listened / pair_count.max(1.0),
-            good_ratio: if pair_count > 0.0 {
-                good / pair_count
-            } else {
-                1.0
-            },
+            good_ratio: per_pair(good, 1.0),
             q_self_norm: s[3],
             q_coord_norm: s[4],
             action_gap,
             action_gap_p5,
-            coord_entropy: if pair_count > 0.0 {
-                entropy / pair_count
-            } else {
-                0.0
-            },
-            applied,
-        };
-        // A non-finite loss or gradient (an overflow, or NaN in the batch) would poison the
-        // weights and both Adam states for good: skip the step instead.
-        if ![s[0], coord_loss, norm_q, norm_m, norm_c]
-            .iter()
-            .all(|v| v.is_finite())
-        {
-            return Ok(stats(false));
+            coord_entropy: per_pair(entropy, 0.0),
+            applied: true,
         }
-        // ---- 5. Steps (host-fused: clip scale, decay, moments, step) and targets; the
-        // Coordinator's on a thread of its own, the Q networks' and the mixer's here.
-        let lr_scale = self.lr_scale();
-        let lr_q = (self.train.lr_q * lr_scale) as f32;
-        let lr_c = (self.train.lr_coord * lr_scale * self.coord_lr_scale()) as f32;
-        let clip = self.train.grad_clip;
-        let tau = match self.train.target_update {
-            TargetUpdate::Soft => Some(self.train.target_tau),
-            TargetUpdate::Hard => None,
-        };
-        let Self {
-            online,
-            mixer,
-            target_q,
-            target_mixer,
-            opt_q,
-            opt_m,
-            opt_c,
-            ..
-        } = self;
-        let (d_q, d_m, d_c) = std::thread::scope(|scope| {
-            let coord_step = match (online.coord.as_mut(), g_c) {
-                (Some(coord), Some(g)) => Some(
-                    scope.spawn(move || step_module(opt_c, lr_c, coord, &g, 1.0, None, measure)),
-                ),
-                _ => None,
-            };
-            let (s_q, s_m) = (clip_scale(norm_q, clip), clip_scale(norm_m, clip));
-            let d_q = step_module(
-                opt_q,
-                lr_q,
-                &mut online.q,
-                &g_q,
-                s_q,
-                tau.map(|t| (&mut *target_q, t)),
-                measure,
-            );
-            let d_m = step_module(
-                opt_m,
-                lr_q,
-                mixer,
-                &g_m,
-                s_m,
-                tau.map(|t| (&mut *target_mixer, t)),
-                measure,
-            );
-            let d_c = coord_step.and_then(|h| h.join().ok().flatten());
-            (d_q, d_m, d_c)
-        });
-        if let (Some(d_q), Some(d_m)) = (d_q, d_m) {
-            self.step_norms = module_norms(&self.online, d_q, d_m, d_c);
-        }
-        if tau.is_none() && self.updates.is_multiple_of(self.train.hard_target_every) {
+    }
+
+    /// Step 5b: the hard target copy on its period, and the Polyak average of the acting
+    /// weights θ̄ ← (1 − τ)θ̄ + τθ (the soft target update runs with the optimiser step).
+    fn update_targets(&mut self) {
+        let hard = self.train.target_update == TargetUpdate::Hard;
+        if hard && self.updates.is_multiple_of(self.train.hard_target_every) {
             self.target_q = self.online.q.valid();
             self.target_mixer = self.mixer.valid();
         }
-        // Polyak average of the acting weights: θ̄ ← (1 − τ)θ̄ + τθ.
         if let Some(ema) = self.ema.as_mut() {
             let mut avg = host_values(&*ema);
             blend(&mut avg, &host_values(&self.online), self.train.ema_tau);
             *ema = with_values(ema.clone(), avg);
         }
-
-        Ok(stats(true))
     }
 
     /// The Coordinator's branch of the update, on its own thread: its replay over the stored
     /// messages of chunks `0..k` (gradient), whose end state goes to the Q branch at once
     /// (double Q); then L_C (thesis eq. 3.8, opt-out refinement) from the gains the Q branch
     /// sends ([`Self::lc_gains`]), its backward, and its gradient norm (the Coordinator is not
-    /// clipped, release §3.6; the norm only guards the step).
-    fn coord_branch(
+    /// clipped, docs/design.md "The update"; the norm only guards the step).
+    pub(super) fn coord_branch(
         &self,
         coord: &Coordinator,
         hc0: &Tensor<3>,
@@ -677,7 +637,7 @@ impl Learner {
 
     /// L_C's gains for chunks `0..k` (`[n, C·k, n]`, no gradient) from the Q branch's plain
     /// outputs: [`Self::coordination_gain`] with the masks chosen when acting.
-    fn lc_gains(
+    pub(super) fn lc_gains(
         &self,
         inp: &Inputs,
         present_now: &Tensor<3>,
@@ -715,7 +675,7 @@ impl Learner {
     /// as it is ready, then the target network's greedy unroll over steps `0..=C`
     /// (`[n, C·B, A]` for steps `1..=C`), returned by the join. Every input is an owned,
     /// reference-counted clone, so the thread borrows nothing from `self`.
-    fn spawn_side_passes(
+    pub(super) fn spawn_side_passes(
         &self,
         inp: &Inputs,
         online_plain: &CoMixNet,
@@ -967,15 +927,15 @@ impl Learner {
 }
 
 /// The update's no-gradient passes running beside it ([`Learner::spawn_side_passes`]).
-struct SidePasses {
+pub(super) struct SidePasses {
     /// The Coordinator's state after step C − 1 for chunks `k..B` (`None`: not needed).
-    rest: std::sync::mpsc::Receiver<Option<Tensor<3>>>,
+    pub(super) rest: std::sync::mpsc::Receiver<Option<Tensor<3>>>,
     /// The target network's Q values at steps `1..=C`.
-    target: std::thread::JoinHandle<Tensor<3>>,
+    pub(super) target: std::thread::JoinHandle<Tensor<3>>,
 }
 
 /// The Q branch's plain outputs that L_C's gains re-run the combination from.
-struct OnlinePlain {
+pub(super) struct OnlinePlain {
     /// `[n, R, n, h]` intents
     u: Tensor<4>,
     /// `[n, R, A]`
@@ -988,25 +948,77 @@ struct OnlinePlain {
 
 /// What the Coordinator's branch hands back: its gradients, their norm, and
 /// `[L_C, listened pairs, good pairs, Σ decision entropy]`.
-struct CoordGrads {
+pub(super) struct CoordGrads {
     /// Host gradients in the Coordinator's traversal order (empty: no L_C).
-    grads: Vec<Option<Vec<f32>>>,
-    norm: f32,
-    stats: [f32; 4],
+    pub(super) grads: Vec<Option<Vec<f32>>>,
+    pub(super) norm: f32,
+    pub(super) stats: [f32; 4],
+}
+
+/// Step 1's outputs, on the autodiff device. `R = C·B` rows.
+pub(super) struct OnlineUnroll {
+    /// `[n, (C+1)·B, h]` features of every step (step C feeds double Q's extra step).
+    x_all: Tensor<3>,
+    /// `[n, B, h]` the recurrent state after step C−1.
+    h_last: Tensor<3>,
+    /// `[n, R, h]`
+    h_seq: Tensor<3>,
+    /// `[n, R, A]`
+    q_self: Tensor<3>,
+    /// `[n, R, n, h]` intents of the stored messages (`None` without comm).
+    intents: Option<Tensor<4>>,
+    /// `[n, R, A]` Q_i with the stored masks.
+    q: Tensor<3>,
+    /// `[n, R, A]` Q_i − Q_self_i.
+    q_coord: Tensor<3>,
+}
+
+impl OnlineUnroll {
+    /// The plain copies L_C's gains re-run the combination from (`None` without comm).
+    pub(super) fn plain(&self) -> Option<OnlinePlain> {
+        self.intents.as_ref().map(|u| OnlinePlain {
+            u: u.clone().without_autodiff(),
+            q_self: self.q_self.clone().without_autodiff(),
+            h: self.h_seq.clone().without_autodiff(),
+            q: self.q.clone().without_autodiff(),
+        })
+    }
+}
+
+/// The Q branch's host gradients (agent network, mixer), not clipped, with their norms.
+pub(super) struct QGrads {
+    pub(super) g_q: Vec<Option<Vec<f32>>>,
+    pub(super) g_m: Vec<Option<Vec<f32>>>,
+    pub(super) norm_q: f32,
+    pub(super) norm_m: f32,
 }
 
 /// Both branches' gradients and statistics, before any optimiser steps.
-struct Grads {
-    /// Host gradients in traversal order, not clipped.
-    g_q: Vec<Option<Vec<f32>>>,
-    g_m: Vec<Option<Vec<f32>>>,
-    norm_q: f32,
-    norm_m: f32,
-    coord: Option<CoordGrads>,
-    /// `[TD loss, mean Q_tot, mean y, ‖Q_self‖, ‖Q − Q_self‖, alive pairs]`, then Q
-    /// `[n·R·A]` and the counted (agent, row) flags `[n·R]` for the action gap
-    stats: Vec<f32>,
-    n_step_len: f32,
+pub(super) struct Grads {
+    pub(super) q: QGrads,
+    pub(super) coord: Option<CoordGrads>,
+    /// [`Learner::q_stats`]
+    pub(super) stats: Vec<f32>,
+    pub(super) n_step_len: f32,
+}
+
+impl Grads {
+    /// Every loss and gradient norm is finite (else the update must not step).
+    fn finite(&self) -> bool {
+        let (coord_loss, norm_c) = self
+            .coord
+            .as_ref()
+            .map_or((0.0, 0.0), |c| (c.stats[0], c.norm));
+        [
+            self.stats[0],
+            coord_loss,
+            self.q.norm_q,
+            self.q.norm_m,
+            norm_c,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
+    }
 }
 
 /// pair_mask: i ≠ k, both alive, at the loss-carrying steps of chunks `0..k`. // [n, C·k, n]
@@ -1037,7 +1049,7 @@ fn linear_fall(progress: f64, start: f64, end: f64, last: f64) -> f64 {
 
 /// One optimiser step of `module` on host gradients scaled by `scale`, and with `target`
 /// the soft update θ' ← τθ + (1 − τ)θ' from the stepped values.
-fn step_module<M: Module>(
+pub(super) fn step_module<M: Module>(
     opt: &mut HostOptimizer,
     lr: f32,
     module: &mut M,
@@ -1094,7 +1106,7 @@ pub(crate) fn greedy_unroll_for_tests(
 }
 
 /// A side pass that panicked (a bug: its inputs are the update's own, already checked).
-fn side_failed() -> Error {
+pub(super) fn side_failed() -> Error {
     Error::Shape {
         what: "the update's no-gradient passes".into(),
         message: "their thread panicked".into(),

@@ -1,5 +1,5 @@
 //! The CoMix learner, pure: takes a replay [`Batch`], updates the networks, returns
-//! [`UpdateStats`] (SPEC §3; thesis §3.2, eq. 3.7–3.8).
+//! [`UpdateStats`] (docs/design.md "The update"; thesis §3.2, eq. 3.7–3.8).
 //!
 //! Start reading at [`Learner::update`]; it is one paragraph per step:
 //!
@@ -29,6 +29,7 @@ mod batch;
 mod diagnostics;
 mod learner;
 mod optim;
+mod schedule;
 
 pub use crate::replay::Batch;
 pub use learner::{Learner, UpdateStats};

@@ -1,4 +1,4 @@
-//! Seeded weight initialisation (REFERENCE §2.2), generated on our own RNG so that one `u64`
+//! Seeded weight initialisation (docs/design.md "The agent network"), generated on our own RNG so that one `u64`
 //! seed gives the same network on every backend and every run.
 //!
 //! burn's initialisers draw from a backend-global RNG, which a caller cannot seed per network;

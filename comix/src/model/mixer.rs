@@ -1,4 +1,4 @@
-//! The QMIX mixer (REFERENCE §2.6): hypernetworks from the state s give non-negative weights,
+//! The QMIX mixer (docs/design.md "The mixer"): hypernetworks from the state s give non-negative weights,
 //! so `∂Q_tot/∂q_i ≥ 0` (thesis eq. 3.6).
 
 use burn::module::Module;

@@ -1,4 +1,4 @@
-//! The CoMix agent network and the QMIX mixer (SPEC §2, REFERENCE §2; thesis eq. 3.1–3.6), as
+//! The CoMix agent network and the QMIX mixer (docs/design.md "The agent network", docs/design.md "The agent network", "The mixer"; thesis eq. 3.1–3.6), as
 //! burn modules with every per-agent part **stacked** (`[n, in, out]` parameters, one batched
 //! matmul per layer for all agents).
 //!
@@ -6,7 +6,7 @@
 //!
 //! * [`QNet`]: shared feature extractor FE → per-agent GRU_i (→ LayerNorm) → Q_self head;
 //!   intents E_i; the coordinated-Q part (`additive`: GRU2_i + head2_i, thesis eq. 3.1;
-//!   `gated`: σ-gate F_i, release §2.5).
+//!   `gated`: σ-gate F_i, docs/design.md "The agent network").
 //! * [`Coordinator`]: per-receiver BiGRU over the pairs `[m_i, m_j]` of the present peers, a
 //!   2-logit head per pair (index 1 = listen).
 //! * [`Mixer`]: QMIX hypernetwork mixer with `|W1|`, `|w2|`, state bias and V(s); also
@@ -16,7 +16,7 @@
 //! (`fused.rs`); the matmuls around it are burn's.
 //!
 //! Shapes are agent-major inside (`[n, rows, …]`) and row-major at the API (`[E, n, …]`).
-//! Initial weights come from our own seeded RNG (`init.rs`, REFERENCE §2.2 initialisers),
+//! Initial weights come from our own seeded RNG (`init.rs`, docs/design.md "The agent network" initialisers),
 //! identical on every backend; weights travel as a checked container around burn's record
 //! bytes ([`Policy::to_bytes`]).
 

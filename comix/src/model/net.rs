@@ -1,4 +1,4 @@
-//! The CoMix agent network (SPEC §2, REFERENCE §2.2–2.5), every per-agent part stacked.
+//! The CoMix agent network (docs/design.md "The agent network", docs/design.md "The agent network"), every per-agent part stacked.
 //!
 //! Layout convention: agent-major, `[n, rows, features]`, where `rows` are env rows (acting)
 //! or `(t, b)` pairs flattened as `t·B + b` (learning). A message table is `[rows, n, P]`
@@ -146,7 +146,7 @@ pub struct AdditiveQ {
     pub(crate) head: StackedLinear,
 }
 
-/// Release §2.5 (`combine = gated`): `g_i = σ(F_i([h'_i, ū_i]))`, F = Linear(2h→h) ReLU
+/// docs/design.md "The agent network" (`combine = gated`): `g_i = σ(F_i([h'_i, ū_i]))`, F = Linear(2h→h) ReLU
 /// Linear(h→A), Kaiming.
 #[derive(Module, Debug)]
 pub struct GatedQ {
@@ -271,7 +271,7 @@ impl QNet {
                 q_coord,
             }
         } else if let Some(g) = &self.gated {
-            // Release §2.5: Q_i = Q_self_i ⊙ (1 + σ(F_i([h'_i, ū_i]))), Q_self_i when nobody listened.
+            // docs/design.md "The agent network": Q_i = Q_self_i ⊙ (1 + σ(F_i([h'_i, ū_i]))), Q_self_i when nobody listened.
             let gate = fast_sigmoid(
                 g.f2.forward(relu(g.f1.forward(Tensor::cat(vec![h, mean_intent], 2)))),
             );

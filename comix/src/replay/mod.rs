@@ -1,4 +1,4 @@
-//! Sequence replay (SPEC §3): episodes cut into chunks of at most C steps, a ring buffer
+//! Sequence replay (docs/design.md "The update"): episodes cut into chunks of at most C steps, a ring buffer
 //! bounded in environment steps, and uniform sampling of B chunks into a padded [`Batch`].
 //!
 //! A chunk never spans two episodes (or two actor epochs): the [`ChunkBuilder`] of an env slot

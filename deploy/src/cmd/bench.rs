@@ -158,55 +158,16 @@ fn bench_train(
 
     // Measured: the loop of the trainer (act while the updates owed so far run, store,
     // sync; see `learner::local::train`), no eval.
-    let mut credit = 0.0;
-    let mut loop_updates = 0;
+    let (loop_s, loop_updates) = measured_loop(
+        config,
+        &mut learner,
+        &mut policy,
+        &mut runner,
+        &mut replay,
+        &mut rng,
+        n_steps,
+    )?;
     let loop_steps = n_steps;
-    let mut done = 0;
-    let start = Instant::now();
-    while done < loop_steps {
-        // The steps until the next update comes due, acted while the owed updates run.
-        let (mut c, mut k) = (credit - f64::floor(credit), 0);
-        while k < loop_steps - done {
-            k += 1;
-            c += e as f64 * t.replay_ratio;
-            if c >= 1.0 {
-                break;
-            }
-        }
-        let acting = policy.clone();
-        let (reports, updated) = std::thread::scope(|s| {
-            let steps = s.spawn(|| {
-                comix::model::serial(|| {
-                    (0..k)
-                        .map(|_| runner.step(&acting, how, CoordSampling::Gumbel))
-                        .collect::<Vec<_>>()
-                })
-            });
-            let mut updated = Ok(false);
-            while credit >= 1.0 && updated.is_ok() {
-                credit -= 1.0;
-                if let Some(b) = replay.sample(t.batch_size, t.chunk_len, &mut rng) {
-                    updated = learner.update(&b).map(|_| true);
-                    loop_updates += 1;
-                }
-            }
-            let reports = steps
-                .join()
-                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-            (reports, updated)
-        });
-        if updated? {
-            policy.set_net(learner.online_net())?;
-        }
-        for report in reports {
-            for (_, c) in report.chunks {
-                replay.push(c);
-            }
-            credit += e as f64 * t.replay_ratio;
-        }
-        done += k;
-    }
-    let loop_s = start.elapsed().as_secs_f64();
 
     println!(
         "{}: {} agents, E = {e}, batch {} × chunk {}, replay ratio {}",
@@ -240,4 +201,70 @@ fn bench_train(
         loop_s
     );
     Ok(())
+}
+
+/// The trainer's loop for `runner_steps` vectorised steps (acting beside the updates owed so
+/// far, as `learner::local::train` runs them): its seconds and the updates it made.
+fn measured_loop(
+    config: &comix::config::Config,
+    learner: &mut Learner,
+    policy: &mut Policy,
+    runner: &mut Runner,
+    replay: &mut Replay,
+    rng: &mut Xoshiro256PlusPlus,
+    runner_steps: usize,
+) -> anyhow::Result<(f64, usize)> {
+    let t = &config.train;
+    let how = ActionSelection::EpsilonGreedy(0.3);
+    let e = runner.n_envs();
+    let mut credit = 0.0;
+    let mut loop_updates = 0;
+    let loop_steps = runner_steps;
+    let mut done = 0;
+    let start = Instant::now();
+    while done < loop_steps {
+        // The steps until the next update comes due, acted while the owed updates run.
+        let (mut c, mut k) = (credit - f64::floor(credit), 0);
+        while k < loop_steps - done {
+            k += 1;
+            c += e as f64 * t.replay_ratio;
+            if c >= 1.0 {
+                break;
+            }
+        }
+        let acting = policy.clone();
+        let (reports, updated) = std::thread::scope(|s| {
+            let steps = s.spawn(|| {
+                comix::model::serial(|| {
+                    (0..k)
+                        .map(|_| runner.step(&acting, how, CoordSampling::Gumbel))
+                        .collect::<Vec<_>>()
+                })
+            });
+            let mut updated = Ok(false);
+            while credit >= 1.0 && updated.is_ok() {
+                credit -= 1.0;
+                if let Some(b) = replay.sample(t.batch_size, t.chunk_len, rng) {
+                    updated = learner.update(&b).map(|_| true);
+                    loop_updates += 1;
+                }
+            }
+            let reports = steps
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            (reports, updated)
+        });
+        if updated? {
+            policy.set_net(learner.online_net())?;
+        }
+        for report in reports {
+            for (_, c) in report.chunks {
+                replay.push(c);
+            }
+            credit += e as f64 * t.replay_ratio;
+        }
+        done += k;
+    }
+    let loop_s = start.elapsed().as_secs_f64();
+    Ok((loop_s, loop_updates))
 }

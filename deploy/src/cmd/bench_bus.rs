@@ -4,14 +4,12 @@
 use std::time::{Duration, Instant};
 
 use actor::agent::{Agent, Inbox, StepId};
+use bus::{Qos, Queue, Session};
 use comix::config::Config;
 use comix::learn::Learner;
 use comix::model::Policy;
 use proto::bus::SessionSettings;
 use proto::{RunId, Weights, keys};
-use zenoh::Wait;
-use zenoh::handlers::FifoChannel;
-use zenoh::qos::CongestionControl;
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
@@ -30,8 +28,8 @@ fn free_endpoint() -> anyhow::Result<String> {
 
 pub(crate) fn bench_bus(config: &Config, rounds: usize, broadcasts: usize) -> anyhow::Result<()> {
     let endpoint = free_endpoint()?;
-    let router = actor::open_session(&SessionSettings::learner(&endpoint))?;
-    let client = actor::open_session(&SessionSettings::member(&endpoint))?;
+    let router = Session::open(&SessionSettings::learner(&endpoint))?;
+    let client = Session::open(&SessionSettings::member(&endpoint))?;
     let run = RunId::new("bench-bus")?;
     println!("bus over a Zenoh router on {endpoint} (actor = client session)");
 
@@ -83,33 +81,22 @@ pub(crate) fn bench_bus(config: &Config, rounds: usize, broadcasts: usize) -> an
     let info = config.env.info();
     let learner = Learner::new(config, &info);
     let mut policy = Policy::new(&config.agent, &info, 1);
-    let publisher = router
-        .declare_publisher(keys::weights(&run))
-        .congestion_control(CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
-    let sub = client
-        .declare_subscriber(keys::weights(&run))
-        .with(FifoChannel::new(4))
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let publisher = router.sender::<Weights>(keys::weights(&run), Qos::RELIABLE)?;
+    let mut sub = client.receiver::<Weights>(keys::weights(&run), Queue::Fifo(4))?;
     std::thread::sleep(Duration::from_millis(300));
     let record = learner.policy_bytes()?;
     let size = record.len();
     let (mut wire, mut total) = (Vec::new(), Vec::new());
     for v in 0..broadcasts as u64 {
         let t0 = Instant::now();
-        let bytes = proto::encode(&Weights::new(v + 1, v, 0, learner.policy_bytes()?))?;
-        publisher
-            .put(bytes)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        let sample = sub
-            .recv_timeout(Duration::from_secs(10))
-            .map_err(|e| anyhow::anyhow!("{e}"))?
+        publisher.put(&Weights::new(v + 1, v, 0, learner.policy_bytes()?))?;
+        let frame = sub
+            .frame_timeout(Duration::from_secs(10))?
             .ok_or_else(|| anyhow::anyhow!("weights broadcast {v} not received"))?;
         let t_wire = t0.elapsed().as_secs_f64() * 1e3;
-        let w: Weights = proto::decode(&sample.payload().to_bytes())?;
+        let w = sub
+            .decode(&frame)
+            .ok_or_else(|| anyhow::anyhow!("weights broadcast {v} did not decode"))?;
         policy.load_bytes(&w.record)?;
         wire.push(t_wire);
         total.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -125,7 +112,7 @@ pub(crate) fn bench_bus(config: &Config, rounds: usize, broadcasts: usize) -> an
         percentile(&total, 0.5),
         percentile(&total, 0.99)
     );
-    let _ = client.close().wait();
-    let _ = router.close().wait();
+    client.close();
+    router.close();
     Ok(())
 }

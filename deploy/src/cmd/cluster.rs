@@ -11,7 +11,7 @@ use learner::node::NodeOptions;
 use tracing::{info, warn};
 
 use crate::cli::{ActorArgs, LearnerArgs, TrainArgs};
-use crate::cmd::train::stop_flag;
+use crate::cmd::common::{print_eval, stop_flag};
 
 fn endpoint_or(cfg_endpoint: &str, given: Option<&String>) -> anyhow::Result<String> {
     let e = given.cloned().unwrap_or_else(|| cfg_endpoint.to_string());
@@ -40,7 +40,7 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
         config.name, summary.env_steps, summary.updates, summary.episodes, summary.wall_s
     );
     if let Some(ev) = &summary.final_eval {
-        crate::cmd::train::print_eval(&config, ev);
+        print_eval(&config, ev);
     }
     println!("results: {}", run_dir.display());
     Ok(())

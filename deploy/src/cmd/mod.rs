@@ -3,6 +3,7 @@
 mod bench;
 mod bench_bus;
 mod cluster;
+mod common;
 mod config;
 mod env;
 mod plot;
@@ -16,7 +17,10 @@ pub(crate) fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Env(c) => env::run(c),
         Command::Config(c) => config::run(c),
-        Command::Train(a) => train::run_train(a),
+        Command::Train(a) => match a.actors {
+            Some(actors) => cluster::run_cluster(&a, actors),
+            None => train::run_train(a),
+        },
         Command::Eval(a) => train::run_eval(a),
         Command::Learner(a) => cluster::run_learner(a),
         Command::Actor(a) => cluster::run_actor(a),

@@ -4,9 +4,8 @@
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use proto::bus::SessionSettings;
+use bus::Session;
 use proto::{RunId, Weights, keys};
-use zenoh::Wait;
 
 use crate::cli::ProbeArgs;
 
@@ -33,7 +32,7 @@ pub(crate) fn run(args: ProbeArgs) -> anyhow::Result<()> {
             Duration::from_millis(200).min(deadline.saturating_duration_since(Instant::now())),
         );
     };
-    let _ = session.close().wait();
+    session.close();
     match found {
         Some(w) => {
             println!(
@@ -51,37 +50,12 @@ pub(crate) fn run(args: ProbeArgs) -> anyhow::Result<()> {
 
 /// A client session of the actors' settings, except that connecting gives up after `timeout_s`
 /// (an actor waits for its learner forever; a health check must not).
-fn open(learner: &str, timeout_s: u64) -> anyhow::Result<zenoh::Session> {
-    let mut config = zenoh::Config::default();
-    let mut pairs = SessionSettings::member(learner).json5_pairs();
-    pairs.retain(|(k, _)| {
-        !k.starts_with("connect/timeout_ms") && !k.starts_with("connect/exit_on_failure")
-    });
-    pairs.push(("connect/timeout_ms", (timeout_s * 1000).to_string()));
-    pairs.push(("connect/exit_on_failure", "true".to_string()));
-    for (key, value) in pairs {
-        config
-            .insert_json5(key, &value)
-            .map_err(|e| anyhow::anyhow!("{key} = {value}: {e}"))?;
-    }
-    zenoh::open(config)
-        .wait()
+fn open(learner: &str, timeout_s: u64) -> anyhow::Result<Session> {
+    Session::open_bounded(learner, Duration::from_secs(timeout_s))
         .map_err(|e| anyhow::anyhow!("no connection to the learner at {learner}: {e}"))
 }
 
-/// One `get` on the learner's queryable; the first reply that decodes.
-fn latest(session: &zenoh::Session, run: &RunId, timeout: Duration) -> Option<Weights> {
-    let replies = session
-        .get(keys::weights_latest(run))
-        .timeout(timeout)
-        .wait()
-        .ok()?;
-    while let Ok(reply) = replies.recv() {
-        if let Ok(sample) = reply.result()
-            && let Ok(w) = proto::decode::<Weights>(&sample.payload().to_bytes())
-        {
-            return Some(w);
-        }
-    }
-    None
+/// One query of the learner's queryable; the first reply that decodes.
+fn latest(session: &Session, run: &RunId, timeout: Duration) -> Option<Weights> {
+    session.fetch_latest(keys::weights_latest(run), timeout)
 }

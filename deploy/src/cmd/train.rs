@@ -3,39 +3,19 @@
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
-use comix::config::Config;
 use comix::model::Policy;
 use learner::core::eval_seed;
-use learner::eval::{EvalSummary, evaluate};
+use learner::eval::evaluate;
 use learner::local::{LocalOptions, train};
 
 use crate::cli::{EvalArgs, TrainArgs};
+use crate::cmd::common::{print_eval, stop_flag};
 
 /// Raise a flag on Ctrl-C (the loops poll it between steps and leave a checkpoint).
-pub(crate) fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    ctrlc::set_handler(move || {
-        if s.swap(true, Ordering::SeqCst) {
-            // Second Ctrl-C: give up on a clean stop.
-            std::process::exit(130);
-        }
-        eprintln!(
-            "\nstopping: finishing the step and writing a checkpoint (Ctrl-C again to abort)"
-        );
-    })
-    .context("installing the Ctrl-C handler")?;
-    Ok(stop)
-}
-
+/// `comix train --local` (or resume): one process trains, evaluates and writes the run.
 pub(crate) fn run_train(args: TrainArgs) -> anyhow::Result<()> {
-    if let Some(actors) = args.actors {
-        return crate::cmd::cluster::run_cluster(&args, actors);
-    }
     let (config, run_dir, resume) = match &args.resume {
         Some(dir) => {
             let path = dir.join("config.toml");
@@ -118,25 +98,4 @@ pub(crate) fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&ev)?);
     }
     Ok(())
-}
-
-pub(crate) fn print_eval(cfg: &Config, ev: &EvalSummary) {
-    let how = if cfg.eval.epsilon > 0.0 {
-        format!("ε-greedy (ε = {})", cfg.eval.epsilon)
-    } else {
-        "greedy".to_string()
-    };
-    println!("{}: {how} evaluation, {} episodes", cfg.name, ev.episodes);
-    println!(
-        "  team return   {:.3} ± {:.3}",
-        ev.mean_team_return, ev.std_team_return
-    );
-    if let Some(s) = ev.success_rate {
-        println!("  all home      {:.1} %", 100.0 * s);
-    }
-    if let Some(c) = ev.mean_captures {
-        println!("  captures      {c:.3}");
-    }
-    println!("  mean length   {:.1}", ev.mean_length);
-    println!("  coord rate    {:.3}", ev.coord_rate);
 }
