@@ -17,8 +17,11 @@ use crate::Error;
 /// Where a step of an actor stands: intents are matched on all three.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct StepId {
+    /// Actor number (`ActorOptions::id`).
     pub actor: u32,
+    /// The actor's current epoch (new on every start or rejoin).
     pub epoch: u64,
+    /// Acting step count of the actor (all env rows step together).
     pub step: u64,
 }
 
@@ -30,6 +33,8 @@ pub struct Agent {
 }
 
 impl Agent {
+    /// Agent `index` of actor `actor`, publishing its intents on
+    /// `comix/<run>/a2a/<actor>/<index>`.
     pub fn new(session: &Session, run: &RunId, actor: u32, index: u16) -> Result<Self, Error> {
         let sender = session.sender(keys::a2a(run, actor, index), Qos::INTENT)?;
         Ok(Self {
@@ -39,6 +44,7 @@ impl Agent {
         })
     }
 
+    /// This agent's index i.
     pub fn index(&self) -> usize {
         usize::from(self.index)
     }
@@ -118,10 +124,13 @@ pub struct Received {
 /// Subscribes to `comix/<run>/a2a/<actor>/*` and gathers each step's intents.
 pub struct Inbox {
     receiver: Receiver<Intent>,
+    /// What the exchange has counted so far.
     pub counters: InboxCounters,
 }
 
 impl Inbox {
+    /// Subscribe to the intents of actor `actor`'s agents (`comix/<run>/a2a/<actor>/*`, FIFO of
+    /// 4096 frames).
     pub fn new(session: &Session, run: &RunId, actor: u32) -> Result<Self, Error> {
         let receiver = session.receiver(keys::a2a_actor(run, actor), Queue::Fifo(4096))?;
         Ok(Self {

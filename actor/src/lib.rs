@@ -13,6 +13,8 @@
 //! observation rows in, intent out, peers' intents in, action out) and [`pace`] (how an actor
 //! keeps to its share of what the learner consumes).
 
+#![warn(missing_docs)]
+
 pub mod agent;
 mod error;
 pub mod node;

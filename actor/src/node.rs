@@ -35,13 +35,23 @@ pub struct ActorOptions {
 /// What an actor did, returned when it stops.
 #[derive(Clone, Debug, Default)]
 pub struct ActorSummary {
+    /// Env steps taken, summed over the hosted env instances.
     pub env_steps: u64,
+    /// Episodes finished.
     pub episodes: u64,
+    /// Transition chunks published to the learner.
     pub chunks_sent: u64,
+    /// Epochs used: 1 for the join plus one per rejoin.
     pub epochs: u64,
+    /// Version of the weights acting when it stopped.
     pub weights_version: u64,
+    /// Weights broadcasts hot-swapped in between steps (the weights fetched at a join not
+    /// counted).
     pub weights_applied: u64,
+    /// Weights broadcasts that failed to decode or did not fit the network (the current weights
+    /// kept).
     pub weights_rejected: u64,
+    /// Control messages that failed to decode.
     pub control_decode_errors: u64,
     /// Times this actor had sent its share of a weights version and waited (see [`Pacer`]).
     pub pace_waits: u64,
@@ -51,7 +61,10 @@ pub struct ActorSummary {
     pub pace_wait_s: f64,
     /// Status messages from the learner that failed to decode.
     pub status_decode_errors: u64,
+    /// The A2A exchange's counters when it stopped.
     pub inbox: InboxCounters,
+    /// Why it stopped, e.g. `stop: <reason>` (a `Control::Stop`), `interrupted` or
+    /// `learner did not come back`.
     pub stop_reason: String,
 }
 

@@ -20,10 +20,15 @@ pub struct Config {
     pub name: String,
     /// Master seed: env seeds, network initialisation, exploration and replay sampling derive from it.
     pub seed: u64,
+    /// The environment table `[env]`: its `kind` and that task's keys (Switch by default).
     pub env: EnvConfig,
+    /// The agent network and acting behaviour (`[agent]`).
     pub agent: AgentConfig,
+    /// Losses, optimisers, replay and schedule (`[train]`).
     pub train: TrainConfig,
+    /// Evaluation during and after training (`[eval]`).
     pub eval: EvalConfig,
+    /// Distributed mode: bus endpoint, deadlines, pacing (`[cluster]`).
     pub cluster: ClusterConfig,
 }
 
@@ -85,14 +90,22 @@ pub struct AgentConfig {
     pub fe_layers: usize,
     /// LayerNorm in the Q networks and the Coordinator (Predator-Prey: on).
     pub layer_norm: bool,
+    /// How Q_self and the listened intents combine: `additive` (default, thesis eq. 3.1) or
+    /// `gated` (the release).
     pub combine: Combine,
     /// `false` = the "no comm" ablation: Q_i = Q_self_i, no Coordinator.
     pub comm: bool,
+    /// How the Coordinator decides while training: `gumbel` (default, hard Gumbel-softmax,
+    /// thesis §3.2.2) or `argmax` (the release); evaluation always takes the argmax.
     pub coord_sampling: CoordSampling,
     /// Gumbel-softmax temperature.
     pub gumbel_tau: f32,
+    /// Action exploration while training: `epsilon_greedy` (default, thesis §3.2.2) or
+    /// `boltzmann` (the release).
     pub exploration: Exploration,
+    /// ε at the first env step (default 0.9, thesis §3.2.2).
     pub eps_start: f32,
+    /// ε once the anneal is over, kept to the end (default 0.05, thesis §3.2.2).
     pub eps_end: f32,
     /// Fraction of the training budget (env steps) over which ε anneals.
     pub eps_anneal_frac: f32,
@@ -134,6 +147,7 @@ pub enum TdLoss {
     L1,
     /// Release.
     Mse,
+    /// Huber loss with threshold `huber_delta`: ½x² up to δ, linear above.
     Huber,
 }
 
@@ -188,6 +202,7 @@ pub struct TrainConfig {
     pub env_steps: u64,
     /// E: environment instances stepped together (batched inference).
     pub n_envs: usize,
+    /// Discount factor γ of the TD target (default 0.99; thesis eq. 3.7).
     pub gamma: f32,
     /// n of the n-step TD target (R2D2 uses 5): y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}),
     /// m = min(n, steps left in the chunk), no bootstrap past an episode's end. 1 = the thesis.
@@ -209,15 +224,24 @@ pub struct TrainConfig {
     /// α (Q'_tot(s_t, a*) − Q'_tot(s_t, a_t)), which widens every non-greedy action's gap by
     /// 1/(1 − α) and keeps the greedy policy. 0 = off (the thesis).
     pub advantage_alpha: f32,
+    /// TD loss on `Q_tot − y`: `l1` (default, thesis eq. 3.7), `mse` (the release) or `huber`.
     pub loss: TdLoss,
+    /// δ of the Huber loss, in units of team value (default 1; only with `loss = "huber"`).
     pub huber_delta: f32,
     /// Weight of the TD loss; per-step weight is `lambda_q / chunk_len` (release 10, thesis 1).
     pub lambda_q: f32,
+    /// How the target networks follow the online ones: `soft` (default, rate `target_tau`
+    /// every update) or `hard` (a copy every `hard_target_every` updates, the release).
     pub target_update: TargetUpdate,
+    /// τ of the soft target update θ' ← τθ + (1−τ)θ', per update (default 0.005; only with
+    /// `target_update = "soft"`).
     pub target_tau: f32,
     /// Hard copy interval in updates (only with `target_update = "hard"`).
     pub hard_target_every: u64,
+    /// Optimiser of the Q networks and the mixer: `adam` (default, thesis §3.2.2) or `rms_prop`
+    /// (the release). The Coordinator always uses its own Adam.
     pub optimizer: Optimizer,
+    /// Learning rate of the Q networks' and the mixer's optimiser (default 7e-4, thesis §3.2.2).
     pub lr_q: f64,
     /// Both learning rates fall linearly from their value to `lr_final_frac ×` it over the
     /// planned updates (`env_steps × replay_ratio`), then stay there; 1 = constant (thesis).
@@ -225,7 +249,11 @@ pub struct TrainConfig {
     /// Fraction of the planned updates after which that fall starts (0 = from the first
     /// update): the rates stay at their value before it.
     pub lr_decay_start: f64,
+    /// Weight decay λ of the Q networks' and the mixer's optimiser (default 1e-4, thesis §3.2.2;
+    /// 0 = none). The Coordinator has none.
     pub weight_decay: f32,
+    /// How `weight_decay` acts: `l2` (default, added to the gradient, the thesis's Adam) or
+    /// `decoupled` (AdamW); docs/design.md "Optimiser options".
     pub weight_decay_mode: WeightDecayMode,
     /// Adam's ε (all three optimisers; PyTorch's 1e-8 by default). A larger ε keeps
     /// gradients of noise size from moving weights by ≈ lr.
@@ -236,6 +264,7 @@ pub struct TrainConfig {
     pub ema_tau: f32,
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
+    /// Learning rate of the Coordinator's Adam (default 8e-5, thesis §3.2.2; 0 = frozen).
     pub lr_coord: f64,
     /// The Coordinator's rate alone also falls, linearly from `coord_lr_decay_start` to
     /// `coord_lr_decay_end` of the planned updates, to `coord_lr_final_frac ×` it (0 = the
@@ -245,8 +274,14 @@ pub struct TrainConfig {
     /// away from the one the Q networks know (docs/results.md). The defaults (1, 1, 1) leave
     /// the rate alone.
     pub coord_lr_decay_start: f64,
+    /// Where the Coordinator's extra fall ends, as a fraction of the planned updates
+    /// (default 1; see `coord_lr_decay_start`).
     pub coord_lr_decay_end: f64,
+    /// Multiplier the Coordinator's rate reaches at `coord_lr_decay_end` and keeps (default 1 =
+    /// no extra fall; 0 = frozen; see `coord_lr_decay_start`).
     pub coord_lr_final_frac: f64,
+    /// Alternative masks L_C compares with (thesis eq. 3.8): `optout` (default, each decision
+    /// flipped alone, thesis §3.2.1's per-agent refinement), `inverse` or `true`.
     pub coord_loss: CoordLoss,
     /// Chunks of each batch the Coordinator loss is computed on (the first k of the random
     /// sample); 0 = all B. Fewer cuts the update's most expensive part — the Coordinator's
@@ -327,6 +362,7 @@ impl Default for TrainConfig {
 pub struct EvalConfig {
     /// Evaluate every this many training episodes (0 = only at the end).
     pub every_episodes: u64,
+    /// Episodes per evaluation (default 100), on env seeds derived from `seed + seed_offset`.
     pub episodes: usize,
     /// ε during evaluation (0 = greedy).
     pub epsilon: f32,

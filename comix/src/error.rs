@@ -6,29 +6,54 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     // Config files (load, parse, validate).
+    /// A config file that cannot be read.
     #[error("cannot read config {path}: {source}")]
     Read {
+        /// The config file.
         path: PathBuf,
+        /// The I/O error.
         source: std::io::Error,
     },
+    /// Config text that is not TOML or does not fit the config's keys and types (an unknown key,
+    /// a wrong type or value).
     #[error("config {path}: {message}")]
-    Parse { path: PathBuf, message: String },
+    Parse {
+        /// The config file (or the origin named for TOML text).
+        path: PathBuf,
+        /// The TOML parser's or deserialiser's message.
+        message: String,
+    },
+    /// A config that parsed but breaks rules (or `--set` overrides that could not be applied),
+    /// every problem listed.
     #[error("config {path} is invalid:\n  - {}", problems.join("\n  - "))]
     Invalid {
+        /// The config file (or the origin named for TOML text).
         path: PathBuf,
+        /// One message per problem, each naming its key.
         problems: Vec<String>,
     },
 
     // Networks, learner state and replay input (model/, learn/).
     /// Weight bytes that cannot be decoded or do not fit the network (wrong sizes, corrupt).
     #[error("weights: {message}")]
-    Weights { message: String },
+    Weights {
+        /// What could not be decoded or did not fit.
+        message: String,
+    },
     /// Learner state bytes (checkpoint) that cannot be decoded or do not fit this learner.
     #[error("learner state: {message}")]
-    Checkpoint { message: String },
+    Checkpoint {
+        /// What could not be decoded or did not fit.
+        message: String,
+    },
     /// An input array whose length does not match the shapes it claims (e.g. a replay batch).
     #[error("shape of {what}: {message}")]
-    Shape { what: String, message: String },
+    Shape {
+        /// What was checked (e.g. `batch.obs`, `policy network`).
+        what: String,
+        /// What was expected and what was found.
+        message: String,
+    },
 }
 
 impl Error {

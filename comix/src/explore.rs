@@ -24,7 +24,12 @@ pub enum ActionSelection {
     /// Uniform random action with probability ε, else greedy.
     EpsilonGreedy(f32),
     /// ε-greedy with a per-env ε: slot e of E uses `eps^(1 + alpha·e/(E−1))` (Ape-X ladder).
-    EpsilonLadder { eps: f32, alpha: f32 },
+    EpsilonLadder {
+        /// ε(t) of the schedule, what slot 0 uses.
+        eps: f32,
+        /// α of the ladder (`agent.eps_ladder`).
+        alpha: f32,
+    },
     /// Sample softmax(Q / τ).
     Boltzmann(f32),
 }

@@ -3,7 +3,7 @@
 //! Everything that is mathematics or simulation lives here, with no networking, no async, no
 //! clocks and no files beyond what a caller hands in:
 //!
-//! * [`env`] — the multi-agent environments (Switch, Predator-Prey), one trait, a vectorised
+//! * [`mod@env`] — the multi-agent environments (Switch, Predator-Prey), one trait, a vectorised
 //!   wrapper, episode traces;
 //! * [`config`] — the typed experiment configuration a `configs/*.toml` file resolves to;
 //! * [`model`] — the CoMix agent network (stacked per-agent weights) and the QMIX mixer, with
@@ -15,6 +15,8 @@
 //!
 //! Start reading at [`env::MultiAgentEnv`] and [`config::Config`], then [`runner::Runner::step`]
 //! (one acting step, phase by phase) and [`learn::Learner::update`] (one training step).
+
+#![warn(missing_docs)]
 
 #[macro_use]
 mod simd;

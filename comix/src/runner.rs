@@ -19,7 +19,9 @@ use crate::replay::{Chunk, ChunkBuilder, StepRecord};
 /// An episode that ended, with the coordination it used.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FinishedEpisode {
+    /// Env instance (row of the [`VecEnv`]) the episode ran in.
     pub env_slot: usize,
+    /// Its length, returns and outcome.
     pub summary: EpisodeSummary,
     /// Σ over steps of listened pairs (i listens to j, both alive, i ≠ j).
     pub listened_pairs: u64,
@@ -32,11 +34,13 @@ pub struct FinishedEpisode {
 pub struct StepReport {
     /// Completed chunks with the env slot they came from.
     pub chunks: Vec<(usize, Chunk)>,
+    /// Episodes that ended in this step.
     pub finished: Vec<FinishedEpisode>,
 }
 
 /// E environment instances, their agents' recurrent state, chunk builders and RNG.
 pub struct Runner {
+    /// The E environment instances.
     pub venv: VecEnv,
     state: RecurrentState,
     builders: Vec<ChunkBuilder>,
@@ -112,6 +116,7 @@ impl Runner {
         )
     }
 
+    /// E: environment instances stepped together.
     pub fn n_envs(&self) -> usize {
         self.venv.n_envs()
     }
@@ -288,7 +293,7 @@ pub fn heard_over_bus(
 }
 
 /// Who hears whom when every alive peer's message arrives: `present[i·n + j]` = i ≠ j and both
-/// alive. `alive` is [n], `present` [n, n].
+/// alive. `alive` is `[n]`, `present` [n, n].
 pub fn fill_present(alive: &[bool], n: usize, present: &mut [bool]) {
     for i in 0..n {
         for j in 0..n {

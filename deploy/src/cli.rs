@@ -11,10 +11,12 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 #[derive(Debug, Parser)]
 #[command(name = "comix", version, propagate_version = true)]
 pub struct Cli {
+    /// The command to run.
     #[command(subcommand)]
     pub command: Command,
 }
 
+/// The top-level commands (`comix <command>`).
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Environments: run episodes with a random policy, print a summary, write traces, render.
@@ -43,8 +45,10 @@ pub enum Command {
     Summarize(SummarizeArgs),
 }
 
+/// `comix train`: one process (`--local`), a local cluster (`--actors N`) or a resume.
 #[derive(Debug, Args)]
 pub struct TrainArgs {
+    /// The experiment config and its overrides.
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// Train in this one process (vectorised envs, no bus).
@@ -73,8 +77,10 @@ pub struct TrainArgs {
     pub quiet: bool,
 }
 
+/// `comix learner`: the learner process alone, a Zenoh router.
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
+    /// The experiment config and its overrides (the same for the learner and its actors).
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (default: the config's cluster.learner_endpoint).
@@ -87,6 +93,7 @@ pub struct LearnerArgs {
     /// supervisor such as docker compose).
     #[arg(long, conflicts_with = "resume")]
     pub auto_resume: bool,
+    /// Results root: the run goes to <runs>/<name>.
     #[arg(long, default_value = "runs")]
     pub runs: PathBuf,
     /// No progress line.
@@ -94,8 +101,10 @@ pub struct LearnerArgs {
     pub quiet: bool,
 }
 
+/// `comix actor`: one actor process, a Zenoh client of the learner.
 #[derive(Debug, Args)]
 pub struct ActorArgs {
+    /// The experiment config and its overrides (the same as the learner's).
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// The learner's endpoint, e.g. tcp/10.0.0.5:7447 (default: the config's cluster.learner_endpoint).
@@ -112,6 +121,7 @@ pub struct ActorArgs {
     pub join_timeout: Option<u64>,
 }
 
+/// `comix probe`: ask the run's learner for its latest weights.
 #[derive(Debug, Args)]
 pub struct ProbeArgs {
     /// The config naming the run (`name`), as given to the learner.
@@ -125,11 +135,13 @@ pub struct ProbeArgs {
     pub timeout_s: u64,
 }
 
+/// `comix eval`: greedy episodes of a trained run's policy.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
     /// A run directory written by `comix train` (holds config.toml and policy.bin).
     #[arg(long, value_name = "RUN_DIR")]
     pub checkpoint: PathBuf,
+    /// Greedy episodes to play.
     #[arg(long, default_value_t = 100)]
     pub episodes: usize,
     /// Env seed (default: the run's evaluation seed).
@@ -146,12 +158,16 @@ pub struct EvalArgs {
     pub set: Vec<String>,
 }
 
+/// The x axis of `comix plot`.
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum XAxis {
+    /// Learner updates (the records' `updates`).
     Updates,
+    /// Environment steps (the records' `env_steps`).
     EnvSteps,
 }
 
+/// `comix plot`: one metric of one or more runs against updates or env steps, as a PNG.
 #[derive(Debug, Args)]
 pub struct PlotArgs {
     /// Run directories (each with metrics.jsonl).
@@ -160,6 +176,7 @@ pub struct PlotArgs {
     /// Metric name, e.g. charts/team_return or eval/team_return.
     #[arg(long, default_value = "eval/team_return")]
     pub metric: String,
+    /// X axis: updates or env steps.
     #[arg(long, value_enum, default_value_t = XAxis::Updates)]
     pub x: XAxis,
     /// Output PNG.
@@ -171,10 +188,12 @@ pub struct PlotArgs {
     /// Moving-average window (records) for noisy per-episode metrics.
     #[arg(long, default_value_t = 1)]
     pub smooth: usize,
+    /// Chart title (default: the metric name).
     #[arg(long)]
     pub title: Option<String>,
 }
 
+/// `comix summarize`: the seeds table of trained runs.
 #[derive(Debug, Args)]
 pub struct SummarizeArgs {
     /// Run directories (each with config.toml, policy.bin, metrics.jsonl and best/).
@@ -212,24 +231,29 @@ pub struct ConfigArgs {
     pub set: Vec<String>,
 }
 
+/// The policy of `comix env rollout`.
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum RolloutPolicy {
     /// Uniformly random actions for every agent.
     Random,
 }
 
+/// `comix env` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum EnvCommand {
     /// Run episodes and print mean team return ± std, success / captures and mean length;
     /// `--trace` writes one JSON object per reset and per step (the trace schema).
     Rollout {
+        /// The experiment config (its `env` section) and its overrides.
         #[command(flatten)]
         cfg: ConfigArgs,
         /// Seed of the environment and the policy (default: the config's seed).
         #[arg(long)]
         seed: Option<u64>,
+        /// Episodes to run.
         #[arg(long, default_value_t = 10)]
         episodes: usize,
+        /// Policy that picks the actions.
         #[arg(long, value_enum, default_value_t = RolloutPolicy::Random)]
         policy: RolloutPolicy,
         /// Write the JSON-lines trace here.
@@ -238,28 +262,35 @@ pub enum EnvCommand {
     },
     /// Print the same episodes as text frames, one per step.
     Render {
+        /// The experiment config (its `env` section) and its overrides.
         #[command(flatten)]
         cfg: ConfigArgs,
+        /// Seed of the environment and the policy (default: the config's seed).
         #[arg(long)]
         seed: Option<u64>,
+        /// Episodes to render.
         #[arg(long, default_value_t = 1)]
         episodes: usize,
     },
 }
 
+/// `comix config` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum ConfigCommand {
     /// Print the resolved config as TOML.
     Show {
+        /// The config to resolve and its overrides.
         #[command(flatten)]
         cfg: ConfigArgs,
     },
 }
 
+/// `comix bench` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Env steps/s and agent steps/s for one env and for the vectorised wrapper (random actions).
     Env {
+        /// The experiment config (the env to step) and its overrides.
         #[command(flatten)]
         cfg: ConfigArgs,
         /// Instances in the vectorised wrapper.
@@ -272,6 +303,7 @@ pub enum BenchCommand {
     /// The bus: A2A intent round latency (p50/p99) for 4 and 16 agents, and the time to
     /// broadcast and load the weights of a config's model, over a real Zenoh router on loopback.
     Bus {
+        /// The experiment config (the model whose weights are broadcast) and its overrides.
         #[command(flatten)]
         cfg: ConfigArgs,
         /// A2A rounds to time per agent count.
@@ -284,6 +316,7 @@ pub enum BenchCommand {
     /// Acting µs per env step (all agents, batch E), update ms (B × C), and the end-to-end env
     /// steps/s this implies at the config's replay ratio.
     Train {
+        /// The experiment config (the model and training values to time) and its overrides.
         #[command(flatten)]
         cfg: ConfigArgs,
         /// Timed repetitions of the update.

@@ -1,10 +1,16 @@
 //! # comix-deploy — the `comix` command
 //!
 //! The launcher and user-facing tools: environment rollouts and traces, config inspection,
-//! benchmarks, and (as the project grows) training, evaluation, plots and the local cluster.
+//! training (one process or the local cluster), evaluation, plots, seed tables, benchmarks and
+//! the health probe.
 //! It only parses arguments, loads configs and moves data between files, the terminal and the
 //! library crates; the algorithm lives in `comix`. Start at [`cli::Cli`] for the command tree and
 //! [`run`] for the dispatch.
+
+#![warn(missing_docs)]
+// The doc comments of `cli` are clap's `--help` text, where `<runs>/<name>` means a path to fill
+// in, not an HTML tag.
+#![allow(rustdoc::invalid_html_tags)]
 
 pub mod cli;
 mod cmd;

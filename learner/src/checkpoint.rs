@@ -18,14 +18,20 @@ use serde::{Deserialize, Serialize};
 use crate::Error;
 
 const MAGIC: &[u8; 8] = b"COMIXCK2";
+/// File name of the full checkpoint in the run directory (`runs/<name>/checkpoint.bin`).
 pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
+/// File name of the policy weights alone (`runs/<name>/policy.bin`, also `best/policy.bin`),
+/// loaded by `comix eval`.
 pub const POLICY_FILE: &str = "policy.bin";
 
 /// The trainer's own counters and schedule position (ε is a function of `env_steps`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainerState {
+    /// Env steps taken, across resumes (the `env_steps` of every `metrics.jsonl` record).
     pub env_steps: u64,
+    /// Gradient updates made, skipped non-finite ones included (the records' `updates`).
     pub updates: u64,
+    /// Training episodes recorded (the records' `episodes`).
     pub episodes: u64,
     /// Fractional updates owed to the replay ratio.
     pub update_credit: f64,
@@ -35,14 +41,20 @@ pub struct TrainerState {
     pub rng: Xoshiro256PlusPlus,
     /// How many times this run was resumed (env seeds of a resume derive from it).
     pub resumes: u64,
+    /// Seconds of training up to this checkpoint, across resumes (the records' `wall_s`).
     pub wall_s: f64,
 }
 
 /// A whole checkpoint in memory.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Checkpoint {
+    /// The trainer's counters and RNG (the JSON header).
     pub trainer: TrainerState,
+    /// `Learner::state_bytes`: online and target networks, mixers, both optimisers and the
+    /// learner's update counter.
     pub learner: Vec<u8>,
+    /// `Learner::policy_bytes`: the acting weights (the EMA copy when `train.ema_tau > 0`), also
+    /// written alone as `policy.bin`.
     pub policy: Vec<u8>,
 }
 

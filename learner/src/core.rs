@@ -24,23 +24,38 @@ use crate::metrics::{MetricsWriter, Stamp};
 /// How a training run ended.
 #[derive(Clone, Debug, Serialize)]
 pub struct TrainSummary {
+    /// Env steps taken, across resumes.
     pub env_steps: u64,
+    /// Gradient updates made, across resumes.
     pub updates: u64,
+    /// Training episodes recorded, across resumes.
     pub episodes: u64,
+    /// Seconds of training, across resumes.
     pub wall_s: f64,
+    /// Stopped before the budget was spent (Ctrl-C, a stop message, the bus closed); there is
+    /// no final evaluation then.
     pub interrupted: bool,
+    /// Greedy evaluation of the final policy; `None` when interrupted.
     pub final_eval: Option<EvalSummary>,
 }
 
 /// One finished episode, from a local runner or an actor's `EpisodeStats`.
 #[derive(Clone, Debug)]
 pub struct EpisodeRecord {
+    /// Sum of the agents' returns over the episode (`charts/team_return`).
     pub team_return: f32,
+    /// Env steps the episode lasted (`charts/episode_length`).
     pub length: usize,
+    /// `[n]`: each agent's return (`charts/agent_return_<i>`).
     pub agent_returns: Vec<f32>,
+    /// Switch: whether every agent got home (`charts/success`); `None` where the env has no goal.
     pub success: Option<bool>,
+    /// Predator-Prey: prey captured (`charts/captures`); `None` in other envs.
     pub captures: Option<u32>,
+    /// Σ over steps of the ordered pairs (i ≠ j) of alive agents with c_ij = 1; over
+    /// `alive_pairs` it gives `coord/episode_rate`.
     pub listened_pairs: u64,
+    /// Σ over steps of the ordered pairs (i ≠ j) of alive agents.
     pub alive_pairs: u64,
     /// The actor that ran it (distributed mode).
     pub actor: Option<u32>,
@@ -126,12 +141,17 @@ pub fn eval_seed(cfg: &Config) -> u64 {
 
 /// The learner side of a run.
 pub struct Core {
+    /// The run's resolved config (the one written to `config.toml`).
     pub cfg: Config,
+    /// The run directory, `runs/<name>`.
     pub run_dir: PathBuf,
+    /// The training side: online and target networks, mixer and optimisers.
     pub learner: Learner,
     /// Plain-device copy of the online policy for evaluation (and local acting).
     pub policy: Policy,
+    /// The replay buffer of chunks (not checkpointed: it refills on resume).
     pub replay: Replay,
+    /// Counters, replay-ratio credit and sampling RNG: what a checkpoint saves beside the learner.
     pub st: TrainerState,
     metrics: MetricsWriter,
     started: Instant,
@@ -142,13 +162,16 @@ pub struct Core {
     clock: (Instant, u64, u64),
     last_print: Instant,
     next_eval: u64,
+    /// Team return of the last recorded training episode (progress line, status).
     pub last_return: Option<f64>,
+    /// Mean team return of the last evaluation (progress line).
     pub last_eval: Option<f64>,
     /// The greedy action gap of the last logged window (the progress line shows it).
     last_gap: Option<f64>,
     /// Best evaluation return so far (its policy is in `run_dir/best/`).
     pub best_eval: Option<f64>,
     tty: bool,
+    /// Print the progress line to stderr.
     pub progress: bool,
     /// Env steps when this process started (the progress line's rate is over this session).
     steps_at_start: u64,
@@ -227,6 +250,7 @@ impl Core {
         }
     }
 
+    /// `train.env_steps` env steps have been taken.
     pub fn budget_spent(&self) -> bool {
         self.st.env_steps >= self.cfg.train.env_steps
     }
@@ -519,6 +543,8 @@ impl Core {
         }
     }
 
+    /// Print the progress line now: steps, updates, episodes, last return and evaluation, action
+    /// gap, this session's rate and ETA, then `extra`; redrawn in place on a terminal.
     pub fn print_progress(&self, extra: &str) {
         let budget = self.cfg.train.env_steps;
         let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
@@ -589,8 +615,11 @@ const BEST_FILE: &str = "best.json";
 /// `best/best.json`: the evaluation that made a policy the run's best.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct BestRecord {
+    /// Env steps taken when the evaluation ran.
     pub env_steps: u64,
+    /// Gradient updates made when the evaluation ran.
     pub updates: u64,
+    /// The evaluation itself.
     pub eval: EvalSummary,
 }
 

@@ -18,13 +18,17 @@ use crate::Error;
 /// What an evaluation measured.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
+    /// Episodes evaluated.
     pub episodes: usize,
+    /// Mean team return (sum of the agents' returns) per episode (`eval/team_return`).
     pub mean_team_return: f64,
+    /// Population standard deviation of the team return (`eval/team_return_std`).
     pub std_team_return: f64,
     /// Switch: share of episodes with every agent home.
     pub success_rate: Option<f64>,
     /// Predator-Prey: mean prey captured per episode.
     pub mean_captures: Option<f64>,
+    /// Mean episode length in env steps (`eval/episode_length`).
     pub mean_length: f64,
     /// Listened pairs / alive pairs over all steps.
     pub coord_rate: f64,

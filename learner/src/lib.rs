@@ -9,6 +9,8 @@
 //! [`node::run`] (the same over the bus); [`core::Core`] is what they share, [`checkpoint`]
 //! what resume restores, [`eval::evaluate`] the greedy evaluation.
 
+#![warn(missing_docs)]
+
 pub mod checkpoint;
 pub mod core;
 mod error;

@@ -19,9 +19,13 @@ pub struct MetricsWriter {
 /// Where a record sits on the run's axes.
 #[derive(Clone, Copy, Debug)]
 pub struct Stamp {
+    /// Env steps taken (`env_steps`).
     pub env_steps: u64,
+    /// Gradient updates made (`updates`).
     pub updates: u64,
+    /// Training episodes recorded (`episodes`).
     pub episodes: u64,
+    /// Seconds of training across resumes (`wall_s`, written rounded to milliseconds).
     pub wall_s: f64,
 }
 
@@ -59,6 +63,7 @@ impl MetricsWriter {
         writeln!(self.out, "{line}").map_err(|e| Error::io("writing metrics", &self.path, e))
     }
 
+    /// Write the buffered records through to the file.
     pub fn flush(&mut self) -> Result<(), Error> {
         self.out
             .flush()

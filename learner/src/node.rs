@@ -25,24 +25,37 @@ use crate::core::{Core, EpisodeRecord, TrainSummary};
 /// How the learner process runs.
 #[derive(Clone, Debug)]
 pub struct NodeOptions {
+    /// The run directory, `runs/<name>`.
     pub run_dir: PathBuf,
     /// Listen endpoint, e.g. `tcp/0.0.0.0:7447`.
     pub listen: String,
+    /// Continue from the checkpoint in `run_dir`.
     pub resume: bool,
+    /// Print a progress line to stderr.
     pub progress: bool,
 }
 
 /// Counters of the ingest path (all also written as `system` metrics).
 #[derive(Clone, Debug, Default, Serialize, PartialEq, Eq)]
 pub struct IngestCounters {
+    /// Transition frames taken from the staging queue and checked, whatever the outcome.
     pub chunks_received: u64,
+    /// Chunks admitted into the replay.
     pub chunks_used: u64,
+    /// Frames that did not decode as a `TransitionChunk`.
     pub decode_errors: u64,
+    /// Chunks that do not fit the run's shapes, or came under another actor's key.
     pub shape_errors: u64,
+    /// Chunks from an actor epoch never seen on presence.
     pub unknown_epoch: u64,
+    /// Chunks more than `cluster.max_policy_lag` updates behind the published weights.
     pub too_old: u64,
+    /// Sequence numbers skipped between admitted chunks of one actor epoch: chunks lost on the
+    /// way, and also those dropped here before admission (backlog, lag, shape).
     pub seq_gaps: u64,
+    /// Episode summaries (`EpisodeStats`) received.
     pub episodes_received: u64,
+    /// Episode frames that did not decode (the episodes receiver's count).
     pub episode_decode_errors: u64,
     /// Times the update loop waited for data (the ratio was owed no update).
     pub waits_for_data: u64,
@@ -144,7 +157,7 @@ impl Intake {
         Some(frame)
     }
 
-    /// An actor epoch joined or left (token id = "<actor>-<epoch>").
+    /// An actor epoch joined or left (token id `<actor>-<epoch>`).
     fn presence(&mut self, actor: u32, epoch: u64, joined: bool) {
         if joined {
             info!(actor, epoch, "actor joined");

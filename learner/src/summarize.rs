@@ -22,6 +22,7 @@ use crate::metrics::read_records;
 /// agent home in ≥ 95 % of the episodes).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Target {
+    /// Lowest mean team return that counts.
     pub team_return: f64,
     /// Share of episodes with every agent home (Switch; ignored where the env has none).
     pub success: f64,
@@ -45,25 +46,32 @@ impl Target {
 /// How to evaluate.
 #[derive(Clone, Copy, Debug)]
 pub struct SummarizeOptions {
+    /// Evaluation episodes per policy (the random floor uses at least 100).
     pub episodes: usize,
     /// Env seed of every re-evaluation (the same for all runs: a paired comparison).
     pub seed: u64,
+    /// What counts as at the target.
     pub target: Target,
 }
 
 /// One run.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunReport {
+    /// The run directory.
     pub dir: PathBuf,
     /// The run's name without its seed suffix.
     pub group: String,
+    /// The run's `seed` (from its `config.toml`).
     pub seed: u64,
+    /// Env steps reached: the largest `env_steps` in its `metrics.jsonl`.
     pub env_steps: u64,
+    /// Training seconds reached: the largest `wall_s` in its `metrics.jsonl`.
     pub wall_s: f64,
     /// The budget was spent (a run stopped early is marked).
     pub finished: bool,
     /// The final policy (`policy.bin`), re-evaluated.
     pub final_eval: EvalSummary,
+    /// The final policy's re-evaluation met the target.
     pub final_met: bool,
     /// The best-evaluated policy (`best/`), re-evaluated; `None` if the run has none.
     pub best_eval: Option<EvalSummary>,
@@ -78,15 +86,23 @@ pub struct RunReport {
 /// Runs of one config.
 #[derive(Clone, Debug, Serialize)]
 pub struct GroupReport {
+    /// The name the runs share (see [`group_name`]).
     pub group: String,
+    /// The group's runs, in the order they were given.
     pub runs: Vec<RunReport>,
     /// Uniform-random team return (and all-home share) on the same episodes' env.
     pub random: (f64, Option<f64>),
     /// Mean and 95 % CI half-width over seeds.
     pub final_return: (f64, f64),
+    /// Mean and 95 % CI half-width over seeds of the final all-home share; `None` unless every
+    /// run has one (Switch).
     pub final_success: Option<(f64, f64)>,
+    /// Mean and 95 % CI half-width over seeds of the `best/` policies' returns; `None` unless
+    /// every run has a `best/`.
     pub best_return: Option<(f64, f64)>,
+    /// Runs whose final policy met the target.
     pub final_met: usize,
+    /// Runs whose periodic evaluations met the target at least once.
     pub ever_met: usize,
 }
 

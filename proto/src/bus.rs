@@ -9,12 +9,17 @@
 /// The Zenoh mode of a process.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
+    /// Routes for its clients and listens on its endpoints: the learner.
     Router,
+    /// Talks to other peers directly; no comix process uses it (routed peers did not deliver
+    /// peer-to-peer in zenoh 1.10, see ARCHITECTURE.md).
     Peer,
+    /// Connects to a router and sends and hears everything through it: actors and tools.
     Client,
 }
 
 impl Mode {
+    /// The value of Zenoh's `mode` key: `"router"`, `"peer"` or `"client"`.
     pub fn as_str(self) -> &'static str {
         match self {
             Mode::Router => "router",
@@ -32,6 +37,7 @@ pub const CONNECT_RETRY_MAX_MS: u64 = 1_000;
 /// What a process needs to join the bus.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SessionSettings {
+    /// Router for the learner, client for everyone else.
     pub mode: Mode,
     /// Endpoints to listen on, e.g. `tcp/0.0.0.0:7447`.
     pub listen: Vec<String>,

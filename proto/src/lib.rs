@@ -44,6 +44,8 @@
 //! # Ok::<(), proto::ProtoError>(())
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod bus;
 pub mod codec;
 mod error;

@@ -44,17 +44,28 @@ max_policy_lag = 1000
 
 /// One spawned process and its log file.
 pub struct Proc {
+    /// The running process.
     pub child: Child,
+    /// The file that takes its stdout and stderr.
     pub log: PathBuf,
 }
 
+/// A learner and its actors as `comix-e2e` processes sharing one temp directory, config and
+/// loopback endpoint; the processes still running are killed when it is dropped.
 pub struct Harness {
+    /// Working directory of every process: the config, the logs and `runs/`; removed on drop.
     pub dir: tempfile::TempDir,
+    /// The `comix-e2e` binary every process runs.
     pub exe: PathBuf,
+    /// The learner's endpoint, `tcp/127.0.0.1:PORT` on a free port.
     pub endpoint: String,
+    /// The config file, `<dir>/tiny.toml`.
     pub config: PathBuf,
+    /// Run name (`e2e`, the name in [`TINY`]); the run directory is `<dir>/runs/<run>`.
     pub run: String,
+    /// The learner process, once started and until killed.
     pub learner: Option<Proc>,
+    /// Actor processes by actor id.
     pub actors: BTreeMap<u32, Proc>,
     restarts: u32,
 }
@@ -68,6 +79,8 @@ pub fn free_port() -> u16 {
 }
 
 impl Harness {
+    /// Write `config_text` into a fresh temp directory and pick a free loopback port for
+    /// the learner; starts nothing.
     pub fn new(exe: &Path, config_text: &str) -> Self {
         let dir = tempfile::tempdir().expect("temp dir");
         let config = dir.path().join("tiny.toml");
@@ -85,6 +98,7 @@ impl Harness {
         }
     }
 
+    /// `<dir>/runs/<run>`: where the learner writes metrics.jsonl, checkpoints and summary.
     pub fn run_dir(&self) -> PathBuf {
         self.dir.path().join("runs").join(&self.run)
     }
@@ -103,6 +117,8 @@ impl Harness {
             .expect("spawn comix-e2e")
     }
 
+    /// Spawn the learner (`comix learner --listen <endpoint> --quiet`, plus `--resume` when
+    /// `resume`), logging to `<dir>/learner-K.log`.
     pub fn start_learner(&mut self, resume: bool) {
         let log = self
             .dir
@@ -125,6 +141,8 @@ impl Harness {
         self.learner = Some(Proc { child, log });
     }
 
+    /// Spawn actor `id` connected to the learner's endpoint, logging to
+    /// `<dir>/actor-<id>-K.log`; to restart one, `kill_actor(id)` first.
     pub fn start_actor(&mut self, id: u32) {
         let n = self.actors.len() + usize::from(self.restarts as u16);
         let log = self.dir.path().join(format!("actor-{id}-{n}.log"));
@@ -154,6 +172,7 @@ impl Harness {
         p
     }
 
+    /// SIGKILL the learner (no clean shutdown) and reap it; nothing when none runs.
     pub fn kill_learner(&mut self) {
         if let Some(mut p) = self.learner.take() {
             p.child.kill().expect("kill learner");
@@ -201,6 +220,7 @@ impl Harness {
         cond(self)
     }
 
+    /// What the process has logged so far (empty when the file cannot be read).
     pub fn log_of(p: &Proc) -> String {
         std::fs::read_to_string(&p.log).unwrap_or_default()
     }

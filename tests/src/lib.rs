@@ -8,5 +8,7 @@
 //! [`cluster::Harness`] runs real learner and actor processes on loopback for
 //! `tests/cluster.rs`.
 
+#![warn(missing_docs)]
+
 pub mod cluster;
 pub mod trace_check;

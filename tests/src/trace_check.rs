@@ -95,7 +95,9 @@ pub fn round2(v: f64) -> f64 {
 /// Which environment a trace comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum EnvKind {
+    /// Switch (docs/design.md "Switch"), `"env":"switch"`.
     Switch,
+    /// Predator-Prey (docs/design.md "Predator-Prey"), `"env":"predator_prey"`.
     PredatorPrey,
 }
 
@@ -112,7 +114,9 @@ impl EnvKind {
 /// What the preset promises; the checker holds the trace to it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Expect {
+    /// The environment the trace must come from.
     pub env: EnvKind,
+    /// Number of agents n: the length of every per-agent array of a line.
     pub n_agents: usize,
     /// Grid width W and height H (Switch: always 7×3).
     pub grid: (i64, i64),
@@ -245,6 +249,7 @@ pub struct TraceReport {
     pub first_episode: Option<u64>,
     /// Episodes that ended terminated / truncated.
     pub terminated: usize,
+    /// Episodes that ended truncated (at the horizon, not terminated).
     pub truncated: usize,
     /// Per episode: the agents' start cells.
     pub starts: Vec<Vec<Cell>>,
@@ -256,11 +261,13 @@ pub struct TraceReport {
     pub lengths: Vec<u64>,
     /// Switch: agents that reached their goal, in total and per finished episode.
     pub arrivals: usize,
+    /// Switch: agents that reached their goal, per finished episode.
     pub episode_arrivals: Vec<usize>,
     /// Switch: how often each corridor row was drawn.
     pub corridor_rows: [usize; 3],
     /// Predator-Prey: prey captured, in total and per finished episode.
     pub captures: usize,
+    /// Predator-Prey: prey captured, per finished episode.
     pub episode_captures: Vec<usize>,
     /// Predator-Prey: moves of live prey whose four neighbours are all free, by the action that
     /// explains them (index as in [`action_delta`]); uniform prey moves give ~1/5 each.
@@ -344,12 +351,17 @@ pub enum Check {
 pub struct TraceError {
     /// 1-based line number (0: before the first line).
     pub line: usize,
+    /// Episode number of that line (`None` for an `Expect`, read or JSON error).
     pub episode: Option<u64>,
+    /// The line's `t`, the steps taken in its episode (`None` as for `episode`).
     pub t: Option<u64>,
+    /// The rule that was broken.
     pub check: Check,
     /// The quantity that disagreed, e.g. `reward of agent 2`.
     pub what: String,
+    /// What the rules give, as text.
     pub expected: String,
+    /// What the trace logged, as text.
     pub got: String,
 }
 

@@ -118,6 +118,7 @@ impl Learner {
         }
     }
 
+    /// The network sizes this learner trains.
     pub fn dims(&self) -> NetDims {
         self.dims
     }
@@ -186,16 +187,16 @@ impl Learner {
 
     /// One update on `batch` (docs/design.md, "The update"; thesis §3.2, eq. 3.7–3.8). Steps:
     /// 1. online unroll over the stored chunk from `hidden0`, with the stored messages and
-    ///    masks ([`Self::online_unroll`], [`Self::online_q_tot`]);
+    ///    masks (`online_unroll`, `online_q_tot`);
     /// 2. the Coordinator over the stored messages (with gradient; on the first `coord_batch`
-    ///    chunks), for L_C ([`Self::coord_branch`], gains from [`Self::lc_gains`]);
+    ///    chunks), for L_C (`coord_branch`, gains from `lc_gains`);
     /// 3. TD targets from the target network's own unroll (fresh messages, argmax Coordinator)
-    ///    ([`Self::td_targets`]);
-    /// 4. losses and one backward per branch ([`Self::td_loss`], [`Self::q_backward`]), then
-    ///    clipped steps of both optimisers and the target update ([`Self::apply_steps`],
-    ///    [`Self::update_targets`]).
+    ///    (`td_targets`);
+    /// 4. losses and one backward per branch (`td_loss`, `q_backward`), then
+    ///    clipped steps of both optimisers and the target update (`apply_steps`,
+    ///    `update_targets`).
     ///
-    /// Which thread runs which step is in `schedule.rs` ([`Self::gradients`]).
+    /// Which thread runs which step is in `schedule.rs` (`gradients`).
     pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, Error> {
         let inp = Inputs::new(
             batch,
@@ -262,7 +263,7 @@ impl Learner {
     }
 
     /// Q_tot(s_t, a_t) of the online mixer over the chosen Q_i(a_i), 0 where agent i is not
-    /// alive (thesis eq. 3.7). // [R]
+    /// alive (thesis eq. 3.7). // `[R]`
     pub(super) fn online_q_tot(&self, inp: &Inputs, un: &OnlineUnroll) -> Tensor<1> {
         let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
         let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);

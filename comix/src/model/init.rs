@@ -9,7 +9,7 @@
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-/// How a weight matrix is initialised; biases follow from it (see [`WeightInit::bias`]).
+/// How a weight matrix is initialised; biases follow from it (see [`Init::bias`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum WeightInit {
     /// Kaiming-normal, fan_in, gain √2: N(0, 2/fan_in); zero bias.

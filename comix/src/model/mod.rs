@@ -1,4 +1,4 @@
-//! The CoMix agent network and the QMIX mixer (docs/design.md "The agent network", docs/design.md "The agent network", "The mixer"; thesis eq. 3.1–3.6), as
+//! The CoMix agent network and the QMIX mixer (docs/design.md "The agent network", "The mixer"; thesis eq. 3.1–3.6), as
 //! burn modules with every per-agent part **stacked** (`[n, in, out]` parameters, one batched
 //! matmul per layer for all agents).
 //!

@@ -1,4 +1,4 @@
-//! The CoMix agent network (docs/design.md "The agent network", docs/design.md "The agent network"), every per-agent part stacked.
+//! The CoMix agent network (docs/design.md "The agent network"), every per-agent part stacked.
 //!
 //! Layout convention: agent-major, `[n, rows, features]`, where `rows` are env rows (acting)
 //! or `(t, b)` pairs flattened as `t·B + b` (learning). A message table is `[rows, n, P]`
@@ -35,13 +35,16 @@ pub struct NetDims {
     pub state_dim: usize,
     /// 2 (d→2h→h) or 3 (d→4h→2h→h)
     pub fe_layers: usize,
+    /// LayerNorm in the Q networks and the Coordinator (`agent.layer_norm`).
     pub layer_norm: bool,
+    /// How Q_self and the listened intents combine (`agent.combine`).
     pub combine: Combine,
     /// `false`: Q_i = Q_self_i and no Coordinator exists.
     pub comm: bool,
 }
 
 impl NetDims {
+    /// The sizes of the network `agent` describes, on the environment `info` describes.
     pub fn new(agent: &AgentConfig, info: &EnvInfo) -> Self {
         Self {
             n_agents: info.n_agents,
@@ -513,6 +516,8 @@ impl Coordinator {
 /// The whole decentralised agent side: what actors run and the learner trains.
 #[derive(Module, Debug)]
 pub struct CoMixNet {
+    /// Everything that produces Q values (thesis §3.1.1): FE, GRU, Q_self head, intents and
+    /// the coordinated part.
     pub q: QNet,
     /// `None` with `comm = false`.
     pub coord: Option<Coordinator>,
@@ -537,6 +542,7 @@ impl CoMixNet {
         Self { q, coord, dims }
     }
 
+    /// The sizes this network was built with.
     pub fn dims(&self) -> NetDims {
         self.dims
     }

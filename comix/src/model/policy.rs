@@ -45,14 +45,17 @@ impl RecurrentState {
         }
     }
 
+    /// E: env rows.
     pub fn rows(&self) -> usize {
         self.rows
     }
 
+    /// n: agents per env row.
     pub fn n_agents(&self) -> usize {
         self.n_agents
     }
 
+    /// Floats of state per agent.
     pub fn hidden_len(&self) -> usize {
         self.hidden_len
     }
@@ -156,14 +159,17 @@ pub struct Acted {
 }
 
 impl Acted {
+    /// `[E, n, A]` the final values Q_i.
     pub fn q(&self) -> &[f32] {
         &self.q
     }
 
+    /// `[E, n (receiver), n (sender)]` c_ij: receiver i listened to sender j.
     pub fn listen(&self) -> &[bool] {
         &self.listen
     }
 
+    /// `[E, n]` argmax Q_i (first index on ties).
     pub fn greedy(&self) -> &[usize] {
         &self.greedy
     }
@@ -221,14 +227,18 @@ impl Policy {
         Ok(())
     }
 
+    /// The weights with their sizes, in the format [`Self::from_bytes`] and
+    /// [`Self::load_bytes`] read.
     pub fn to_bytes(&self) -> Result<Vec<u8>, Error> {
         encode_net(&self.net)
     }
 
+    /// The network sizes.
     pub fn dims(&self) -> NetDims {
         self.dims
     }
 
+    /// The network it acts with.
     pub fn net(&self) -> &CoMixNet {
         &self.net
     }

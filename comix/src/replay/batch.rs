@@ -14,7 +14,9 @@ use crate::model::NetDims;
 /// it does not kill the agents).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Batch {
+    /// B: chunks in the batch.
     pub b: usize,
+    /// C: steps per chunk (shorter chunks are padded, `valid = 0`).
     pub c: usize,
     /// `[B, C+1, n, d]`: index t+1 = the observation after step t (for the episode's last step
     /// the final observation, used only to bootstrap a truncation).

@@ -19,9 +19,13 @@ pub use batch::Batch;
 pub struct Chunk {
     /// Steps in this chunk, 1 ≤ len ≤ C.
     pub len: usize,
+    /// n: agents per env instance.
     pub n_agents: usize,
+    /// d: observation length per agent.
     pub obs_dim: usize,
+    /// P: floats per message.
     pub msg_dim: usize,
+    /// Floats of recurrent state per agent (`NetDims::hidden_len`).
     pub hidden_len: usize,
     /// [len+1, n, d]: row t = observation before step t, row len = after the last step.
     pub obs: Vec<f32>,
@@ -31,9 +35,9 @@ pub struct Chunk {
     pub rewards: Vec<f32>,
     /// [len+1, n]: 1 = alive before step t; row len = after the last step.
     pub alive: Vec<u8>,
-    /// [len]: 1 = true terminal at step t.
+    /// `[len]`: 1 = true terminal at step t.
     pub terminated: Vec<u8>,
-    /// [len]: 1 = time-limit end at step t (bootstraps).
+    /// `[len]`: 1 = time-limit end at step t (bootstraps).
     pub truncated: Vec<u8>,
     /// [len, n, P]: messages as sent when acting (zeros where an agent sent nothing).
     pub messages: Vec<f32>,
@@ -49,7 +53,7 @@ pub struct Chunk {
 pub struct StepRecord<'a> {
     /// [n, d] observation the agents acted on.
     pub obs: &'a [f32],
-    /// [n] alive before the step.
+    /// `[n]` alive before the step.
     pub alive: &'a [bool],
     /// [n, hidden_len] recurrent state before the step (stored at a chunk's start).
     pub hidden: &'a [f32],
@@ -59,15 +63,17 @@ pub struct StepRecord<'a> {
     pub listen: &'a [bool],
     /// [n, n] receiver i had sender j's intent in time.
     pub heard: &'a [bool],
-    /// [n] executed actions (stay for done agents).
+    /// `[n]` executed actions (stay for done agents).
     pub actions: &'a [usize],
-    /// [n]
+    /// `[n]`
     pub rewards: &'a [f32],
     /// [n, d] observation right after the step (before any auto-reset).
     pub next_obs: &'a [f32],
-    /// [n] done flags right after the step.
+    /// `[n]` done flags right after the step.
     pub next_done: &'a [bool],
+    /// The episode ended in a true terminal at this step.
     pub terminated: bool,
+    /// The episode hit the time limit at this step.
     pub truncated: bool,
 }
 
@@ -80,6 +86,8 @@ pub struct ChunkBuilder {
 }
 
 impl ChunkBuilder {
+    /// A builder that closes a chunk after `chunk_len` steps (C) or at an episode's end, for the
+    /// sizes of [`Chunk`]; `store_state = false` stores zeros as the start state (the release).
     pub fn new(
         chunk_len: usize,
         n_agents: usize,
@@ -265,6 +273,8 @@ pub struct Composition {
 }
 
 impl Replay {
+    /// An empty replay that holds at most `capacity_steps` env steps (`train.buffer_capacity`),
+    /// evicting the oldest chunks beyond it.
     pub fn new(capacity_steps: usize) -> Self {
         Self {
             capacity_steps,
@@ -284,10 +294,12 @@ impl Replay {
         self.steps
     }
 
+    /// Chunks currently held.
     pub fn chunks(&self) -> usize {
         self.chunks.len()
     }
 
+    /// Env steps ever inserted, evicted ones included.
     pub fn inserted(&self) -> u64 {
         self.inserted
     }

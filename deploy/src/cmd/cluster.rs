@@ -102,7 +102,7 @@ fn spawn(exe: &Path, args: &[String], log: Option<&Path>) -> anyhow::Result<Chil
 }
 
 /// The local cluster: the learner and N actors as processes on loopback; the learner's
-/// progress line is the cluster's; Ctrl-C is forwarded; actors log to runs/<name>/actor-K.log.
+/// progress line is the cluster's; Ctrl-C is forwarded; actors log to `runs/<name>/actor-K.log`.
 pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<()> {
     anyhow::ensure!((1..=64).contains(&n_actors), "--actors must be in 1..=64");
     let mut set = args.cfg.set.clone();
