@@ -299,8 +299,9 @@ impl Core {
         self.st.update_credit >= 1.0 && self.replay.steps() >= self.cfg.train.warmup_steps
     }
 
-    /// One gradient update from a sampled batch; refreshes the evaluation policy; logs and
-    /// checkpoints on their schedules. Returns the update's stats.
+    /// One gradient update from a sampled batch (spending one update's credit, also when the
+    /// replay cannot fill a batch yet: then `None`); logs and checkpoints on their schedules.
+    /// The evaluation/acting policy is refreshed by the caller ([`Self::sync_policy`]).
     pub fn update_once(&mut self) -> Result<Option<UpdateStats>, Error> {
         let t = &self.cfg.train;
         self.st.update_credit -= 1.0;
