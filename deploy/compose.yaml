@@ -46,7 +46,7 @@ x-comix-config: &config
   - --set
   - train.n_envs=${COMIX_ENVS:-4}
   - --set
-  - train.warmup_steps=${COMIX_WARMUP:-500}
+  - train.replay.warmup_steps=${COMIX_WARMUP:-500}
   - --set
   - train.checkpoint_every=${COMIX_CHECKPOINT_EVERY:-20}
   - --set

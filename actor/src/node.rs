@@ -5,6 +5,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use bus::topic::Next;
 use bus::wire::{Origin, chunk_to_wire, episode_stats};
 use bus::{Presence, Qos, Queue, Receiver, Sender, Session, Token};
 use comix::config::Config;
@@ -192,13 +193,18 @@ impl LearnerView {
     fn poll(&mut self, status: &mut Receiver<Status>) -> Option<u64> {
         let mut ingested = None;
         while let Some(d) = status.try_next() {
-            self.actors = d.msg.actors;
-            ingested = Some(d.msg.env_steps);
-            if d.msg.waiting_for_data {
-                self.hungry_at = Some(Instant::now());
-            }
+            ingested = Some(self.take(&d.msg));
         }
         ingested
+    }
+
+    /// Take in one status; returns the learner's intake it reports.
+    fn take(&mut self, s: &Status) -> u64 {
+        self.actors = s.actors;
+        if s.waiting_for_data {
+            self.hungry_at = Some(Instant::now());
+        }
+        s.env_steps
     }
 }
 
@@ -248,6 +254,10 @@ struct ActorNode<'a> {
     summary: ActorSummary,
 }
 
+/// Longest a paced actor sleeps on the status subscription before it looks at control,
+/// weights and liveness again (the learner publishes a status every 500 ms).
+const PACE_POLL: Duration = Duration::from_millis(50);
+
 /// Run an actor until Stop, Ctrl-C (`stop`) or a join timeout.
 pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<ActorSummary, Error> {
     let mut node = match ActorNode::join(cfg, opts, stop)? {
@@ -268,7 +278,7 @@ pub fn run(cfg: &Config, opts: &ActorOptions, stop: &AtomicBool) -> Result<Actor
             break reason;
         }
         if let Pace::Wait = node.pace() {
-            std::thread::sleep(Duration::from_millis(2));
+            node.wait_for_learner();
             continue;
         }
         let report = node.step()?;
@@ -465,6 +475,16 @@ impl<'a> ActorNode<'a> {
             self.summary.pace_wait_s += since.elapsed().as_secs_f64();
         }
         Pace::Go
+    }
+
+    /// While paced: sleep until the learner's next status (its intake moved, or it waits for
+    /// data) or [`PACE_POLL`], whichever comes first, then go round the loop again (control,
+    /// weights and liveness are checked there).
+    fn wait_for_learner(&mut self) {
+        if let Next::Msg(d) = self.links.status.next_timeout(PACE_POLL) {
+            let ingested = self.view.take(&d.msg);
+            self.pacer.learner_ingested(ingested, self.view.actors);
+        }
     }
 
     /// One step: phase 1 → intents out over the bus → peers' intents in → phase 2 → env.

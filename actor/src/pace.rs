@@ -43,10 +43,10 @@ impl Pacer {
         let c = &cfg.cluster;
         let window = c
             .pace
-            .then(|| c.pace_slack * c.weights_every as f64 / cfg.train.replay_ratio);
+            .then(|| c.pace_slack * c.weights_every as f64 / cfg.train.replay.ratio);
         Self {
             window,
-            open: (n_envs * cfg.train.chunk_len) as u64,
+            open: (n_envs * cfg.train.replay.chunk_len) as u64,
             sent: 0,
             ingested: 0,
             base_sent: 0,
@@ -118,8 +118,8 @@ mod tests {
         c.cluster.pace = pace;
         c.cluster.weights_every = every;
         c.cluster.pace_slack = slack;
-        c.train.replay_ratio = ratio;
-        c.train.chunk_len = 1;
+        c.train.replay.ratio = ratio;
+        c.train.replay.chunk_len = 1;
         c
     }
 
@@ -128,7 +128,7 @@ mod tests {
         // K = 10 updates per version at ρ = 0.02: the learner takes 500 env steps per
         // version; slack 2 lets two versions' worth be out. 4 envs × chunk_len 20 on top.
         let mut c = cfg(true, 10, 0.02, 2.0);
-        c.train.chunk_len = 20;
+        c.train.replay.chunk_len = 20;
         let p = Pacer::new(&c, 4);
         assert_eq!(p.share(1), Some(1000 + 80));
         assert_eq!(p.share(2), Some(500 + 80));

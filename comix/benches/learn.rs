@@ -174,8 +174,8 @@ fn bench_update(c: &mut Criterion, preset: &Preset, b: usize, steps: usize) {
         agent: preset.agent.clone(),
         ..Config::default()
     };
-    cfg.train.batch_size = b;
-    cfg.train.chunk_len = steps;
+    cfg.train.replay.batch_size = b;
+    cfg.train.replay.chunk_len = steps;
     let policy = Policy::new(&cfg.agent, &preset.info, cfg.seed);
     let batch = acted_batch(&policy, &preset.info, b, steps);
     let mut learner = Learner::new(&cfg, &preset.info);

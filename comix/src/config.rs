@@ -157,7 +157,7 @@ pub enum TdLoss {
 pub enum TargetUpdate {
     /// Thesis: θ' ← τθ + (1−τ)θ' after every update.
     Soft,
-    /// Release: hard copy every `hard_target_every` updates.
+    /// Release: hard copy every `train.target.hard_every` updates.
     Hard,
 }
 
@@ -171,7 +171,7 @@ pub enum Optimizer {
     RmsProp,
 }
 
-/// How `train.weight_decay` acts in Adam / RMSprop.
+/// How `train.optim.weight_decay` acts in Adam / RMSprop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum WeightDecayMode {
@@ -194,7 +194,7 @@ pub enum CoordLoss {
     True,
 }
 
-/// Training: losses, optimisers, replay and schedule (docs/design.md "The update").
+/// Training (`[train]`): the budget and logging here, the rest in sections (docs/design.md "The update").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
@@ -202,6 +202,42 @@ pub struct TrainConfig {
     pub env_steps: u64,
     /// E: environment instances stepped together (batched inference).
     pub n_envs: usize,
+    /// Log metrics every this many updates.
+    pub log_every: u64,
+    /// Write a checkpoint every this many updates (and at the end / on Ctrl-C).
+    pub checkpoint_every: u64,
+    /// `[train.td]`: the TD target and its loss (thesis eq. 3.7, docs/design.md "The update").
+    pub td: TdConfig,
+    /// `[train.target]`: how the target networks follow the online ones.
+    pub target: TargetConfig,
+    /// `[train.optim]`: the Q networks' and the mixer's optimiser and rate schedule (thesis §3.2.2).
+    pub optim: OptimConfig,
+    /// `[train.coord]`: the Coordinator's loss and rate (thesis eq. 3.8, §3.2.2).
+    pub coord: CoordTrainConfig,
+    /// `[train.replay]`: sequence replay: chunks, batches, capacity and ratio.
+    pub replay: ReplayConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            env_steps: 1_000_000,
+            n_envs: 8,
+            log_every: 50,
+            checkpoint_every: 2_000,
+            td: TdConfig::default(),
+            target: TargetConfig::default(),
+            optim: OptimConfig::default(),
+            coord: CoordTrainConfig::default(),
+            replay: ReplayConfig::default(),
+        }
+    }
+}
+
+/// The TD target and its loss (`[train.td]`; thesis eq. 3.7, docs/design.md "The update").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TdConfig {
     /// Discount factor γ of the TD target (default 0.99; thesis eq. 3.7).
     pub gamma: f32,
     /// n of the n-step TD target (R2D2 uses 5): y_t = Σ_{k<m} γ^k r_{t+k} + γ^m Q'_tot(s_{t+m}),
@@ -230,21 +266,59 @@ pub struct TrainConfig {
     pub huber_delta: f32,
     /// Weight of the TD loss; per-step weight is `lambda_q / chunk_len` (release 10, thesis 1).
     pub lambda_q: f32,
+}
+
+impl Default for TdConfig {
+    fn default() -> Self {
+        Self {
+            gamma: 0.99,
+            n_step: 1,
+            n_step_cut: false,
+            double_q: true,
+            bootstrap_truncation: true,
+            advantage_alpha: 0.0,
+            loss: TdLoss::L1,
+            huber_delta: 1.0,
+            lambda_q: 1.0,
+        }
+    }
+}
+
+/// How the target networks follow the online ones (`[train.target]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TargetConfig {
     /// How the target networks follow the online ones: `soft` (default, rate `target_tau`
-    /// every update) or `hard` (a copy every `hard_target_every` updates, the release).
-    pub target_update: TargetUpdate,
+    /// every update) or `hard` (a copy every `train.target.hard_every` updates, the release).
+    pub update: TargetUpdate,
     /// τ of the soft target update θ' ← τθ + (1−τ)θ', per update (default 0.005; only with
     /// `target_update = "soft"`).
-    pub target_tau: f32,
+    pub tau: f32,
     /// Hard copy interval in updates (only with `target_update = "hard"`).
-    pub hard_target_every: u64,
+    pub hard_every: u64,
+}
+
+impl Default for TargetConfig {
+    fn default() -> Self {
+        Self {
+            update: TargetUpdate::Soft,
+            tau: 0.005,
+            hard_every: 200,
+        }
+    }
+}
+
+/// The Q networks' and the mixer's optimiser and rate schedule (`[train.optim]`; thesis §3.2.2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimConfig {
     /// Optimiser of the Q networks and the mixer: `adam` (default, thesis §3.2.2) or `rms_prop`
     /// (the release). The Coordinator always uses its own Adam.
-    pub optimizer: Optimizer,
+    pub kind: Optimizer,
     /// Learning rate of the Q networks' and the mixer's optimiser (default 7e-4, thesis §3.2.2).
-    pub lr_q: f64,
+    pub lr: f64,
     /// Both learning rates fall linearly from their value to `lr_final_frac ×` it over the
-    /// planned updates (`env_steps × replay_ratio`), then stay there; 1 = constant (thesis).
+    /// planned updates (`train.env_steps × train.replay.ratio`), then stay there; 1 = constant (thesis).
     pub lr_final_frac: f64,
     /// Fraction of the planned updates after which that fall starts (0 = from the first
     /// update): the rates stay at their value before it.
@@ -264,71 +338,13 @@ pub struct TrainConfig {
     pub ema_tau: f32,
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
-    /// Learning rate of the Coordinator's Adam (default 8e-5, thesis §3.2.2; 0 = frozen).
-    pub lr_coord: f64,
-    /// The Coordinator's rate alone also falls, linearly from `coord_lr_decay_start` to
-    /// `coord_lr_decay_end` of the planned updates, to `coord_lr_final_frac ×` it (0 = the
-    /// Coordinator frozen from there on), on top of the schedule of both rates above. With
-    /// argmax listening the Q networks train under one listening pattern only, so L_C's
-    /// alternatives are values nothing trained; late in a run that moves the argmax pattern
-    /// away from the one the Q networks know (docs/results.md). The defaults (1, 1, 1) leave
-    /// the rate alone.
-    pub coord_lr_decay_start: f64,
-    /// Where the Coordinator's extra fall ends, as a fraction of the planned updates
-    /// (default 1; see `coord_lr_decay_start`).
-    pub coord_lr_decay_end: f64,
-    /// Multiplier the Coordinator's rate reaches at `coord_lr_decay_end` and keeps (default 1 =
-    /// no extra fall; 0 = frozen; see `coord_lr_decay_start`).
-    pub coord_lr_final_frac: f64,
-    /// Alternative masks L_C compares with (thesis eq. 3.8): `optout` (default, each decision
-    /// flipped alone, thesis §3.2.1's per-agent refinement), `inverse` or `true`.
-    pub coord_loss: CoordLoss,
-    /// Chunks of each batch the Coordinator loss is computed on (the first k of the random
-    /// sample); 0 = all B. Fewer cuts the update's most expensive part — the Coordinator's
-    /// BiGRU with gradient — at the price of a noisier L_C (the release trains the
-    /// Coordinator on one acting step at a time).
-    pub coord_batch: usize,
-    /// Weight each agent's gain by w̄_i from the target mixer (`false` = "no weights" ablation).
-    pub coord_weights: bool,
-    /// C: steps per replayed sequence chunk.
-    pub chunk_len: usize,
-    /// B: chunks per update.
-    pub batch_size: usize,
-    /// Replay capacity in environment steps.
-    pub buffer_capacity: usize,
-    /// No updates before the buffer holds this many environment steps.
-    pub warmup_steps: usize,
-    /// Updates per environment step (0.02 = one update per 50 env steps).
-    pub replay_ratio: f64,
-    /// Store the recurrent state at each chunk's start (R2D2); `false` = zeros (release).
-    pub stored_state: bool,
-    /// Burn-in steps at the start of a chunk (no loss on them).
-    pub burn_in: usize,
-    /// Log metrics every this many updates.
-    pub log_every: u64,
-    /// Write a checkpoint every this many updates (and at the end / on Ctrl-C).
-    pub checkpoint_every: u64,
 }
 
-impl Default for TrainConfig {
+impl Default for OptimConfig {
     fn default() -> Self {
         Self {
-            env_steps: 1_000_000,
-            n_envs: 8,
-            gamma: 0.99,
-            n_step: 1,
-            n_step_cut: false,
-            double_q: true,
-            bootstrap_truncation: true,
-            advantage_alpha: 0.0,
-            loss: TdLoss::L1,
-            huber_delta: 1.0,
-            lambda_q: 1.0,
-            target_update: TargetUpdate::Soft,
-            target_tau: 0.005,
-            hard_target_every: 200,
-            optimizer: Optimizer::Adam,
-            lr_q: 7e-4,
+            kind: Optimizer::Adam,
+            lr: 7e-4,
             lr_final_frac: 1.0,
             lr_decay_start: 0.0,
             weight_decay: 1e-4,
@@ -336,22 +352,86 @@ impl Default for TrainConfig {
             adam_eps: 1e-8,
             ema_tau: 0.0,
             grad_clip: 10.0,
-            lr_coord: 8e-5,
-            coord_lr_decay_start: 1.0,
-            coord_lr_decay_end: 1.0,
-            coord_lr_final_frac: 1.0,
-            coord_loss: CoordLoss::Optout,
-            coord_batch: 0,
-            coord_weights: true,
+        }
+    }
+}
+
+/// The Coordinator's loss and rate (`[train.coord]`; thesis eq. 3.8, §3.2.2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoordTrainConfig {
+    /// Learning rate of the Coordinator's Adam (default 8e-5, thesis §3.2.2; 0 = frozen).
+    pub lr: f64,
+    /// The Coordinator's rate alone also falls, linearly from `lr_decay_start` to
+    /// `lr_decay_end` of the planned updates, to `lr_final_frac ×` it (0 = the
+    /// Coordinator frozen from there on), on top of `train.optim`'s schedule of both rates. With
+    /// argmax listening the Q networks train under one listening pattern only, so L_C's
+    /// alternatives are values nothing trained; late in a run that moves the argmax pattern
+    /// away from the one the Q networks know (docs/results.md). The defaults (1, 1, 1) leave
+    /// the rate alone.
+    pub lr_decay_start: f64,
+    /// Where the Coordinator's extra fall ends, as a fraction of the planned updates
+    /// (default 1; see `lr_decay_start`).
+    pub lr_decay_end: f64,
+    /// Multiplier the Coordinator's rate reaches at `lr_decay_end` and keeps (default 1 =
+    /// no extra fall; 0 = frozen; see `lr_decay_start`).
+    pub lr_final_frac: f64,
+    /// Alternative masks L_C compares with (thesis eq. 3.8): `optout` (default, each decision
+    /// flipped alone, thesis §3.2.1's per-agent refinement), `inverse` or `true`.
+    pub loss: CoordLoss,
+    /// Chunks of each batch the Coordinator loss is computed on (the first k of the random
+    /// sample); 0 = all B. Fewer cuts the update's most expensive part — the Coordinator's
+    /// BiGRU with gradient — at the price of a noisier L_C (the release trains the
+    /// Coordinator on one acting step at a time).
+    pub batch: usize,
+    /// Weight each agent's gain by w̄_i from the target mixer (`false` = "no weights" ablation).
+    pub weights: bool,
+}
+
+impl Default for CoordTrainConfig {
+    fn default() -> Self {
+        Self {
+            lr: 8e-5,
+            lr_decay_start: 1.0,
+            lr_decay_end: 1.0,
+            lr_final_frac: 1.0,
+            loss: CoordLoss::Optout,
+            batch: 0,
+            weights: true,
+        }
+    }
+}
+
+/// Sequence replay: chunks, batches, capacity and ratio (`[train.replay]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// C: steps per replayed sequence chunk.
+    pub chunk_len: usize,
+    /// B: chunks per update.
+    pub batch_size: usize,
+    /// Replay capacity in environment steps.
+    pub capacity: usize,
+    /// No updates before the buffer holds this many environment steps.
+    pub warmup_steps: usize,
+    /// Updates per environment step (0.02 = one update per 50 env steps).
+    pub ratio: f64,
+    /// Store the recurrent state at each chunk's start (R2D2); `false` = zeros (release).
+    pub stored_state: bool,
+    /// Burn-in steps at the start of a chunk (no loss on them).
+    pub burn_in: usize,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
             chunk_len: 2,
             batch_size: 32,
-            buffer_capacity: 20_000,
+            capacity: 20_000,
             warmup_steps: 1_000,
-            replay_ratio: 0.02,
+            ratio: 0.02,
             stored_state: true,
             burn_in: 0,
-            log_every: 50,
-            checkpoint_every: 2_000,
         }
     }
 }
@@ -414,7 +494,7 @@ pub struct ClusterConfig {
     pub learner_endpoint: String,
     /// The learner writes a `system` metrics record (lag, drops, per-actor steps) this often.
     pub system_log_ms: u64,
-    /// Actors keep at most their share of `pace_slack · weights_every / replay_ratio` env
+    /// Actors keep at most their share of `pace_slack · weights_every / train.replay.ratio` env
     /// steps (plus what their open chunks hold) stepped but not yet taken in by the learner,
     /// then wait for its intake to catch up or for a learner waiting for data; after
     /// `pace_wait_ms` without either they step one more share (actor `pace` module).
@@ -446,30 +526,47 @@ impl Config {
     /// Load `path`, apply `--set key=value` overrides, validate. Every problem is reported
     /// together in one [`Error`], naming the file and the key.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, Error> {
+        Self::load_noting(path, overrides).map(|(cfg, _)| cfg)
+    }
+
+    /// [`Self::load`], also returning one note per old key read under its new name
+    /// ([`MOVED`]), for the caller to show.
+    pub fn load_noting(path: &Path, overrides: &[String]) -> Result<(Self, Vec<String>), Error> {
         let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::from_toml_str(&text, path, overrides)
+        Self::from_toml_str_noting(&text, path, overrides)
     }
 
     /// Parse TOML text (as if read from `origin`), apply overrides, validate.
     pub fn from_toml_str(text: &str, origin: &Path, overrides: &[String]) -> Result<Self, Error> {
+        Self::from_toml_str_noting(text, origin, overrides).map(|(cfg, _)| cfg)
+    }
+
+    /// [`Self::from_toml_str`], also returning the notes of [`Self::load_noting`].
+    pub fn from_toml_str_noting(
+        text: &str,
+        origin: &Path,
+        overrides: &[String],
+    ) -> Result<(Self, Vec<String>), Error> {
+        let invalid = |problems| Error::Invalid {
+            path: origin.to_path_buf(),
+            problems,
+        };
         let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| Error::Parse {
             path: origin.to_path_buf(),
             message: e.to_string(),
         })?;
-        let mut problems = Vec::new();
+        let (mut notes, mut problems) = (Vec::new(), Vec::new());
+        move_old_train_keys(&mut table, &mut notes, &mut problems);
         for ov in overrides {
-            if let Err(p) = apply_override(&mut table, ov) {
+            if let Err(p) = apply_override(&mut table, ov, &mut notes) {
                 problems.push(p);
             }
         }
         if !problems.is_empty() {
-            return Err(Error::Invalid {
-                path: origin.to_path_buf(),
-                problems,
-            });
+            return Err(invalid(problems));
         }
         let mut cfg: Config =
             toml::Value::Table(table)
@@ -484,12 +581,9 @@ impl Config {
         }
         let problems = cfg.validate();
         if problems.is_empty() {
-            Ok(cfg)
+            Ok((cfg, notes))
         } else {
-            Err(Error::Invalid {
-                path: origin.to_path_buf(),
-                problems,
-            })
+            Err(invalid(problems))
         }
     }
 
@@ -528,22 +622,91 @@ impl Config {
     }
 }
 
-/// Apply one `key.path=value` override to the raw table. The value is parsed as a TOML value
-/// (`3`, `0.5`, `true`, `"gated"`, `[1, 2]`); a bare word that is not valid TOML is taken as a string.
-fn apply_override(table: &mut toml::Table, ov: &str) -> Result<(), String> {
-    let (key, raw) = ov
-        .split_once('=')
-        .ok_or_else(|| format!("--set {ov:?}: expected key=value"))?;
-    let key = key.trim();
-    let raw = raw.trim();
-    if key.is_empty() {
-        return Err(format!("--set {ov:?}: empty key"));
+/// Keys that moved from `[train]` into its sections, `(old, new)` below `train.`: files and
+/// `--set` overrides with the old names still load, each with a note saying the new name
+/// (saved runs' `config.toml` from before the sections resume as they were).
+pub const MOVED: &[(&str, &str)] = &[
+    ("gamma", "td.gamma"),
+    ("n_step", "td.n_step"),
+    ("n_step_cut", "td.n_step_cut"),
+    ("double_q", "td.double_q"),
+    ("bootstrap_truncation", "td.bootstrap_truncation"),
+    ("advantage_alpha", "td.advantage_alpha"),
+    ("loss", "td.loss"),
+    ("huber_delta", "td.huber_delta"),
+    ("lambda_q", "td.lambda_q"),
+    ("target_update", "target.update"),
+    ("target_tau", "target.tau"),
+    ("hard_target_every", "target.hard_every"),
+    ("optimizer", "optim.kind"),
+    ("lr_q", "optim.lr"),
+    ("lr_final_frac", "optim.lr_final_frac"),
+    ("lr_decay_start", "optim.lr_decay_start"),
+    ("weight_decay", "optim.weight_decay"),
+    ("weight_decay_mode", "optim.weight_decay_mode"),
+    ("adam_eps", "optim.adam_eps"),
+    ("ema_tau", "optim.ema_tau"),
+    ("grad_clip", "optim.grad_clip"),
+    ("lr_coord", "coord.lr"),
+    ("coord_lr_decay_start", "coord.lr_decay_start"),
+    ("coord_lr_decay_end", "coord.lr_decay_end"),
+    ("coord_lr_final_frac", "coord.lr_final_frac"),
+    ("coord_loss", "coord.loss"),
+    ("coord_batch", "coord.batch"),
+    ("coord_weights", "coord.weights"),
+    ("chunk_len", "replay.chunk_len"),
+    ("batch_size", "replay.batch_size"),
+    ("buffer_capacity", "replay.capacity"),
+    ("warmup_steps", "replay.warmup_steps"),
+    ("replay_ratio", "replay.ratio"),
+    ("stored_state", "replay.stored_state"),
+    ("burn_in", "replay.burn_in"),
+];
+
+/// The new name of a moved `[train]` key (`key` without the `train.` prefix).
+fn moved(key: &str) -> Option<&'static str> {
+    MOVED
+        .iter()
+        .find(|(old, _)| *old == key)
+        .map(|(_, new)| *new)
+}
+
+/// Move every old flat key of the file's `[train]` table into its section, noting each; an old
+/// key given beside its new name is a problem (which one was meant is unclear).
+fn move_old_train_keys(
+    table: &mut toml::Table,
+    notes: &mut Vec<String>,
+    problems: &mut Vec<String>,
+) {
+    let Some(train) = table.get_mut("train").and_then(toml::Value::as_table_mut) else {
+        return;
+    };
+    let old_keys: Vec<String> = train
+        .keys()
+        .filter(|k| moved(k).is_some())
+        .cloned()
+        .collect();
+    for old in old_keys {
+        let (Some(new), Some(value)) = (moved(&old), train.remove(&old)) else {
+            continue;
+        };
+        match insert_path(train, new, value) {
+            Ok(false) => notes.push(format!(
+                "train.{old} is now train.{new}: read as that (rename it in the file)"
+            )),
+            Ok(true) => problems.push(format!(
+                "train.{old} and train.{new} are both given: {old} is the old name of {new}; keep one"
+            )),
+            Err(e) => problems.push(format!("train.{old}: {e}")),
+        }
     }
-    let value = parse_value(raw);
-    let parts: Vec<&str> = key.split('.').collect();
-    let (last, parents) = parts
-        .split_last()
-        .ok_or_else(|| format!("--set {ov:?}: empty key"))?;
+}
+
+/// Set the dotted `path` below `table` to `value`, creating tables on the way; whether a value
+/// was already there (it is replaced).
+fn insert_path(table: &mut toml::Table, path: &str, value: toml::Value) -> Result<bool, String> {
+    let parts: Vec<&str> = path.split('.').collect();
+    let (last, parents) = parts.split_last().ok_or_else(|| "empty key".to_string())?;
     let mut cur = table;
     for part in parents {
         let entry = cur
@@ -551,10 +714,37 @@ fn apply_override(table: &mut toml::Table, ov: &str) -> Result<(), String> {
             .or_insert_with(|| toml::Value::Table(toml::Table::new()));
         cur = entry
             .as_table_mut()
-            .ok_or_else(|| format!("--set {key}: `{part}` is not a table"))?;
+            .ok_or_else(|| format!("`{part}` is not a table"))?;
     }
-    cur.insert(last.to_string(), value);
-    Ok(())
+    Ok(cur.insert(last.to_string(), value).is_some())
+}
+
+/// Apply one `key.path=value` override to the raw table (an old `train.` key under its new
+/// name, noted). The value is parsed as a TOML value (`3`, `0.5`, `true`, `"gated"`,
+/// `[1, 2]`); a bare word that is not valid TOML is taken as a string.
+fn apply_override(
+    table: &mut toml::Table,
+    ov: &str,
+    notes: &mut Vec<String>,
+) -> Result<(), String> {
+    let (key, raw) = ov
+        .split_once('=')
+        .ok_or_else(|| format!("--set {ov:?}: expected key=value"))?;
+    let (key, raw) = (key.trim(), raw.trim());
+    if key.is_empty() {
+        return Err(format!("--set {ov:?}: empty key"));
+    }
+    let renamed = key
+        .strip_prefix("train.")
+        .and_then(moved)
+        .map(|new| format!("train.{new}"));
+    if let Some(new) = &renamed {
+        notes.push(format!("--set {key}: now {new}, read as that"));
+    }
+    let path = renamed.as_deref().unwrap_or(key);
+    insert_path(table, path, parse_value(raw))
+        .map(|_| ())
+        .map_err(|e| format!("--set {key}: {e}"))
 }
 
 fn parse_value(raw: &str) -> toml::Value {
@@ -661,83 +851,108 @@ impl TrainConfig {
     fn validate(&self, r: &mut Rules) {
         r.at_least_one("train.env_steps", self.env_steps);
         r.count("train.n_envs", self.n_envs, 1, 4096);
+        r.at_least_one("train.log_every", self.log_every);
+        r.at_least_one("train.checkpoint_every", self.checkpoint_every);
+        self.td.validate(r, &self.replay);
+        self.target.validate(r);
+        self.optim.validate(r);
+        self.coord.validate(r);
+        self.replay.validate(r);
+    }
+}
+
+impl TdConfig {
+    fn validate(&self, r: &mut Rules, replay: &ReplayConfig) {
         r.check(
-            (1..=self.chunk_len.max(1)).contains(&self.n_step),
+            (1..=replay.chunk_len.max(1)).contains(&self.n_step),
             format!(
-                "train.n_step: must be in 1..=chunk_len ({}), got {}",
-                self.chunk_len, self.n_step
+                "train.td.n_step: must be in 1..=train.replay.chunk_len ({}), got {}",
+                replay.chunk_len, self.n_step
             ),
         );
         r.check(
             !self.n_step_cut || self.double_q,
-            "train.n_step_cut: needs train.double_q = true (the cut compares with its argmax)"
+            "train.td.n_step_cut: needs train.td.double_q = true (the cut compares with its argmax)"
                 .into(),
         );
-        r.at_least_one("train.hard_target_every", self.hard_target_every);
         reals!(
             r,
-            ("train.gamma", self.gamma, "[0, 1]"),
-            ("train.huber_delta", self.huber_delta, "> 0"),
-            ("train.lambda_q", self.lambda_q, "> 0"),
-            ("train.target_tau", self.target_tau, "(0, 1]"),
-            ("train.lr_q", self.lr_q, "(0, 1)"),
-            ("train.lr_coord", self.lr_coord, "[0, 1)"),
-            ("train.lr_final_frac", self.lr_final_frac, "(0, 1]"),
-            ("train.lr_decay_start", self.lr_decay_start, "[0, 1)"),
-            (
-                "train.coord_lr_final_frac",
-                self.coord_lr_final_frac,
-                "[0, 1]"
-            ),
+            ("train.td.gamma", self.gamma, "[0, 1]"),
+            ("train.td.huber_delta", self.huber_delta, "> 0"),
+            ("train.td.lambda_q", self.lambda_q, "> 0"),
+            ("train.td.advantage_alpha", self.advantage_alpha, "[0, 1)"),
+        );
+    }
+}
+
+impl TargetConfig {
+    fn validate(&self, r: &mut Rules) {
+        r.at_least_one("train.target.hard_every", self.hard_every);
+        reals!(r, ("train.target.tau", self.tau, "(0, 1]"));
+    }
+}
+
+impl OptimConfig {
+    fn validate(&self, r: &mut Rules) {
+        reals!(
+            r,
+            ("train.optim.lr", self.lr, "(0, 1)"),
+            ("train.optim.lr_final_frac", self.lr_final_frac, "(0, 1]"),
+            ("train.optim.lr_decay_start", self.lr_decay_start, "[0, 1)"),
+            ("train.optim.weight_decay", self.weight_decay, "≥ 0"),
+            ("train.optim.ema_tau", self.ema_tau, "[0, 1]"),
+            ("train.optim.adam_eps", self.adam_eps, "(0, 1)"),
+            ("train.optim.grad_clip", self.grad_clip, "> 0"),
+        );
+    }
+}
+
+impl CoordTrainConfig {
+    fn validate(&self, r: &mut Rules) {
+        reals!(
+            r,
+            ("train.coord.lr", self.lr, "[0, 1)"),
+            ("train.coord.lr_final_frac", self.lr_final_frac, "[0, 1]"),
         );
         r.check(
-            (0.0..=1.0).contains(&self.coord_lr_decay_start)
-                && (self.coord_lr_decay_start..=1.0).contains(&self.coord_lr_decay_end),
+            (0.0..=1.0).contains(&self.lr_decay_start)
+                && (self.lr_decay_start..=1.0).contains(&self.lr_decay_end),
             format!(
-                "train.coord_lr_decay_start, train.coord_lr_decay_end: must satisfy 0 ≤ start ≤ end ≤ 1, got {} and {}",
-                self.coord_lr_decay_start, self.coord_lr_decay_end
+                "train.coord.lr_decay_start, train.coord.lr_decay_end: must satisfy 0 ≤ start ≤ end ≤ 1, got {} and {}",
+                self.lr_decay_start, self.lr_decay_end
             ),
         );
-        reals!(
-            r,
-            ("train.weight_decay", self.weight_decay, "≥ 0"),
-            ("train.advantage_alpha", self.advantage_alpha, "[0, 1)"),
-            ("train.ema_tau", self.ema_tau, "[0, 1]"),
-            ("train.adam_eps", self.adam_eps, "(0, 1)"),
-            ("train.grad_clip", self.grad_clip, "> 0"),
-        );
-        r.count("train.chunk_len", self.chunk_len, 1, 1000);
-        self.validate_replay(r);
-        r.at_least_one("train.log_every", self.log_every);
-        r.at_least_one("train.checkpoint_every", self.checkpoint_every);
     }
+}
 
+impl ReplayConfig {
     /// The replay's sizes agree with each other.
-    fn validate_replay(&self, r: &mut Rules) {
+    fn validate(&self, r: &mut Rules) {
+        r.count("train.replay.chunk_len", self.chunk_len, 1, 1000);
         r.check(
             self.burn_in < self.chunk_len,
             format!(
-                "train.burn_in: must be < chunk_len ({}), got {}",
+                "train.replay.burn_in: must be < chunk_len ({}), got {}",
                 self.chunk_len, self.burn_in
             ),
         );
-        r.count("train.batch_size", self.batch_size, 1, 4096);
+        r.count("train.replay.batch_size", self.batch_size, 1, 4096);
         r.check(
-            self.buffer_capacity >= self.chunk_len * self.batch_size,
+            self.capacity >= self.chunk_len * self.batch_size,
             format!(
-                "train.buffer_capacity: must hold at least batch_size × chunk_len = {} steps, got {}",
+                "train.replay.capacity: must hold at least batch_size × chunk_len = {} steps, got {}",
                 self.chunk_len * self.batch_size,
-                self.buffer_capacity
+                self.capacity
             ),
         );
         r.check(
-            self.warmup_steps <= self.buffer_capacity,
+            self.warmup_steps <= self.capacity,
             format!(
-                "train.warmup_steps: must be ≤ buffer_capacity ({}), got {}",
-                self.buffer_capacity, self.warmup_steps
+                "train.replay.warmup_steps: must be ≤ capacity ({}), got {}",
+                self.capacity, self.warmup_steps
             ),
         );
-        reals!(r, ("train.replay_ratio", self.replay_ratio, "(0, 100]"));
+        reals!(r, ("train.replay.ratio", self.ratio, "(0, 100]"));
     }
 }
 
@@ -793,6 +1008,33 @@ impl ClusterConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every row of [`MOVED`] names a key the sectioned `[train]` has, and no old name is left
+    /// at its top; an old key loads to the value its new name would.
+    #[test]
+    fn moved_keys_name_real_sections() {
+        let shown: toml::Table = Config::default().to_toml().parse().unwrap();
+        let train = shown["train"].as_table().unwrap();
+        for (old, new) in MOVED {
+            let (section, key) = new.split_once('.').unwrap();
+            assert!(train[section].get(key).is_some(), "train.{new}");
+            assert!(train.get(*old).is_none(), "train.{old}");
+        }
+        let (old, notes) = Config::from_toml_str_noting(
+            "[train]\nn_step = 3\nchunk_len = 6\n",
+            Path::new("o.toml"),
+            &[],
+        )
+        .unwrap();
+        let new = Config::from_toml_str(
+            "[train.td]\nn_step = 3\n[train.replay]\nchunk_len = 6\n",
+            Path::new("n.toml"),
+            &[],
+        )
+        .unwrap();
+        assert_eq!(old, new);
+        assert_eq!(notes.len(), 2, "{notes:?}");
+    }
 
     #[test]
     fn switch_start_seed_defaults_to_the_run_seed() {

@@ -9,7 +9,8 @@
 //! * [`model`] — the CoMix agent network (stacked per-agent weights) and the QMIX mixer, with
 //!   the acting [`model::Policy`];
 //! * [`learn`] — the learner: TD loss, Coordinator loss, optimisers, targets;
-//! * [`replay`], [`explore`], [`runner`] — sequence replay, exploration, the acting loop.
+//! * [`replay`], [`explore`], [`runner`] — sequence replay, exploration, the acting loop;
+//! * [`play`] — whole episodes of one env: greedy evaluation and the uniform-random floor.
 //!
 //! The `actor` and `learner` crates are I/O shells around these functions.
 //!
@@ -27,6 +28,7 @@ mod error;
 pub mod explore;
 pub mod learn;
 pub mod model;
+pub mod play;
 pub mod replay;
 pub mod runner;
 

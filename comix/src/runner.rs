@@ -105,14 +105,14 @@ impl Runner {
         }
     }
 
-    /// A runner for training: chunks of `cfg.train.chunk_len`, stored state per config.
+    /// A runner for training: chunks of `cfg.train.replay.chunk_len`, stored state per config.
     pub fn for_training(cfg: &Config, policy: &Policy, seed: u64) -> Self {
         Self::new(
             &cfg.env,
             cfg.train.n_envs,
             seed,
             policy,
-            Some((cfg.train.chunk_len, cfg.train.stored_state)),
+            Some((cfg.train.replay.chunk_len, cfg.train.replay.stored_state)),
         )
     }
 

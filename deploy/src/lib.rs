@@ -74,15 +74,22 @@ pub const EMBEDDED_CONFIG: &str = include_str!("../../configs/switch.toml");
 
 /// Load and validate a config file (or the embedded default) with `--set` overrides.
 pub(crate) fn load_config(path: Option<&Path>, overrides: &[String]) -> anyhow::Result<Config> {
-    match path {
-        Some(path) => {
-            Config::load(path, overrides).with_context(|| format!("loading {}", path.display()))
-        }
-        None => Config::from_toml_str(
+    let (cfg, notes) = match path {
+        Some(path) => Config::load_noting(path, overrides)
+            .with_context(|| format!("loading {}", path.display()))?,
+        None => Config::from_toml_str_noting(
             EMBEDDED_CONFIG,
             Path::new("<embedded configs/switch.toml>"),
             overrides,
         )
-        .context("loading the embedded default config"),
+        .context("loading the embedded default config")?,
+    };
+    let origin = path.map_or("<embedded configs/switch.toml>".into(), |p| {
+        p.display().to_string()
+    });
+    for note in notes {
+        // Printed directly: the log subscriber may not be up yet, and the user must see it.
+        eprintln!("warning: {origin}: {note}");
     }
+    Ok(cfg)
 }

@@ -68,23 +68,23 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
         out.parse().unwrap()
     };
     let recorded = [
-        "train.loss=mse",
-        "train.bootstrap_truncation=false",
-        "train.chunk_len=20",
-        "train.batch_size=16",
+        "train.td.loss=mse",
+        "train.td.bootstrap_truncation=false",
+        "train.replay.chunk_len=20",
+        "train.replay.batch_size=16",
         "agent.eps_end=0.0",
         "agent.eps_anneal_frac=0.4",
         "train.env_steps=450000",
-        "train.n_step=5",
-        "train.n_step_cut=true",
-        "train.coord_batch=4",
+        "train.td.n_step=5",
+        "train.td.n_step_cut=true",
+        "train.coord.batch=4",
         "agent.coord_sampling=argmax",
         "train.n_envs=4",
         "cluster.weights_every=2",
         "cluster.step_deadline_ms=200",
-        "train.coord_lr_decay_start=0.6",
-        "train.coord_lr_decay_end=0.85",
-        "train.coord_lr_final_frac=0.0",
+        "train.coord.lr_decay_start=0.6",
+        "train.coord.lr_decay_end=0.85",
+        "train.coord.lr_final_frac=0.0",
         "name=switch",
     ];
     let mut args = vec!["config", "show", "--config", "configs/switch-thesis.toml"];
@@ -97,8 +97,8 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
     let thesis = show(&["config", "show", "--config", "configs/switch-thesis.toml"]);
     assert_eq!(tuned["env"], thesis["env"]);
     assert_eq!(tuned["agent"]["hidden"], thesis["agent"]["hidden"]);
-    assert_eq!(thesis["train"]["loss"].as_str(), Some("l1"));
-    assert_eq!(tuned["train"]["loss"].as_str(), Some("mse"));
+    assert_eq!(thesis["train"]["td"]["loss"].as_str(), Some("l1"));
+    assert_eq!(tuned["train"]["td"]["loss"].as_str(), Some("mse"));
 }
 
 #[test]
@@ -119,6 +119,46 @@ fn overrides_apply_and_the_embedded_default_is_switch() {
     assert_eq!(t["agent"]["combine"].as_str(), Some("gated"));
 }
 
+/// Files and `--set` overrides written before `[train]` had sections still load, each old key
+/// read under its new name with a warning that says so; an old key beside its new name is refused.
+#[test]
+fn old_flat_train_keys_load_under_their_new_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let old = dir.path().join("old.toml");
+    std::fs::write(&old, "[train]\ngamma = 0.9\nbatch_size = 8\n").unwrap();
+    let o = comix(&[
+        "config",
+        "show",
+        "--config",
+        old.to_str().unwrap(),
+        "--set",
+        "train.lr_q=0.001",
+    ]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{err}");
+    let t: toml::Table = out.parse().unwrap();
+    assert_eq!(t["train"]["td"]["gamma"].as_float(), Some(0.9));
+    assert_eq!(t["train"]["replay"]["batch_size"].as_integer(), Some(8));
+    assert_eq!(t["train"]["optim"]["lr"].as_float(), Some(0.001));
+    assert!(t["train"].get("gamma").is_none(), "{out}");
+    for needle in [
+        "train.gamma is now train.td.gamma",
+        "train.batch_size is now train.replay.batch_size",
+        "--set train.lr_q: now train.optim.lr",
+    ] {
+        assert!(err.contains(needle), "expected {needle:?} in:\n{err}");
+    }
+    let both = dir.path().join("both.toml");
+    std::fs::write(&both, "[train]\ngamma = 0.9\n[train.td]\ngamma = 0.8\n").unwrap();
+    let o = comix(&["config", "show", "--config", both.to_str().unwrap()]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("train.gamma and train.td.gamma are both given"),
+        "{err}"
+    );
+}
+
 #[test]
 fn bad_configs_exit_2_naming_file_and_key() {
     let dir = tempfile::tempdir().unwrap();
@@ -130,7 +170,7 @@ fn bad_configs_exit_2_naming_file_and_key() {
         ),
         (
             "wrongtype.toml",
-            "[train]\nbatch_size = \"big\"\n",
+            "[train.replay]\nbatch_size = \"big\"\n",
             &["wrongtype.toml", "batch_size"],
         ),
         (
@@ -140,13 +180,13 @@ fn bad_configs_exit_2_naming_file_and_key() {
         ),
         (
             "many.toml",
-            "[env]\nkind = \"switch\"\nn_agents = 17\n[train]\ngamma = 1.5\nchunk_len = 0\n",
+            "[env]\nkind = \"switch\"\nn_agents = 17\n[train.td]\ngamma = 1.5\n[train.replay]\nchunk_len = 0\n",
             &[
                 "many.toml",
                 "env.n_agents",
                 "17",
-                "train.gamma",
-                "train.chunk_len",
+                "train.td.gamma",
+                "train.replay.chunk_len",
             ],
         ),
         ("syntax.toml", "[env\n", &["syntax.toml"]),

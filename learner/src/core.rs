@@ -1,11 +1,10 @@
 //! What the single-process trainer and the learner process share: the learner, the replay,
-//! the replay-ratio accounting, metrics, evaluation, checkpoints and the progress line.
+//! the replay-ratio accounting, evaluation and checkpoints; what they record (metrics, the
+//! progress line, the best policy) is [`crate::record`].
 //! The two drivers differ only in where data comes from (a local [`comix::runner::Runner`] or
 //! chunks arriving over the bus).
 
-use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use comix::config::Config;
 use comix::learn::{Learner, UpdateStats};
@@ -13,13 +12,15 @@ use comix::model::Policy;
 use comix::replay::{Chunk, Replay};
 use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use tracing::info;
 
 use crate::Error;
 use crate::checkpoint::{Checkpoint, TrainerState};
-use crate::eval::{EvalSummary, evaluate};
-use crate::metrics::{MetricsWriter, Stamp};
+use crate::eval::evaluate;
+use crate::record::Recorder;
+use crate::record::{BEST_DIR, EpisodeRecord};
+use comix::play::PlaySummary;
 
 /// How a training run ended.
 #[derive(Clone, Debug, Serialize)]
@@ -36,76 +37,7 @@ pub struct TrainSummary {
     /// no final evaluation then.
     pub interrupted: bool,
     /// Greedy evaluation of the final policy; `None` when interrupted.
-    pub final_eval: Option<EvalSummary>,
-}
-
-/// One finished episode, from a local runner or an actor's `EpisodeStats`.
-#[derive(Clone, Debug)]
-pub struct EpisodeRecord {
-    /// Sum of the agents' returns over the episode (`charts/team_return`).
-    pub team_return: f32,
-    /// Env steps the episode lasted (`charts/episode_length`).
-    pub length: usize,
-    /// `[n]`: each agent's return (`charts/agent_return_<i>`).
-    pub agent_returns: Vec<f32>,
-    /// Switch: whether every agent got home (`charts/success`); `None` where the env has no goal.
-    pub success: Option<bool>,
-    /// Predator-Prey: prey captured (`charts/captures`); `None` in other envs.
-    pub captures: Option<u32>,
-    /// Σ over steps of the ordered pairs (i ≠ j) of alive agents with c_ij = 1; over
-    /// `alive_pairs` it gives `coord/episode_rate`.
-    pub listened_pairs: u64,
-    /// Σ over steps of the ordered pairs (i ≠ j) of alive agents.
-    pub alive_pairs: u64,
-    /// The actor that ran it (distributed mode).
-    pub actor: Option<u32>,
-    /// (step, receiver, sender) intents that missed the step deadline (distributed mode).
-    pub intents_missing: u64,
-}
-
-/// Running means for the periodic `train` metrics record.
-#[derive(Default)]
-struct Window {
-    td: f64,
-    coord: f64,
-    rate: f64,
-    good: f64,
-    q_self: f64,
-    q_coord: f64,
-    grad: f64,
-    q_tot: f64,
-    target: f64,
-    n_step_len: f64,
-    gap: f64,
-    gap_p5: f64,
-    entropy: f64,
-    /// Updates made (the replay ratio counts them all) …
-    updates: u64,
-    /// … of which applied (the means are over these); the rest had a non-finite loss.
-    applied: u64,
-}
-
-impl Window {
-    fn add(&mut self, s: &UpdateStats) {
-        self.updates += 1;
-        if !s.applied {
-            return;
-        }
-        self.applied += 1;
-        self.td += f64::from(s.td_loss);
-        self.coord += f64::from(s.coord_loss);
-        self.rate += f64::from(s.coord_rate);
-        self.good += f64::from(s.good_ratio);
-        self.q_self += f64::from(s.q_self_norm);
-        self.q_coord += f64::from(s.q_coord_norm);
-        self.grad += f64::from(s.grad_norm);
-        self.q_tot += f64::from(s.q_tot_mean);
-        self.target += f64::from(s.target_mean);
-        self.n_step_len += f64::from(s.n_step_len);
-        self.gap += f64::from(s.action_gap);
-        self.gap_p5 += f64::from(s.action_gap_p5);
-        self.entropy += f64::from(s.coord_entropy);
-    }
+    pub final_eval: Option<PlaySummary>,
 }
 
 /// Prepare `run_dir`: create it and write the resolved config (on resume, check it matches).
@@ -139,7 +71,8 @@ pub fn eval_seed(cfg: &Config) -> u64 {
     cfg.seed.wrapping_add(cfg.eval.seed_offset)
 }
 
-/// The learner side of a run.
+/// The learner side of a run: what trains (learner, acting policy copy, replay, counters)
+/// and, in [`Self::rec`], what records.
 pub struct Core {
     /// The run's resolved config (the one written to `config.toml`).
     pub cfg: Config,
@@ -153,28 +86,8 @@ pub struct Core {
     pub replay: Replay,
     /// Counters, replay-ratio credit and sampling RNG: what a checkpoint saves beside the learner.
     pub st: TrainerState,
-    metrics: MetricsWriter,
-    started: Instant,
-    wall0: f64,
-    window: Window,
-    /// Updates skipped since this process started: non-finite loss or gradient.
-    nonfinite_skipped: u64,
-    clock: (Instant, u64, u64),
-    last_print: Instant,
-    next_eval: u64,
-    /// Team return of the last recorded training episode (progress line, status).
-    pub last_return: Option<f64>,
-    /// Mean team return of the last evaluation (progress line).
-    pub last_eval: Option<f64>,
-    /// The greedy action gap of the last logged window (the progress line shows it).
-    last_gap: Option<f64>,
-    /// Best evaluation return so far (its policy is in `run_dir/best/`).
-    pub best_eval: Option<f64>,
-    tty: bool,
-    /// Print the progress line to stderr.
-    pub progress: bool,
-    /// Env steps when this process started (the progress line's rate is over this session).
-    steps_at_start: u64,
+    /// Metrics, progress line, evaluation schedule and best policy.
+    pub rec: Recorder,
 }
 
 impl Core {
@@ -208,46 +121,21 @@ impl Core {
             );
         }
         let policy = Policy::from_bytes(&cfg.agent, &info, &learner.policy_bytes()?)?;
-        let metrics = MetricsWriter::open(&run_dir.join("metrics.jsonl"))?;
-        let st_steps = st.env_steps;
-        let next_eval = next_multiple(st.episodes, cfg.eval.every_episodes);
+        let rec = Recorder::new(cfg, run_dir, &st, resume, progress)?;
         Ok(Self {
             cfg: cfg.clone(),
             run_dir: run_dir.to_path_buf(),
             learner,
             policy,
-            replay: Replay::new(cfg.train.buffer_capacity),
-            wall0: st.wall_s,
-            clock: (Instant::now(), st.env_steps, st.updates),
+            replay: Replay::new(cfg.train.replay.capacity),
             st,
-            metrics,
-            started: Instant::now(),
-            window: Window::default(),
-            nonfinite_skipped: 0,
-            last_print: Instant::now(),
-            next_eval,
-            last_return: None,
-            last_eval: None,
-            last_gap: None,
-            best_eval: if resume { read_best(run_dir) } else { None },
-            tty: std::io::stderr().is_terminal(),
-            progress,
-            steps_at_start: st_steps,
+            rec,
         })
     }
 
     /// Seconds of training so far, across resumes.
     pub fn wall(&self) -> f64 {
-        self.wall0 + self.started.elapsed().as_secs_f64()
-    }
-
-    fn stamp(&self) -> Stamp {
-        Stamp {
-            env_steps: self.st.env_steps,
-            updates: self.st.updates,
-            episodes: self.st.episodes,
-            wall_s: self.wall(),
-        }
+        self.rec.wall()
     }
 
     /// `train.env_steps` env steps have been taken.
@@ -259,9 +147,9 @@ impl Core {
     /// the replay ratio.
     pub fn add_env_steps(&mut self, steps: u64) {
         self.st.env_steps += steps;
-        if self.replay.steps() >= self.cfg.train.warmup_steps {
+        if self.replay.steps() >= self.cfg.train.replay.warmup_steps {
             self.st.learning_since.get_or_insert(self.st.env_steps);
-            self.st.update_credit += steps as f64 * self.cfg.train.replay_ratio;
+            self.st.update_credit += steps as f64 * self.cfg.train.replay.ratio;
         }
     }
 
@@ -286,7 +174,7 @@ impl Core {
         let mut k = 0;
         while k < cap.max(1) {
             k += 1;
-            credit += per_step as f64 * self.cfg.train.replay_ratio;
+            credit += per_step as f64 * self.cfg.train.replay.ratio;
             if credit >= 1.0 {
                 break;
             }
@@ -296,7 +184,7 @@ impl Core {
 
     /// An update is owed by the replay ratio.
     pub fn update_due(&self) -> bool {
-        self.st.update_credit >= 1.0 && self.replay.steps() >= self.cfg.train.warmup_steps
+        self.st.update_credit >= 1.0 && self.replay.steps() >= self.cfg.train.replay.warmup_steps
     }
 
     /// One gradient update from a sampled batch (spending one update's credit, also when the
@@ -305,34 +193,20 @@ impl Core {
     pub fn update_once(&mut self) -> Result<Option<UpdateStats>, Error> {
         let t = &self.cfg.train;
         self.st.update_credit -= 1.0;
-        let Some(batch) = self
-            .replay
-            .sample(t.batch_size, t.chunk_len, &mut self.st.rng)
+        let Some(batch) =
+            self.replay
+                .sample(t.replay.batch_size, t.replay.chunk_len, &mut self.st.rng)
         else {
             return Ok(None);
         };
         let stats = self.learner.update(&batch)?;
         self.st.updates += 1;
-        self.window.add(&stats);
-        if !stats.applied {
-            self.nonfinite_skipped += 1;
-            tracing::warn!(
-                update = self.st.updates,
-                td_loss = stats.td_loss,
-                coord_loss = stats.coord_loss,
-                grad_norm = stats.grad_norm,
-                coord_grad_norm = stats.coord_grad_norm,
-                "non-finite loss or gradient: update skipped, weights unchanged"
-            );
+        self.rec.update(&stats, &self.st);
+        if self.st.updates.is_multiple_of(t.log_every) {
+            self.rec
+                .train_window(&self.st, &self.replay, &self.learner)?;
         }
-        if self.st.updates.is_multiple_of(self.cfg.train.log_every) {
-            self.log_train()?;
-        }
-        if self
-            .st
-            .updates
-            .is_multiple_of(self.cfg.train.checkpoint_every)
-        {
+        if self.st.updates.is_multiple_of(t.checkpoint_every) {
             self.checkpoint()?;
         }
         Ok(Some(stats))
@@ -360,44 +234,16 @@ impl Core {
         extra: &[(&str, f64)],
     ) -> Result<(), Error> {
         self.st.episodes += 1;
-        self.last_return = Some(f64::from(ep.team_return));
-        let mut vals = vec![
-            ("charts/team_return", f64::from(ep.team_return)),
-            ("charts/episode_length", ep.length as f64),
-            (
-                "coord/episode_rate",
-                ratio(ep.listened_pairs, ep.alive_pairs),
-            ),
-        ];
-        if let Some(ok) = ep.success {
-            vals.push(("charts/success", f64::from(u8::from(ok))));
-        }
-        if let Some(c) = ep.captures {
-            vals.push(("charts/captures", f64::from(c)));
-        }
-        if let Some(a) = ep.actor {
-            vals.push(("actor", f64::from(a)));
-            vals.push(("a2a/intents_missing", ep.intents_missing as f64));
-        }
-        let names: Vec<String> = (0..ep.agent_returns.len())
-            .map(|i| format!("charts/agent_return_{i}"))
-            .collect();
-        for (name, r) in names.iter().zip(&ep.agent_returns) {
-            vals.push((name.as_str(), f64::from(*r)));
-        }
-        vals.extend_from_slice(extra);
-        let at = self.stamp();
-        self.metrics.write("episode", at, &vals)?;
-        if self.cfg.eval.every_episodes > 0 && self.st.episodes >= self.next_eval {
-            self.next_eval = next_multiple(self.st.episodes, self.cfg.eval.every_episodes);
+        if self.rec.episode(ep, extra, &self.st)? {
             self.sync_policy()?;
             self.evaluate_now()?;
         }
         Ok(())
     }
 
-    /// Greedy evaluation of the current policy, logged as an `eval` record.
-    pub fn evaluate_now(&mut self) -> Result<EvalSummary, Error> {
+    /// Greedy evaluation of the current policy, logged as an `eval` record; a new best keeps
+    /// its policy in `best/`.
+    pub fn evaluate_now(&mut self) -> Result<PlaySummary, Error> {
         let ev = evaluate(
             &self.cfg,
             &self.policy,
@@ -405,122 +251,16 @@ impl Core {
             eval_seed(&self.cfg),
             None,
         )?;
-        self.last_eval = Some(ev.mean_team_return);
-        let mut vals = vec![
-            ("eval/team_return", ev.mean_team_return),
-            ("eval/team_return_std", ev.std_team_return),
-            ("eval/episode_length", ev.mean_length),
-            ("eval/coord_rate", ev.coord_rate),
-        ];
-        if let Some(s) = ev.success_rate {
-            vals.push(("eval/success_rate", s));
-        }
-        if let Some(c) = ev.mean_captures {
-            vals.push(("eval/captures", c));
-        }
-        info!(env_steps = self.st.env_steps, updates = self.st.updates, team_return = ev.mean_team_return, success = ?ev.success_rate, captures = ?ev.mean_captures, "evaluation");
-        let at = self.stamp();
-        self.metrics.write("eval", at, &vals)?;
-        self.metrics.flush()?;
-        if self.best_eval.is_none_or(|best| ev.mean_team_return > best) {
-            self.best_eval = Some(ev.mean_team_return);
-            self.save_best(&ev)?;
+        if self.rec.evaluation(&ev, &self.st)? {
+            let policy = self.learner.policy_bytes()?;
+            self.rec.save_best(&self.cfg, &policy, &ev, &self.st)?;
         }
         Ok(ev)
     }
 
-    /// Keep the evaluated policy as the run's best: `best/policy.bin` and `best/config.toml`
-    /// (what `comix eval --checkpoint runs/<name>/best` loads) and `best/best.json` saying
-    /// when and how well.
-    fn save_best(&self, ev: &EvalSummary) -> Result<(), Error> {
-        let dir = self.run_dir.join(BEST_DIR);
-        std::fs::create_dir_all(&dir).map_err(|e| Error::io("creating", &dir, e))?;
-        crate::checkpoint::write_atomic(&dir.join("config.toml"), self.cfg.to_toml().as_bytes())?;
-        crate::checkpoint::write_atomic(
-            &dir.join(crate::checkpoint::POLICY_FILE),
-            &self.learner.policy_bytes()?,
-        )?;
-        let record = BestRecord {
-            env_steps: self.st.env_steps,
-            updates: self.st.updates,
-            eval: ev.clone(),
-        };
-        let text = serde_json::to_string_pretty(&record).unwrap_or_default();
-        crate::checkpoint::write_atomic(&dir.join(BEST_FILE), text.as_bytes())
-    }
-
     /// Write a `system` metrics record (distributed mode: lag, drops, rates).
     pub fn log_system(&mut self, values: &[(&str, f64)]) -> Result<(), Error> {
-        let at = self.stamp();
-        self.metrics.write("system", at, values)?;
-        self.metrics.flush()
-    }
-
-    fn log_train(&mut self) -> Result<(), Error> {
-        let w = &self.window;
-        let k = w.applied.max(1) as f64;
-        let dt = self.clock.0.elapsed().as_secs_f64().max(1e-9);
-        let window_steps = (self.st.env_steps - self.clock.1).max(1) as f64;
-        let mut vals = vec![
-            ("losses/td", w.td / k),
-            ("losses/coord", w.coord / k),
-            ("coord/rate", w.rate / k),
-            ("coord/good_ratio", w.good / k),
-            ("q/self_norm", w.q_self / k),
-            ("q/coord_norm", w.q_coord / k),
-            ("losses/grad_norm", w.grad / k),
-            ("q/q_tot_mean", w.q_tot / k),
-            ("q/target_mean", w.target / k),
-            ("losses/n_step_len", w.n_step_len / k),
-            (
-                "perf/env_steps_per_s",
-                (self.st.env_steps - self.clock.1) as f64 / dt,
-            ),
-            (
-                "perf/updates_per_s",
-                (self.st.updates - self.clock.2) as f64 / dt,
-            ),
-            ("perf/replay_ratio", w.updates as f64 / window_steps),
-            ("replay/steps", self.replay.steps() as f64),
-            ("losses/nonfinite_skipped", self.nonfinite_skipped as f64),
-            ("train/lr_scale", self.learner.lr_scale()),
-            (
-                "train/coord_lr_scale",
-                self.learner.lr_scale() * self.learner.coord_lr_scale(),
-            ),
-            ("q/action_gap", w.gap / k),
-            ("q/action_gap_p5", w.gap_p5 / k),
-            ("coord/entropy", w.entropy / k),
-        ];
-        // What the replay holds (docs/design.md, "Diagnostics").
-        let comp = self.replay.composition();
-        vals.extend([
-            ("replay/share_truncated", comp.truncated),
-            ("replay/share_terminated", comp.terminated),
-            ("replay/share_open", comp.open),
-            ("replay/distinct_starts", comp.distinct_starts as f64),
-            ("replay/episodes", comp.episodes as f64),
-        ]);
-        // Per-module weight norms now and step norms of the last measured update.
-        let names: Vec<(String, f64)> = self
-            .learner
-            .weight_norms()
-            .into_iter()
-            .map(|(m, v)| (format!("norms/weights_{m}"), f64::from(v)))
-            .chain(
-                self.learner
-                    .step_norms()
-                    .iter()
-                    .map(|(m, v)| (format!("norms/step_{m}"), f64::from(*v))),
-            )
-            .collect();
-        vals.extend(names.iter().map(|(m, v)| (m.as_str(), *v)));
-        self.last_gap = Some(w.gap / k);
-        let at = self.stamp();
-        self.metrics.write("train", at, &vals)?;
-        self.window = Window::default();
-        self.clock = (Instant::now(), self.st.env_steps, self.st.updates);
-        self.metrics.flush()
+        self.rec.system(values, &self.st)
     }
 
     /// Save a checkpoint now (atomic).
@@ -537,53 +277,13 @@ impl Core {
 
     /// Print the progress line if it is time (`extra` is appended, e.g. cluster figures).
     pub fn maybe_progress(&mut self, extra: &str) {
-        let every = if self.tty { 0.5 } else { 10.0 };
-        if self.progress && self.last_print.elapsed().as_secs_f64() >= every {
-            self.last_print = Instant::now();
-            self.print_progress(extra);
-        }
-    }
-
-    /// Print the progress line now: steps, updates, episodes, last return and evaluation, action
-    /// gap, this session's rate and ETA, then `extra`; redrawn in place on a terminal.
-    pub fn print_progress(&self, extra: &str) {
-        let budget = self.cfg.train.env_steps;
-        let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
-        let done_here = self.st.env_steps.saturating_sub(self.steps_at_start) as f64;
-        let rate = done_here / elapsed;
-        let eta = if rate > 0.0 {
-            budget.saturating_sub(self.st.env_steps) as f64 / rate
-        } else {
-            0.0
-        };
-        let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
-        let line = format!(
-            "[{}] steps {}/{} ({:.0}%) | updates {} | episodes {} | return {} | eval {} | gap {} | {:.0} steps/s | ETA {:.0}s{}",
-            self.cfg.name,
-            self.st.env_steps,
-            budget,
-            100.0 * self.st.env_steps as f64 / budget as f64,
-            self.st.updates,
-            self.st.episodes,
-            fmt(self.last_return),
-            fmt(self.last_eval),
-            fmt(self.last_gap),
-            rate,
-            eta,
-            extra
-        );
-        let mut err = std::io::stderr();
-        let _ = if self.tty {
-            write!(err, "\r{line}\x1b[K")
-        } else {
-            writeln!(err, "{line}")
-        };
+        self.rec.maybe_progress(&self.st, extra);
     }
 
     /// Final checkpoint, final evaluation (unless interrupted) and `summary.json`.
     pub fn finish(mut self, interrupted: bool) -> Result<TrainSummary, Error> {
-        if self.progress {
-            self.print_progress("");
+        if self.rec.progress {
+            self.rec.print_progress(&self.st, "");
             eprintln!();
         }
         self.sync_policy()?;
@@ -593,7 +293,7 @@ impl Core {
         } else {
             Some(self.evaluate_now()?)
         };
-        self.metrics.flush()?;
+        self.rec.flush()?;
         let summary = TrainSummary {
             env_steps: self.st.env_steps,
             updates: self.st.updates,
@@ -607,34 +307,6 @@ impl Core {
         crate::checkpoint::write_atomic(&path, text.as_bytes())?;
         Ok(summary)
     }
-}
-
-/// Sub-directory of a run holding the best-evaluated policy.
-pub const BEST_DIR: &str = "best";
-const BEST_FILE: &str = "best.json";
-
-/// `best/best.json`: the evaluation that made a policy the run's best.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct BestRecord {
-    /// Env steps taken when the evaluation ran.
-    pub env_steps: u64,
-    /// Gradient updates made when the evaluation ran.
-    pub updates: u64,
-    /// The evaluation itself.
-    pub eval: EvalSummary,
-}
-
-/// The best evaluation return recorded in `run_dir/best/best.json`, if readable.
-fn read_best(run_dir: &Path) -> Option<f64> {
-    let text = std::fs::read_to_string(run_dir.join(BEST_DIR).join(BEST_FILE)).ok()?;
-    let record: BestRecord = serde_json::from_str(&text).ok()?;
-    Some(record.eval.mean_team_return)
-}
-
-fn next_multiple(current: u64, every: u64) -> u64 {
-    current
-        .checked_div(every)
-        .map_or(u64::MAX, |k| (k + 1) * every)
 }
 
 pub(crate) fn ratio(a: u64, b: u64) -> f64 {

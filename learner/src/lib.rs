@@ -6,7 +6,7 @@
 //! `config.toml`, `metrics.jsonl`, atomic checkpoints — plus greedy evaluation.
 //!
 //! Start reading at [`local::train`] (the whole training loop top to bottom) and
-//! [`node::run`] (the same over the bus); [`core::Core`] is what they share, [`checkpoint`]
+//! [`node::run`] (the same over the bus); [`core::Core`] is what they share (it trains; [`record::Recorder`] records), [`checkpoint`]
 //! what resume restores, [`eval::evaluate`] the greedy evaluation.
 
 #![warn(missing_docs)]
@@ -18,6 +18,7 @@ pub mod eval;
 pub mod local;
 pub mod metrics;
 pub mod node;
+pub mod record;
 pub mod summarize;
 
 pub use error::Error;

@@ -11,7 +11,8 @@ use comix::explore::{ActionSelection, epsilon};
 use comix::runner::Runner;
 
 use crate::Error;
-use crate::core::{Core, EpisodeRecord, TrainSummary};
+use crate::core::{Core, TrainSummary};
+use crate::record::EpisodeRecord;
 
 /// Where and how to run.
 #[derive(Clone, Debug)]
@@ -99,6 +100,7 @@ pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<Tra
                     alive_pairs: ep.alive_pairs,
                     actor: None,
                     intents_missing: 0,
+                    intents_late: 0,
                 };
                 core.record_episode(&rec, &[("charts/epsilon", eps)])?;
             }

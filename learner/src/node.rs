@@ -20,7 +20,8 @@ use serde::Serialize;
 use tracing::{info, warn};
 
 use crate::Error;
-use crate::core::{Core, EpisodeRecord, TrainSummary};
+use crate::core::{Core, TrainSummary};
+use crate::record::EpisodeRecord;
 
 /// How the learner process runs.
 #[derive(Clone, Debug)]
@@ -242,10 +243,10 @@ impl Intake {
         (min, mean, max)
     }
 
-    /// Chunks dropped by a check (not the decode errors).
+    /// Chunks dropped by a check or, unread, by the staging bound (not the decode errors).
     fn dropped(&self) -> u64 {
         let c = &self.counters;
-        c.too_old + c.unknown_epoch + c.shape_errors
+        c.too_old + c.unknown_epoch + c.shape_errors + c.backlog_dropped
     }
 }
 
@@ -349,6 +350,7 @@ impl<'a> LearnerNode<'a> {
                 alive_pairs: m.alive_pairs,
                 actor: Some(m.actor),
                 intents_missing: m.intents_missing,
+                intents_late: m.intents_late,
             };
             let lag = self.version.saturating_sub(m.policy_version) as f64;
             self.core.record_episode(&rec, &[("lag/episode", lag)])?;
@@ -456,7 +458,7 @@ impl<'a> LearnerNode<'a> {
             lag_max,
             env_steps_per_s: (core.st.env_steps as f64 / wall) as f32,
             updates_per_s: (core.st.updates as f64 / wall) as f32,
-            last_return: core.last_return.map(|r| r as f32),
+            last_return: core.rec.last_return.map(|r| r as f32),
             chunks_dropped: self.intake.dropped(),
             decode_errors: self.intake.counters.decode_errors,
             // Owed no update and nothing staged to take in: the next data is wanted now.

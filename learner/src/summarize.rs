@@ -7,16 +7,16 @@
 use std::path::{Path, PathBuf};
 
 use comix::config::Config;
-use comix::env::{RolloutOptions, rollout_random};
 use comix::model::Policy;
+use comix::play::{PlaySummary, RolloutOptions, rollout_random};
 use serde::Serialize;
 use serde_json::Value;
 
 use crate::Error;
 use crate::checkpoint::load_policy;
-use crate::core::BEST_DIR;
-use crate::eval::{EvalSummary, evaluate};
+use crate::eval::evaluate;
 use crate::metrics::read_records;
+use crate::record::BEST_DIR;
 
 /// When an evaluation counts as at the target (docs/design.md "Evaluation and the random floor" for Switch: return ≥ 36 and every
 /// agent home in ≥ 95 % of the episodes).
@@ -70,11 +70,11 @@ pub struct RunReport {
     /// The budget was spent (a run stopped early is marked).
     pub finished: bool,
     /// The final policy (`policy.bin`), re-evaluated.
-    pub final_eval: EvalSummary,
+    pub final_eval: PlaySummary,
     /// The final policy's re-evaluation met the target.
     pub final_met: bool,
     /// The best-evaluated policy (`best/`), re-evaluated; `None` if the run has none.
-    pub best_eval: Option<EvalSummary>,
+    pub best_eval: Option<PlaySummary>,
     /// Env steps and wall seconds of the first periodic evaluation at the target.
     pub first_met: Option<(u64, f64)>,
     /// The lowest periodic evaluation return after the first at the target.
@@ -131,7 +131,7 @@ pub fn summarize_run(dir: &Path, opts: &SummarizeOptions) -> Result<RunReport, E
         std::fs::read_to_string(&cfg_path).map_err(|e| Error::io("reading", &cfg_path, e))?;
     let cfg = Config::from_toml_str(&text, &cfg_path, &[])?;
     let info = cfg.env.info();
-    let eval_dir = |d: &Path| -> Result<EvalSummary, Error> {
+    let eval_dir = |d: &Path| -> Result<PlaySummary, Error> {
         let policy = Policy::from_bytes(&cfg.agent, &info, &load_policy(d)?)?;
         evaluate(&cfg, &policy, opts.episodes, opts.seed, None)
     };

@@ -12,8 +12,8 @@ use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
 use comix::config::Config;
-use comix::env::{RolloutOptions, rollout_random};
 use comix::model::Policy;
+use comix::play::{RolloutOptions, rollout_random};
 use learner::eval::evaluate;
 use learner::local::{LocalOptions, train};
 
@@ -55,7 +55,7 @@ fn comix_learns_two_agent_switch() {
         evaluate(&cfg, &policy, 100, fresh_seed, None).unwrap()
     };
     let eval = on_fresh(&run);
-    let best = on_fresh(&run.join(learner::core::BEST_DIR));
+    let best = on_fresh(&run.join(learner::record::BEST_DIR));
     eprintln!(
         "random {:.2} (home {:?}); final policy on fresh seeds {:.2} (home {:?}); best policy on fresh seeds {:.2} (home {:?}); the run's final evaluation {:.2} (home {:?}); {} updates",
         random.mean_team_return,

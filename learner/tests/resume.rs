@@ -23,13 +23,15 @@ mixer_hidden = 8
 [train]
 env_steps = {budget}
 n_envs = 2
-batch_size = 4
-chunk_len = 2
-buffer_capacity = 1000
-warmup_steps = 100
-replay_ratio = 0.05
 log_every = 5
 checkpoint_every = 10
+
+[train.replay]
+batch_size = 4
+chunk_len = 2
+capacity = 1000
+warmup_steps = 100
+ratio = 0.05
 [eval]
 every_episodes = 0
 episodes = 2
@@ -132,8 +134,8 @@ fn the_best_evaluated_policy_is_kept_and_reproduces_its_score() {
     assert!(evals.len() >= 3, "{evals:?}");
     let best = evals.iter().copied().fold(f64::MIN, f64::max);
 
-    let best_dir = run_dir.join(learner::core::BEST_DIR);
-    let record: learner::core::BestRecord =
+    let best_dir = run_dir.join(learner::record::BEST_DIR);
+    let record: learner::record::BestRecord =
         serde_json::from_str(&std::fs::read_to_string(best_dir.join("best.json")).unwrap())
             .unwrap();
     assert_eq!(record.eval.mean_team_return, best, "{evals:?}");
@@ -180,7 +182,7 @@ fn the_trainer_holds_the_replay_ratio_exactly() {
     let st = Checkpoint::load(&run_dir).unwrap().trainer;
     let since = st.learning_since.expect("learning began");
     // The step that ended the warm-up earns its own updates too.
-    let earned = (st.env_steps - since + cfg.train.n_envs as u64) as f64 * cfg.train.replay_ratio;
+    let earned = (st.env_steps - since + cfg.train.n_envs as u64) as f64 * cfg.train.replay.ratio;
     assert!(st.update_credit < 1.0, "updates left owed: {st:?}");
     assert!(
         (st.updates as f64 + st.update_credit - earned).abs() < 1e-6,

@@ -395,7 +395,8 @@ pub struct Status {
     pub updates_per_s: f32,
     /// Mean team return of the latest episodes, once there are any; finite.
     pub last_return: Option<f32>,
-    /// Chunks dropped so far (too old, out of sequence, wrong epoch).
+    /// Chunks dropped so far: too old, of an unknown epoch, of the wrong shape, or unread
+    /// past the learner's staging bound.
     pub chunks_dropped: u64,
     /// Frames that failed to decode so far, all topics.
     pub decode_errors: u64,

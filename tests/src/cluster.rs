@@ -25,13 +25,15 @@ mixer_hidden = 8
 [train]
 env_steps = 1000000000
 n_envs = 2
-batch_size = 8
-chunk_len = 2
-buffer_capacity = 2000
-warmup_steps = 100
-replay_ratio = 0.05
 log_every = 5
 checkpoint_every = 20
+
+[train.replay]
+batch_size = 8
+chunk_len = 2
+capacity = 2000
+warmup_steps = 100
+ratio = 0.05
 [eval]
 every_episodes = 0
 episodes = 3

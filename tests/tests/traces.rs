@@ -1,9 +1,9 @@
-//! Random rollouts of every env preset, traced by `comix::env::rollout_random` and replayed by the
+//! Random rollouts of every env preset, traced by `comix::play::rollout_random` and replayed by the
 //! independent rule checker in `comix_tests::trace_check`.
 //!
 //! The trace streams from the rollout to the checker through a bounded channel (a 16-agent
 //! Predator-Prey trace is hundreds of MB), so generation and checking overlap and memory stays
-//! flat. Each test also holds the `RolloutSummary` to the numbers recomputed from the trace.
+//! flat. Each test also holds the `PlaySummary` to the numbers recomputed from the trace.
 
 use std::io::{self, BufReader, Read, Write};
 use std::path::Path;
@@ -11,10 +11,8 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread;
 
 use anyhow::{Context, Result, anyhow, ensure};
-use comix::env::{
-    EnvConfig, PredatorStart, PreyStart, RolloutOptions, RolloutSummary, SwitchStarts,
-    rollout_random,
-};
+use comix::env::{EnvConfig, PredatorStart, PreyStart, SwitchStarts};
+use comix::play::{PlaySummary, RolloutOptions, rollout_random};
 use comix_tests::trace_check::{Check, Expect, SWITCH_FIXED_STARTS, TraceReport, check_trace};
 
 /// The `[env]` table of `configs/<rel>`.
@@ -122,7 +120,7 @@ fn traced_rollout(
     cfg: &EnvConfig,
     episodes: usize,
     seed: u64,
-) -> Result<(RolloutSummary, TraceReport)> {
+) -> Result<(PlaySummary, TraceReport)> {
     let expect = expect_for(cfg);
     let (tx, rx) = sync_channel(64);
     let checker = thread::spawn(move || {
@@ -161,7 +159,7 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 }
 
 /// The rollout's summary must be what the trace says.
-fn check_summary(name: &str, s: &RolloutSummary, r: &TraceReport) -> Result<()> {
+fn check_summary(name: &str, s: &PlaySummary, r: &TraceReport) -> Result<()> {
     let n = r.returns.len() as f64;
     let mean = r.mean_return();
     let std = (r.returns.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();

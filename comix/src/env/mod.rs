@@ -12,7 +12,6 @@
 //! * [`AnyEnv`] / [`make_env`] — static dispatch over both, built from an [`EnvConfig`].
 //! * [`VecEnv`] — E auto-resetting instances with contiguous `[E, n, obs_dim]` buffers for
 //!   batched inference.
-//! * [`rollout_random`] — a uniform-random policy run with traces and frames (the random floor).
 //!
 //! Rules common to every environment: actions are `0 = x+1, 1 = y−1, 2 = x−1, 3 = y+1,
 //! 4 = stay` ([`ACTION_DELTAS`]); agents move one after another in index order, each seeing the
@@ -25,7 +24,6 @@
 mod common;
 mod config;
 mod predator_prey;
-mod rollout;
 mod switch;
 mod vec;
 
@@ -36,7 +34,6 @@ pub use config::{
     EnvConfig, PredatorPreyConfig, PredatorStart, PreyStart, SwitchConfig, SwitchStarts,
 };
 pub use predator_prey::PredatorPrey;
-pub use rollout::{RolloutOptions, RolloutSummary, rollout_random};
 pub use switch::Switch;
 pub use vec::{VecEnv, slot_seed};
 

@@ -87,7 +87,7 @@ pub struct Learner {
     pub(super) updates: u64,
     /// ‖Δθ‖ of each module in the last update that measured it (every `log_every`-th).
     pub(super) step_norms: Vec<(&'static str, f32)>,
-    /// Polyak average of the online agent network (plain device; `train.ema_tau > 0`): what
+    /// Polyak average of the online agent network (plain device; `train.optim.ema_tau > 0`): what
     /// acting, evaluation and the published weights use instead of the online weights.
     pub(super) ema: Option<CoMixNet>,
 }
@@ -102,7 +102,7 @@ impl Learner {
         let online = CoMixNet::new(dims, cfg.seed, &device);
         let mixer = Mixer::new(&dims, cfg.seed ^ MIXER_SEED_SALT, &device);
         Self {
-            ema: (cfg.train.ema_tau > 0.0).then(|| online.valid()),
+            ema: (cfg.train.optim.ema_tau > 0.0).then(|| online.valid()),
             dims,
             train: cfg.train.clone(),
             target_q: online.q.valid(),
@@ -142,36 +142,36 @@ impl Learner {
         &self.step_norms
     }
 
-    /// Learning-rate multiplier at the current update: 1 until `lr_decay_start` of the
-    /// planned updates (`env_steps × replay_ratio`), then linearly to `lr_final_frac` at the
+    /// Learning-rate multiplier at the current update: 1 until `train.optim.lr_decay_start` of the
+    /// planned updates (`env_steps × replay.ratio`), then linearly to `lr_final_frac` at the
     /// last planned update, then flat.
     pub fn lr_scale(&self) -> f64 {
-        let t = &self.train;
+        let t = &self.train.optim;
         linear_fall(self.progress(), t.lr_decay_start, 1.0, t.lr_final_frac)
     }
 
     /// The Coordinator's multiplier on top of [`Self::lr_scale`]: 1 until
-    /// `coord_lr_decay_start` of the planned updates, then linearly to `coord_lr_final_frac`
-    /// at `coord_lr_decay_end`, then flat.
+    /// `train.coord.lr_decay_start` of the planned updates, then linearly to `lr_final_frac`
+    /// at `lr_decay_end`, then flat.
     pub fn coord_lr_scale(&self) -> f64 {
-        let t = &self.train;
+        let t = &self.train.coord;
         linear_fall(
             self.progress(),
-            t.coord_lr_decay_start,
-            t.coord_lr_decay_end,
-            t.coord_lr_final_frac,
+            t.lr_decay_start,
+            t.lr_decay_end,
+            t.lr_final_frac,
         )
     }
 
-    /// Updates done over the planned updates (`env_steps × replay_ratio`).
+    /// Updates done over the planned updates (`env_steps × replay.ratio`).
     fn progress(&self) -> f64 {
-        let planned = (self.train.env_steps as f64 * self.train.replay_ratio).max(1.0);
+        let planned = (self.train.env_steps as f64 * self.train.replay.ratio).max(1.0);
         self.updates as f64 / planned
     }
 
     /// The acting agent network on the plain device, sharing the learner's weight buffers (no
     /// copy): what an in-process [`crate::model::Policy`] acts with (`Policy::set_net`). The
-    /// online weights, or their Polyak average with `train.ema_tau > 0`.
+    /// online weights, or their Polyak average with `train.optim.ema_tau > 0`.
     pub fn online_net(&self) -> CoMixNet {
         match &self.ema {
             Some(ema) => ema.clone(),
@@ -188,7 +188,7 @@ impl Learner {
     /// One update on `batch` (docs/design.md, "The update"; thesis §3.2, eq. 3.7–3.8). Steps:
     /// 1. online unroll over the stored chunk from `hidden0`, with the stored messages and
     ///    masks (`online_unroll`, `online_q_tot`);
-    /// 2. the Coordinator over the stored messages (with gradient; on the first `coord_batch`
+    /// 2. the Coordinator over the stored messages (with gradient; on the first `train.coord.batch`
     ///    chunks), for L_C (`coord_branch`, gains from `lc_gains`);
     /// 3. TD targets from the target network's own unroll (fresh messages, argmax Coordinator)
     ///    (`td_targets`);
@@ -201,12 +201,12 @@ impl Learner {
         let inp = Inputs::new(
             batch,
             &self.dims,
-            self.train.burn_in,
-            self.train.bootstrap_truncation,
+            self.train.replay.burn_in,
+            self.train.td.bootstrap_truncation,
             &self.plain,
         )?;
         // L_C runs on the first k chunks of the batch.
-        let k = match self.train.coord_batch {
+        let k = match self.train.coord.batch {
             0 => inp.b,
             x => x.min(inp.b),
         };
@@ -294,10 +294,11 @@ impl Learner {
         let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
         let online_next_action = self
             .train
+            .td
             .double_q
             .then(|| self.online_next_action(inp, un, online_plain, hc_end));
         // With advantage learning the target unroll also kept step 0: split off steps 0..C−1.
-        let (target_q_now, target_q_next) = if self.train.advantage_alpha > 0.0 {
+        let (target_q_now, target_q_next) = if self.train.td.advantage_alpha > 0.0 {
             (
                 Some(target_q_all.clone().narrow(1, 0, rows)),
                 target_q_all.narrow(1, b, rows),
@@ -309,7 +310,7 @@ impl Learner {
         // the online argmax there (a_star row t·B + j is step t+1's). // [R]
         let greedy = match (
             &online_next_action,
-            self.train.n_step_cut && self.train.n_step > 1,
+            self.train.td.n_step_cut && self.train.td.n_step > 1,
         ) {
             (Some(a_star), true) => Some(greedy_steps(
                 &host_ints(a_star.clone())?,
@@ -344,7 +345,7 @@ impl Learner {
             &boot,
             greedy.as_deref(),
             (c, b),
-            (self.train.gamma, self.train.n_step),
+            (self.train.td.gamma, self.train.td.n_step),
         );
         if let Some(q_now) = target_q_now {
             self.advantage_correction(inp, q_now, &mut y);
@@ -412,7 +413,7 @@ impl Learner {
             .forward(best.swap_dims(0, 1), s_now.clone())
             - self.target_mixer.forward(chosen.swap_dims(0, 1), s_now); // [R]
         let gap = model::to_vec(gap);
-        let alpha = self.train.advantage_alpha;
+        let alpha = self.train.td.advantage_alpha;
         for (y, g) in y.iter_mut().zip(&gap) {
             *y -= alpha * g;
         }
@@ -422,11 +423,11 @@ impl Learner {
     /// loss-carrying steps.
     pub(super) fn td_loss(&self, inp: &Inputs, q_tot: Tensor<1>, y: Tensor<1>) -> Tensor<1> {
         let td = q_tot - y;
-        let err = match self.train.loss {
+        let err = match self.train.td.loss {
             TdLoss::L1 => td.abs(),
             TdLoss::Mse => td.square(),
             TdLoss::Huber => {
-                let delta = self.train.huber_delta;
+                let delta = self.train.td.huber_delta;
                 let abs = td.abs();
                 let quad = abs.clone().clamp_max(delta);
                 quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
@@ -434,7 +435,7 @@ impl Learner {
         };
         (err * inp.step_mask.clone())
             .sum()
-            .mul_scalar(self.train.lambda_q / inp.mask_sum)
+            .mul_scalar(self.train.td.lambda_q / inp.mask_sum)
     }
 
     /// Statistics of the Q branch in one download: `[TD loss, mean Q_tot, mean y, ‖Q_self‖,
@@ -538,14 +539,18 @@ impl Learner {
     /// Step 5b: the hard target copy on its period, and the Polyak average of the acting
     /// weights θ̄ ← (1 − τ)θ̄ + τθ (the soft target update runs with the optimiser step).
     fn update_targets(&mut self) {
-        let hard = self.train.target_update == TargetUpdate::Hard;
-        if hard && self.updates.is_multiple_of(self.train.hard_target_every) {
+        let hard = self.train.target.update == TargetUpdate::Hard;
+        if hard && self.updates.is_multiple_of(self.train.target.hard_every) {
             self.target_q = self.online.q.valid();
             self.target_mixer = self.mixer.valid();
         }
         if let Some(ema) = self.ema.as_mut() {
             let mut avg = host_values(&*ema);
-            blend(&mut avg, &host_values(&self.online), self.train.ema_tau);
+            blend(
+                &mut avg,
+                &host_values(&self.online),
+                self.train.optim.ema_tau,
+            );
             *ema = with_values(ema.clone(), avg);
         }
     }
@@ -600,7 +605,7 @@ impl Learner {
         let p_listen_plain = p_listen.clone().without_autodiff();
         let pi = chosen.clone() * p_listen.clone()
             + (chosen.clone().neg() + 1.0) * (p_listen.neg() + 1.0);
-        let weight = match self.train.coord_loss {
+        let weight = match self.train.coord.loss {
             CoordLoss::Optout => pair_mask.clone(),
             // One alternative per receiver: its gain spread over its pairs (mean over k).
             CoordLoss::Inverse | CoordLoss::True => {
@@ -686,7 +691,7 @@ impl Learner {
         let (c, b) = (inp.c, inp.b);
         let coord = online_plain.coord.clone();
         let rest_inputs = match (&coord, &inp.hc0) {
-            (Some(_), Some(hc0)) if k < b && self.train.double_q => Some((
+            (Some(_), Some(hc0)) if k < b && self.train.td.double_q => Some((
                 chunk_rows(inp.own.clone(), c, b, k, b - k),
                 table_chunks(inp.table.clone(), c, b, k, b - k),
                 chunk_rows(present_now.clone(), c, b, k, b - k),
@@ -698,7 +703,7 @@ impl Learner {
         let (obs, h0, hc0) = (inp.obs.clone(), inp.h0.clone(), inp.hc0.clone());
         let (alive, present) = (inp.alive.clone(), inp.present.clone());
         let (send, rest) = std::sync::mpsc::sync_channel(1);
-        let advantage = self.train.advantage_alpha > 0.0;
+        let advantage = self.train.td.advantage_alpha > 0.0;
         let target = std::thread::spawn(move || {
             serial(move || {
                 let rest_end = match (&coord, rest_inputs) {
@@ -747,7 +752,7 @@ impl Learner {
         let [n, rows, a] = q.dims();
         let hd = h.dims()[2];
         let max_q = q.max_dim(2); // [n, R, 1]
-        let w_bar = if self.train.coord_weights {
+        let w_bar = if self.train.coord.weights {
             // w̄_i = mean over hm of |A1_target(s)| for agent i.
             self.target_mixer
                 .w_bar(states)
@@ -756,7 +761,7 @@ impl Learner {
         } else {
             max_q.ones_like()
         };
-        match self.train.coord_loss {
+        match self.train.coord.loss {
             CoordLoss::Optout => {
                 // Alternative k flips every receiver's decision about sender k (only row i of
                 // the mask matters for Q_i, so this is "(i, k) flipped" for every i at once).
@@ -775,7 +780,7 @@ impl Learner {
                 relu((alt_max - max_q) * w_bar)
             }
             CoordLoss::Inverse | CoordLoss::True => {
-                let alt = match self.train.coord_loss {
+                let alt = match self.train.coord.loss {
                     CoordLoss::Inverse => (chosen.neg() + 1.0) * present.clone(),
                     _ => present.clone(),
                 };

@@ -20,7 +20,7 @@ use burn::tensor::{Tensor, TensorData};
 
 use crate::config::{Optimizer, TrainConfig, WeightDecayMode};
 
-/// RMSprop's ε = 1e-8 as PyTorch (Adam's is `train.adam_eps`, by default the same).
+/// RMSprop's ε = 1e-8 as PyTorch (Adam's is `train.optim.adam_eps`, by default the same).
 const EPSILON: f32 = 1e-8;
 /// Adam's β₁, β₂ (PyTorch and burn defaults).
 const BETAS: (f32, f32) = (0.9, 0.999);
@@ -62,25 +62,25 @@ pub(crate) struct HostOptimizer {
 /// with L2 weight decay; `rms_prop`: the release's RMSprop, α 0.97, no momentum).
 pub(crate) fn q_optimizer(train: &TrainConfig) -> HostOptimizer {
     HostOptimizer {
-        rule: match train.optimizer {
+        rule: match train.optim.kind {
             Optimizer::Adam => Rule::Adam,
             Optimizer::RmsProp => Rule::RmsProp,
         },
-        weight_decay: train.weight_decay,
-        decoupled: train.weight_decay_mode == WeightDecayMode::Decoupled,
-        eps: train.adam_eps,
+        weight_decay: train.optim.weight_decay,
+        decoupled: train.optim.weight_decay_mode == WeightDecayMode::Decoupled,
+        eps: train.optim.adam_eps,
         slots: Vec::new(),
     }
 }
 
 /// The Coordinator's own Adam (thesis lr 8e-5; no weight decay, no clipping, as the release;
-/// ε = `train.adam_eps`).
+/// ε = `train.optim.adam_eps`).
 pub(crate) fn coord_optimizer(train: &TrainConfig) -> HostOptimizer {
     HostOptimizer {
         rule: Rule::Adam,
         weight_decay: 0.0,
         decoupled: false,
-        eps: train.adam_eps,
+        eps: train.optim.adam_eps,
         slots: Vec::new(),
     }
 }
@@ -430,6 +430,7 @@ fn host_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::OptimConfig;
     use crate::model::{Dense, default_device};
     use burn::optim::decay::WeightDecayConfig;
     use burn::optim::{AdamConfig, RmsPropConfig};
@@ -497,8 +498,11 @@ mod tests {
     #[test]
     fn adam_with_weight_decay_equals_burns() {
         let train = TrainConfig {
-            optimizer: Optimizer::Adam,
-            weight_decay: 1e-2,
+            optim: OptimConfig {
+                kind: Optimizer::Adam,
+                weight_decay: 1e-2,
+                ..TrainConfig::default().optim
+            },
             ..TrainConfig::default()
         };
         let burn_adam = AdamConfig::new()
@@ -515,8 +519,11 @@ mod tests {
     #[test]
     fn rmsprop_equals_burns() {
         let train = TrainConfig {
-            optimizer: Optimizer::RmsProp,
-            weight_decay: 1e-2,
+            optim: OptimConfig {
+                kind: Optimizer::RmsProp,
+                weight_decay: 1e-2,
+                ..TrainConfig::default().optim
+            },
             ..TrainConfig::default()
         };
         let burn_rms = RmsPropConfig::new()
@@ -562,9 +569,12 @@ mod tests {
     #[test]
     fn decoupled_decay_shrinks_the_weights_outside_the_moments() {
         let train = TrainConfig {
-            optimizer: Optimizer::Adam,
-            weight_decay: 0.1,
-            weight_decay_mode: WeightDecayMode::Decoupled,
+            optim: OptimConfig {
+                kind: Optimizer::Adam,
+                weight_decay: 0.1,
+                weight_decay_mode: WeightDecayMode::Decoupled,
+                ..TrainConfig::default().optim
+            },
             ..TrainConfig::default()
         };
         let mut opt = q_optimizer(&train);
@@ -574,7 +584,10 @@ mod tests {
         assert_eq!(p[0], vec![2.0 * 0.95, -4.0 * 0.95]);
         // Coupled (L2) decay with the same zero gradient takes a full Adam step of lr instead.
         let mut l2 = q_optimizer(&TrainConfig {
-            weight_decay_mode: WeightDecayMode::L2,
+            optim: OptimConfig {
+                weight_decay_mode: WeightDecayMode::L2,
+                ..train.optim
+            },
             ..train
         });
         let mut p = vec![vec![2.0f32, -4.0]];
@@ -589,8 +602,11 @@ mod tests {
     fn adams_epsilon_damps_noise_sized_gradients() {
         let step = |eps: f32| {
             let mut opt = q_optimizer(&TrainConfig {
-                weight_decay: 0.0,
-                adam_eps: eps,
+                optim: OptimConfig {
+                    weight_decay: 0.0,
+                    adam_eps: eps,
+                    ..TrainConfig::default().optim
+                },
                 ..TrainConfig::default()
             });
             let mut p = vec![vec![0.0f32]];
@@ -613,8 +629,11 @@ mod tests {
         // The scale enters the step: plain gradient descent through Adam's first step moves
         // every element by lr (|m̂/√v̂| = 1) whatever the scale, so check with RMSprop.
         let mut rms = q_optimizer(&TrainConfig {
-            optimizer: Optimizer::RmsProp,
-            weight_decay: 0.0,
+            optim: OptimConfig {
+                kind: Optimizer::RmsProp,
+                weight_decay: 0.0,
+                ..TrainConfig::default().optim
+            },
             ..TrainConfig::default()
         });
         let mut p = vec![vec![0.0f32, 0.0]];

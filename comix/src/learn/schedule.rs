@@ -91,11 +91,11 @@ impl Learner {
     pub(super) fn apply_steps(&mut self, grads: Grads) {
         let measure = self.updates.is_multiple_of(self.train.log_every.max(1));
         let lr_scale = self.lr_scale();
-        let lr_q = (self.train.lr_q * lr_scale) as f32;
-        let lr_c = (self.train.lr_coord * lr_scale * self.coord_lr_scale()) as f32;
-        let clip = self.train.grad_clip;
-        let tau = match self.train.target_update {
-            TargetUpdate::Soft => Some(self.train.target_tau),
+        let lr_q = (self.train.optim.lr * lr_scale) as f32;
+        let lr_c = (self.train.coord.lr * lr_scale * self.coord_lr_scale()) as f32;
+        let clip = self.train.optim.grad_clip;
+        let tau = match self.train.target.update {
+            TargetUpdate::Soft => Some(self.train.target.tau),
             TargetUpdate::Hard => None,
         };
         let q = grads.q;

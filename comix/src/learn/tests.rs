@@ -149,10 +149,10 @@ fn flagged_batch(cfg: &Config) -> Batch {
 fn td_targets_terminal_truncation_padding_and_burn_in() {
     for (loss, want_td) in [(TdLoss::L1, 1.9), (TdLoss::Mse, 4.85), (TdLoss::Huber, 1.4)] {
         let mut cfg = config(true, Combine::Additive);
-        cfg.train.gamma = 0.5;
-        cfg.train.loss = loss;
-        cfg.train.huber_delta = 1.0;
-        cfg.train.lambda_q = 1.0;
+        cfg.train.td.gamma = 0.5;
+        cfg.train.td.loss = loss;
+        cfg.train.td.huber_delta = 1.0;
+        cfg.train.td.lambda_q = 1.0;
         let batch = flagged_batch(&cfg);
         let mut learner = Learner::new(&cfg, &info(3));
         // Q'_tot ≡ 4 (bootstrap γ·4 = 2), Q_tot ≡ 1.
@@ -177,8 +177,8 @@ fn td_targets_terminal_truncation_padding_and_burn_in() {
     }
     // Without truncation bootstrapping (release; t/T observed) c1t0 is y = 3: mean 12.5 / 5.
     let mut cfg = config(true, Combine::Additive);
-    cfg.train.gamma = 0.5;
-    cfg.train.bootstrap_truncation = false;
+    cfg.train.td.gamma = 0.5;
+    cfg.train.td.bootstrap_truncation = false;
     let batch = flagged_batch(&cfg);
     let mut learner = Learner::new(&cfg, &info(3));
     let (online, target) = learner.mixers_mut();
@@ -192,8 +192,8 @@ fn td_targets_terminal_truncation_padding_and_burn_in() {
     );
     // Burn-in 1: only the second steps carry loss (c0t1 = 2, c2t1 = 2; c1t1 is padding).
     let mut cfg = config(false, Combine::Additive);
-    cfg.train.gamma = 0.5;
-    cfg.train.burn_in = 1;
+    cfg.train.td.gamma = 0.5;
+    cfg.train.replay.burn_in = 1;
     let batch = flagged_batch(&config(false, Combine::Additive));
     let mut learner = Learner::new(&cfg, &info(3));
     let (_, target) = learner.mixers_mut();
@@ -254,7 +254,7 @@ fn listen_probability(learner: &Learner, batch: &Batch) -> Vec<f32> {
 #[test]
 fn coordinator_loss_moves_a_planted_better_choice_up() {
     let mut cfg = config(true, Combine::Additive);
-    cfg.train.lr_coord = 1e-2;
+    cfg.train.coord.lr = 1e-2;
     let n = 2;
     let mut batch = acted_batch(&cfg, &info(n), 4, 2, 9);
     // Nobody listened when acting.
@@ -332,8 +332,8 @@ fn coord_loss_variants_and_no_comm_run() {
         (CoordLoss::Optout, Combine::Gated, true),
     ] {
         let mut cfg = config(true, combine);
-        cfg.train.coord_loss = coord_loss;
-        cfg.train.coord_weights = weights;
+        cfg.train.coord.loss = coord_loss;
+        cfg.train.coord.weights = weights;
         let batch = acted_batch(&cfg, &info(3), 3, 2, 1);
         let mut learner = Learner::new(&cfg, &info(3));
         let s = learner.update(&batch).unwrap();
@@ -388,9 +388,9 @@ fn state_round_trip_gives_an_identical_next_update_and_corruption_is_an_error() 
         (TargetUpdate::Hard, crate::config::Optimizer::RmsProp),
     ] {
         let mut cfg = config(true, Combine::Additive);
-        cfg.train.target_update = target_update;
-        cfg.train.hard_target_every = 2;
-        cfg.train.optimizer = optimizer;
+        cfg.train.target.update = target_update;
+        cfg.train.target.hard_every = 2;
+        cfg.train.optim.kind = optimizer;
         let inf = info(3);
         let batch = acted_batch(&cfg, &inf, 3, 2, 4);
         let mut a = Learner::new(&cfg, &inf);
@@ -436,8 +436,8 @@ fn state_round_trip_gives_an_identical_next_update_and_corruption_is_an_error() 
 #[test]
 fn loss_decreases_on_a_fixed_batch() {
     let mut cfg = config(true, Combine::Additive);
-    cfg.train.loss = TdLoss::Mse;
-    cfg.train.lr_q = 1e-3;
+    cfg.train.td.loss = TdLoss::Mse;
+    cfg.train.optim.lr = 1e-3;
     let inf = info(3);
     let batch = acted_batch(&cfg, &inf, 8, 2, 6);
     let mut learner = Learner::new(&cfg, &inf);
@@ -454,8 +454,8 @@ fn loss_decreases_on_a_fixed_batch() {
 fn learning_rate_decays_linearly_over_the_planned_updates() {
     let mut cfg = config(false, Combine::Additive);
     cfg.train.env_steps = 200;
-    cfg.train.replay_ratio = 0.02; // 4 planned updates
-    cfg.train.lr_final_frac = 0.25;
+    cfg.train.replay.ratio = 0.02; // 4 planned updates
+    cfg.train.optim.lr_final_frac = 0.25;
     let inf = info(2);
     let batch = acted_batch(&cfg, &inf, 2, 2, 3);
     let mut learner = Learner::new(&cfg, &inf);
@@ -469,7 +469,7 @@ fn learning_rate_decays_linearly_over_the_planned_updates() {
         assert!((got - want).abs() < 1e-12, "{scales:?}");
     }
     // A late start holds the rates until that fraction of the planned updates.
-    cfg.train.lr_decay_start = 0.5; // flat for 2 updates, then 0.25 at the 4th
+    cfg.train.optim.lr_decay_start = 0.5; // flat for 2 updates, then 0.25 at the 4th
     let mut late = Learner::new(&cfg, &inf);
     let mut scales = vec![late.lr_scale()];
     for _ in 0..5 {
@@ -490,10 +490,10 @@ fn learning_rate_decays_linearly_over_the_planned_updates() {
 fn the_coordinators_rate_alone_falls_to_its_final_fraction_and_stays() {
     let mut cfg = config(true, Combine::Additive);
     cfg.train.env_steps = 400;
-    cfg.train.replay_ratio = 0.02; // 8 planned updates
-    cfg.train.coord_lr_decay_start = 0.25; // flat for 2 updates
-    cfg.train.coord_lr_decay_end = 0.75; // 0 from the 6th on
-    cfg.train.coord_lr_final_frac = 0.0;
+    cfg.train.replay.ratio = 0.02; // 8 planned updates
+    cfg.train.coord.lr_decay_start = 0.25; // flat for 2 updates
+    cfg.train.coord.lr_decay_end = 0.75; // 0 from the 6th on
+    cfg.train.coord.lr_final_frac = 0.0;
     let inf = info(2);
     let batch = acted_batch(&cfg, &inf, 2, 2, 3);
     let mut learner = Learner::new(&cfg, &inf);
@@ -570,14 +570,14 @@ fn coord_values(learner: &Learner) -> Vec<f32> {
 #[test]
 fn coordinator_loss_on_a_sub_batch_is_the_loss_of_those_chunks() {
     let mut cfg = config(true, Combine::Additive);
-    cfg.train.lr_coord = 1e-2;
+    cfg.train.coord.lr = 1e-2;
     let inf = info(3);
     let batch = acted_batch(&cfg, &inf, 6, 3, 21);
     let head = first_chunks(&batch, 2);
 
     // k = 2 of 6 chunks vs. a batch of just those 2 chunks with the loss over all of them.
     let mut sub = cfg.clone();
-    sub.train.coord_batch = 2;
+    sub.train.coord.batch = 2;
     let mut on_sub = Learner::new(&sub, &inf);
     let mut on_head = Learner::new(&cfg, &inf);
     let mut on_all = Learner::new(&cfg, &inf);
@@ -700,13 +700,13 @@ fn a_step_is_greedy_when_every_alive_agent_took_the_argmax() {
 #[test]
 fn the_n_step_cut_changes_the_update_only_when_data_is_not_greedy() {
     let mut cfg = config(true, Combine::Additive);
-    (cfg.train.chunk_len, cfg.train.n_step) = (4, 3);
+    (cfg.train.replay.chunk_len, cfg.train.td.n_step) = (4, 3);
     let inf = info(3);
     // Acted greedily by the learner's own initial weights with the stored masks: every step is
     // the online argmax, so the cut changes nothing.
     let greedy = acted_batch(&cfg, &inf, 3, 4, 6);
     let mut cut_cfg = cfg.clone();
-    cut_cfg.train.n_step_cut = true;
+    cut_cfg.train.td.n_step_cut = true;
     assert!(cut_cfg.validate().is_empty(), "{:?}", cut_cfg.validate());
     let loss = |c: &Config, batch: &Batch| {
         let s = Learner::new(c, &inf).update(batch).unwrap();
@@ -727,12 +727,12 @@ fn the_n_step_cut_changes_the_update_only_when_data_is_not_greedy() {
         "the cut shortened the sums that crossed an exploratory step"
     );
     let mut no_double = cut_cfg.clone();
-    no_double.train.double_q = false;
+    no_double.train.td.double_q = false;
     assert!(
         no_double
             .validate()
             .iter()
-            .any(|p| p.contains("train.n_step_cut")),
+            .any(|p| p.contains("train.td.n_step_cut")),
         "the cut needs double Q"
     );
 }
@@ -824,7 +824,7 @@ fn module_norms_cover_every_module_and_steps_are_measured_on_log_updates() {
 #[test]
 fn the_polyak_average_is_what_acts_and_what_resumes() {
     let mut cfg = config(true, Combine::Additive);
-    cfg.train.ema_tau = 0.25;
+    cfg.train.optim.ema_tau = 0.25;
     let batch = acted_batch(&cfg, &info(3), 4, 2, 21);
     let mut learner = Learner::new(&cfg, &info(3));
     let before = crate::learn::optim::host_values(&learner.online_net()).concat();
@@ -866,7 +866,7 @@ fn advantage_learning_lowers_the_targets_of_non_greedy_actions_only() {
     let batch = acted_batch(&cfg, &info(3), 4, 2, 31);
     let plain = Learner::new(&cfg, &info(3)).update(&batch).unwrap();
     let mut al_cfg = cfg.clone();
-    al_cfg.train.advantage_alpha = 0.5;
+    al_cfg.train.td.advantage_alpha = 0.5;
     let al = Learner::new(&al_cfg, &info(3)).update(&batch).unwrap();
     // The same weights and data: the online side is unchanged, the target only falls.
     assert_eq!(al.q_tot_mean, plain.q_tot_mean);

@@ -273,7 +273,7 @@ pub struct Composition {
 }
 
 impl Replay {
-    /// An empty replay that holds at most `capacity_steps` env steps (`train.buffer_capacity`),
+    /// An empty replay that holds at most `capacity_steps` env steps (`train.replay.capacity`),
     /// evicting the oldest chunks beyond it.
     pub fn new(capacity_steps: usize) -> Self {
         Self {

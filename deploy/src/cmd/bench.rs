@@ -103,12 +103,12 @@ fn bench_train(
     n_updates: usize,
     n_steps: usize,
 ) -> anyhow::Result<()> {
-    let t = &config.train;
+    let t = &config.train.replay;
     let info = config.env.info();
     let mut learner = Learner::new(config, &info);
     let mut policy = Policy::from_bytes(&config.agent, &info, &learner.policy_bytes()?)?;
     let mut runner = Runner::for_training(config, &policy, config.seed);
-    let mut replay = Replay::new(t.buffer_capacity);
+    let mut replay = Replay::new(t.capacity);
     let how = ActionSelection::EpsilonGreedy(0.3);
     let e = runner.n_envs();
 
@@ -154,7 +154,7 @@ fn bench_train(
 
     // Implied: per env step, acting / E plus ratio × (update + in-process weight hand-off), as
     // if nothing overlapped.
-    let per_env_step = act_s / e as f64 + t.replay_ratio * (upd_s + sync_s);
+    let per_env_step = act_s / e as f64 + t.ratio * (upd_s + sync_s);
 
     // Measured: the loop of the trainer (act while the updates owed so far run, store,
     // sync; see `learner::local::train`), no eval.
@@ -171,7 +171,7 @@ fn bench_train(
 
     println!(
         "{}: {} agents, E = {e}, batch {} × chunk {}, replay ratio {}",
-        config.name, info.n_agents, t.batch_size, t.chunk_len, t.replay_ratio
+        config.name, info.n_agents, t.batch_size, t.chunk_len, t.ratio
     );
     println!(
         "  acting        {:>9.1} µs per vectorised step ({:.1} µs per env step)",
@@ -214,7 +214,7 @@ fn measured_loop(
     rng: &mut Xoshiro256PlusPlus,
     runner_steps: usize,
 ) -> anyhow::Result<(f64, usize)> {
-    let t = &config.train;
+    let t = &config.train.replay;
     let how = ActionSelection::EpsilonGreedy(0.3);
     let e = runner.n_envs();
     let mut credit = 0.0;
@@ -227,7 +227,7 @@ fn measured_loop(
         let (mut c, mut k) = (credit - f64::floor(credit), 0);
         while k < loop_steps - done {
             k += 1;
-            c += e as f64 * t.replay_ratio;
+            c += e as f64 * t.ratio;
             if c >= 1.0 {
                 break;
             }
@@ -261,7 +261,7 @@ fn measured_loop(
             for (_, c) in report.chunks {
                 replay.push(c);
             }
-            credit += e as f64 * t.replay_ratio;
+            credit += e as f64 * t.ratio;
         }
         done += k;
     }

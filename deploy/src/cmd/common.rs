@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use comix::config::Config;
-use learner::eval::EvalSummary;
+use comix::play::PlaySummary;
 
 /// A flag raised by the first Ctrl-C (finish the step, checkpoint, stop); a second exits.
 pub(crate) fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
@@ -25,7 +25,7 @@ pub(crate) fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
 }
 
 /// Print an evaluation's summary for the terminal.
-pub(crate) fn print_eval(cfg: &Config, ev: &EvalSummary) {
+pub(crate) fn print_eval(cfg: &Config, ev: &PlaySummary) {
     let how = if cfg.eval.epsilon > 0.0 {
         format!("ε-greedy (ε = {})", cfg.eval.epsilon)
     } else {

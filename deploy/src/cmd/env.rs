@@ -2,7 +2,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 
 use anyhow::Context;
-use comix::env::{RolloutOptions, RolloutSummary, rollout_random};
+use comix::play::{PlaySummary, RolloutOptions, rollout_random};
 
 use crate::cli::{EnvCommand, RolloutPolicy};
 
@@ -65,7 +65,7 @@ pub(crate) fn run(cmd: EnvCommand) -> anyhow::Result<()> {
     }
 }
 
-fn print_summary(name: &str, s: &RolloutSummary) {
+fn print_summary(name: &str, s: &PlaySummary) {
     println!("{name}: {} episodes, random policy", s.episodes);
     println!(
         "  team return   {:.3} ± {:.3}",

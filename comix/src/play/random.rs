@@ -1,12 +1,13 @@
-//! A uniform-random policy run: the random floor of docs/design.md "Evaluation and the random floor", and a trace/frame dump for
-//! replaying and debugging an environment.
+//! The uniform-random policy: the random floor of docs/design.md "Evaluation and the random
+//! floor", and a trace/frame dump for replaying and debugging an environment.
 
 use std::io::Write;
 
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use super::{EnvConfig, MultiAgentEnv, N_ACTIONS, make_env, slot_seed};
+use super::{Chooser, Listening, Outputs, PlaySummary, play};
+use crate::env::{EnvConfig, N_ACTIONS, make_env, slot_seed};
 
 /// What to run.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -17,35 +18,33 @@ pub struct RolloutOptions {
     pub seed: u64,
 }
 
-/// Statistics over the episodes of a rollout.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RolloutSummary {
-    /// Episodes played.
-    pub episodes: usize,
-    /// Mean team return (sum over agents of their episode returns).
-    pub mean_team_return: f64,
-    /// Population standard deviation of the team return.
-    pub std_team_return: f64,
-    /// Switch: fraction of episodes with every agent home.
-    pub success_rate: Option<f64>,
-    /// Predator-Prey: mean prey captured per episode.
-    pub mean_captures: Option<f64>,
-    /// Mean episode length in steps.
-    pub mean_length: f64,
+/// Actions uniform over the 5, drawn for every agent every step (done agents' draws are passed
+/// and ignored), from a Xoshiro256++ of their own.
+pub struct UniformRandom {
+    rng: Xoshiro256PlusPlus,
 }
 
-/// Derives the action RNG's seed from the rollout seed, apart from the env's own stream.
-fn action_seed(seed: u64) -> u64 {
-    slot_seed(seed ^ 0xA5A5_5A5A_C3C3_3C3C, 0)
+impl UniformRandom {
+    /// Draws seeded from the rollout seed, apart from the env's own stream.
+    pub fn new(seed: u64) -> Self {
+        Self {
+            rng: Xoshiro256PlusPlus::seed_from_u64(slot_seed(seed ^ 0xA5A5_5A5A_C3C3_3C3C, 0)),
+        }
+    }
 }
 
-/// Plays `opts.episodes` episodes of `cfg` with actions uniform over the 5 actions.
-///
-/// The env is `make_env(cfg, opts.seed)`; the first episode starts with `reset(Some(opts.seed))`,
-/// later ones with `reset(None)`. Actions come from a separate Xoshiro256++ seeded from
-/// `opts.seed`, drawn for every agent every step (done agents' draws are passed and ignored).
-/// `trace` gets one JSON line per reset and per step; `render` gets a header line
-/// (`episode e t=… actions=[…] rewards=[…]`) and a text frame per reset and per step.
+impl Chooser for UniformRandom {
+    fn choose(&mut self, _obs: &[f32], _done: &[bool], actions: &mut [usize]) -> Listening {
+        for a in actions.iter_mut() {
+            *a = self.rng.random_range(0..N_ACTIONS as u32) as usize;
+        }
+        Listening::default()
+    }
+}
+
+/// Plays `opts.episodes` episodes of `cfg` with [`UniformRandom`] actions: the env is
+/// `make_env(cfg, opts.seed)` and [`play`] runs it; `trace` gets one JSON line per reset and
+/// per step, `render` a header line and a text frame per reset and per step.
 ///
 /// # Errors
 /// Whatever writing to `trace` or `render` returns.
@@ -55,83 +54,30 @@ fn action_seed(seed: u64) -> u64 {
 pub fn rollout_random(
     cfg: &EnvConfig,
     opts: &RolloutOptions,
-    mut trace: Option<&mut dyn Write>,
-    mut render: Option<&mut dyn Write>,
-) -> std::io::Result<RolloutSummary> {
+    trace: Option<&mut dyn Write>,
+    render: Option<&mut dyn Write>,
+) -> std::io::Result<PlaySummary> {
     let mut env = make_env(cfg, opts.seed);
-    let n = env.info().n_agents;
-    let mut rng = Xoshiro256PlusPlus::seed_from_u64(action_seed(opts.seed));
-    let mut actions = vec![0usize; n];
-    let mut rewards = vec![0f32; n];
-    let (mut team, mut lengths, mut successes, mut captures) = (Vec::new(), 0.0, 0usize, 0.0);
-    let mut any_success = false;
-    let mut any_captures = false;
-
-    for ep in 0..opts.episodes {
-        env.reset(if ep == 0 { Some(opts.seed) } else { None });
-        let episode = ep as u64;
-        if let Some(w) = trace.as_deref_mut() {
-            writeln!(w, "{}", env.trace_reset(episode))?;
-        }
-        if let Some(w) = render.as_deref_mut() {
-            writeln!(w, "episode {episode} t=0 reset")?;
-            w.write_all(env.render().as_bytes())?;
-        }
-        loop {
-            for a in &mut actions {
-                *a = rng.random_range(0..N_ACTIONS as u32) as usize;
-            }
-            let out = env.step(&actions);
-            let over = out.episode_over();
-            rewards.copy_from_slice(out.rewards);
-            if let Some(w) = render.as_deref_mut() {
-                writeln!(
-                    w,
-                    "episode {episode} t={} actions={actions:?} rewards={:?}",
-                    env.t(),
-                    rewards
-                )?;
-                w.write_all(env.render().as_bytes())?;
-            }
-            if let Some(w) = trace.as_deref_mut() {
-                writeln!(w, "{}", env.trace_step(episode, &actions))?;
-            }
-            if over {
-                break;
-            }
-        }
-        let s = env.episode_summary();
-        team.push(f64::from(s.team_return));
-        lengths += s.length as f64;
-        if let Some(ok) = s.success {
-            any_success = true;
-            successes += usize::from(ok);
-        }
-        if let Some(c) = s.captures {
-            any_captures = true;
-            captures += f64::from(c);
-        }
-    }
-
-    let k = opts.episodes.max(1) as f64;
-    let mean = team.iter().sum::<f64>() / k;
-    let var = team.iter().map(|r| (r - mean) * (r - mean)).sum::<f64>() / k;
-    Ok(RolloutSummary {
-        episodes: opts.episodes,
-        mean_team_return: mean,
-        std_team_return: var.sqrt(),
-        success_rate: any_success.then(|| successes as f64 / k),
-        mean_captures: any_captures.then(|| captures / k),
-        mean_length: lengths / k,
-    })
+    let mut chooser = UniformRandom::new(opts.seed);
+    play(
+        &mut env,
+        &mut chooser,
+        opts.episodes,
+        opts.seed,
+        Outputs {
+            // The two writers' lifetimes differ; shorten both to this call's.
+            trace: trace.map(|w| w as &mut dyn Write),
+            render: render.map(|w| w as &mut dyn Write),
+        },
+    )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::env::{PredatorPreyConfig, SwitchConfig, SwitchStarts};
+    use crate::env::{MultiAgentEnv, PredatorPreyConfig, SwitchConfig, SwitchStarts};
 
-    fn traced(cfg: &EnvConfig, episodes: usize, seed: u64) -> (RolloutSummary, String) {
+    fn traced(cfg: &EnvConfig, episodes: usize, seed: u64) -> (PlaySummary, String) {
         let mut buf = Vec::new();
         let s = rollout_random(
             cfg,
