@@ -499,9 +499,9 @@ impl<'a> ActorNode<'a> {
             self.agents.len(),
             self.policy.msg_dim(),
         );
-        // burn's kernels inline on this thread (see `comix::model::serial`): the actors share
+        // burn's kernels inline on this thread (see `comix::fast::serial`): the actors share
         // the cores with each other and the learner.
-        let own = comix::model::serial(|| self.runner.begin_step(&self.policy));
+        let own = comix::fast::serial(|| self.runner.begin_step(&self.policy));
         let alive = self.runner.alive_before().to_vec();
         for agent in &mut self.agents {
             // An agent done in every env publishes nothing, and nobody waits for it.
@@ -531,7 +531,7 @@ impl<'a> ActorNode<'a> {
             self.cfg.train.env_steps,
         );
         let sampling = self.cfg.agent.coord_sampling;
-        let report = comix::model::serial(|| {
+        let report = comix::fast::serial(|| {
             self.runner.finish_step(
                 &self.policy,
                 &own,

@@ -9,6 +9,7 @@
 //! * [`model`] — the CoMix agent network (stacked per-agent weights) and the QMIX mixer, with
 //!   the acting [`model::Policy`];
 //! * [`learn`] — the learner: TD loss, Coordinator loss, optimisers, targets;
+//! * [`fast`] — the speed layer: vectorised loops, the fused GRU gates, serial kernels;
 //! * [`replay`], [`explore`], [`runner`] — sequence replay, exploration, the acting loop;
 //! * [`play`] — whole episodes of one env: greedy evaluation and the uniform-random floor.
 //!
@@ -19,13 +20,11 @@
 
 #![warn(missing_docs)]
 
-#[macro_use]
-mod simd;
-
 pub mod config;
 pub mod env;
 mod error;
 pub mod explore;
+pub mod fast;
 pub mod learn;
 pub mod model;
 pub mod play;

@@ -53,7 +53,7 @@ pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<Tra
         let acting = core.policy.clone();
         let (reports, updated) = std::thread::scope(|s| {
             let steps = s.spawn(|| {
-                comix::model::serial(|| {
+                comix::fast::serial(|| {
                     let mut reports = Vec::with_capacity(k as usize);
                     for i in 0..k {
                         if i > 0 && stop.load(Ordering::Relaxed) {

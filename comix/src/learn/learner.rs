@@ -17,9 +17,10 @@ use super::optim::{
 use crate::Error;
 use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
 use crate::env::EnvInfo;
+use crate::fast::serial;
 use crate::model::{
     self, CoMixNet, Coordinator, Mixer, NetDims, QNet, default_device, mean_intent,
-    mean_intent_alternatives, plans, serial,
+    mean_intent_alternatives, plans,
 };
 use crate::replay::Batch;
 

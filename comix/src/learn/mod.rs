@@ -20,7 +20,7 @@
 //! Three threads share an update: the Q branch (1, 3, L_C's gains, the TD part of 4) on the
 //! caller's, the Coordinator's branch (2, L_C and its backward; a separate graph, it shares no
 //! parameter with the Q branch) on a scoped thread, and the no-gradient passes of 3 on a third;
-//! each runs burn's kernels inline ([`crate::model::serial`]). The order of every computation is
+//! each runs burn's kernels inline ([`crate::fast::serial`]). The order of every computation is
 //! fixed, so an update is deterministic.
 //!
 //! [`Learner::state_bytes`] / [`Learner::load_state`] hold everything for an exact resume.

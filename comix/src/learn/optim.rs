@@ -19,6 +19,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
 
 use crate::config::{Optimizer, TrainConfig, WeightDecayMode};
+use crate::fast::{AdamConsts, RmsConsts, adam_step, blend_into, rms_step, sum_squares};
 
 /// RMSprop's ε = 1e-8 as PyTorch (Adam's is `train.optim.adam_eps`, by default the same).
 const EPSILON: f32 = 1e-8;
@@ -240,89 +241,6 @@ impl Reader<'_> {
             .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")))
             .collect())
     }
-}
-
-/// Per-step constants of [`adam_step`].
-#[derive(Clone, Copy)]
-struct AdamConsts {
-    lr: f32,
-    scale: f32,
-    wd: f32,
-    /// Decoupled decay λ (0 = none; exact: θ − 0 = θ).
-    dwd: f32,
-    b1: f32,
-    b2: f32,
-    /// √(1 − β₂ᵗ) / (1 − β₁ᵗ)
-    factor: f32,
-    /// ε √(1 − β₂ᵗ)
-    eps: f32,
-}
-
-multiversion! {
-/// Adam on one parameter (burn 0.22's order of operations): g ← s·g + λθ;
-/// m ← β₁m + (1 − β₁)g; v ← β₂v + (1 − β₂)g²; θ ← θ − lr · (f·m) / (√v + ε'); with
-/// decoupled decay first θ ← θ − lr·λ'·θ (AdamW).
-adam_step(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: AdamConsts) -> () {
-    let (c1, c2) = (1.0 - k.b1, 1.0 - k.b2);
-    let shrink = k.lr * k.dwd;
-    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-        let g = *p * k.wd + g * k.scale;
-        *p -= *p * shrink;
-        *m = *m * k.b1 + g * c1;
-        *v = *v * k.b2 + g * g * c2;
-        *p -= (*m * k.factor) / (v.sqrt() + k.eps) * k.lr;
-    }
-}
-}
-
-/// Per-step constants of [`rms_step`].
-#[derive(Clone, Copy)]
-struct RmsConsts {
-    lr: f32,
-    scale: f32,
-    wd: f32,
-    dwd: f32,
-    alpha: f32,
-    eps: f32,
-}
-
-multiversion! {
-/// RMSprop without momentum: g ← s·g + λθ; v ← αv + (1 − α)g²; θ ← θ − lr · g / (√v + ε).
-rms_step(p: &mut [f32], g: &[f32], v: &mut [f32], k: RmsConsts) -> () {
-    let c = 1.0 - k.alpha;
-    let shrink = k.lr * k.dwd;
-    for ((p, &g), v) in p.iter_mut().zip(g).zip(v.iter_mut()) {
-        let g = *p * k.wd + g * k.scale;
-        *p -= *p * shrink;
-        *v = *v * k.alpha + g * g * c;
-        *p -= g / (v.sqrt() + k.eps) * k.lr;
-    }
-}
-}
-
-multiversion! {
-/// θ' ← (1 − τ)θ' + τθ, elementwise.
-blend_into(target: &mut [f32], online: &[f32], tau: f32) -> () {
-    let keep = 1.0 - tau;
-    for (t, &o) in target.iter_mut().zip(online) {
-        *t = *t * keep + o * tau;
-    }
-}
-}
-
-multiversion! {
-/// Σ x² in f64 (eight partial sums, so it vectorises).
-sum_squares(x: &[f32]) -> f64 {
-    let mut acc = [0.0f64; 8];
-    let chunks = x.chunks_exact(8);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += f64::from(v) * f64::from(v);
-        }
-    }
-    acc.iter().sum::<f64>() + rest.iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>()
-}
 }
 
 /// Soft target update θ' ← τθ + (1 − τ)θ' over parameters in the same traversal order.

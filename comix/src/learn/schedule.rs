@@ -14,8 +14,8 @@ use super::learner::{Grads, Learner, side_failed, step_module};
 use super::optim::clip_scale;
 use crate::Error;
 use crate::config::TargetUpdate;
+use crate::fast::serial;
 use crate::learn::batch::Inputs;
-use crate::model::serial;
 
 impl Learner {
     /// Steps 1–4 of an update on `inp` (L_C on chunks `0..k`): both branches' gradients and

@@ -160,7 +160,7 @@ pub fn fast_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 pub(crate) fn gru_update(gi: Tensor<3>, hh: &StackedLinear, h: Tensor<3>, hd: usize) -> Tensor<3> {
     debug_assert_eq!(h.dims()[2], hd);
     let gh = hh.forward(h.clone()); // [s, rows, 3H]
-    super::fused::gru_gates(gi, gh, h)
+    crate::fast::gru_gates(gi, gh, h)
 }
 
 /// The same gates composed from burn ops (the reference the fused kernel is tested against).

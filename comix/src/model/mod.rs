@@ -13,7 +13,7 @@
 //!   `w̄_i(s)` for the Coordinator loss.
 //!
 //! Every GRU step's gate arithmetic is one fused backend operation with a hand-written backward
-//! (`fused.rs`); the matmuls around it are burn's.
+//! ([`crate::fast`]); the matmuls around it are burn's.
 //!
 //! Shapes are agent-major inside (`[n, rows, …]`) and row-major at the API (`[E, n, …]`).
 //! Initial weights come from our own seeded RNG (`init.rs`, docs/design.md "The agent network" initialisers),
@@ -21,9 +21,8 @@
 //! bytes ([`Policy::to_bytes`]).
 
 mod codec;
-mod fused;
 pub(crate) mod init;
-mod layers;
+pub(crate) mod layers;
 mod mixer;
 mod net;
 mod policy;
@@ -60,22 +59,4 @@ pub fn default_device() -> Device {
     {
         Device::default()
     }
-}
-
-thread_local! {
-    static SERIAL: rayon::ThreadPool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .thread_name(|_| "comix-serial".into())
-        .build()
-        .expect("a one-thread rayon pool");
-}
-
-/// Run `f` with burn's rayon-parallel kernels serial: on a one-worker rayon pool of the calling
-/// thread, so a matmul that burn-flex would split across the global pool runs inline instead.
-///
-/// The learner's update already runs three threads of its own and acting a fourth, on two
-/// cores here; burn's splitting of each small matmul on top only added hand-offs between
-/// threads and spinning workers (≈ 10–20 % of samples in the scheduler).
-pub fn serial<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    SERIAL.with(|pool| pool.install(f))
 }

@@ -115,7 +115,7 @@ fn bench_train(
     // Acting: fill the replay with at least one batch worth of chunks while timing (kernels
     // serial, as the trainer acts).
     let start = Instant::now();
-    comix::model::serial(|| {
+    comix::fast::serial(|| {
         for _ in 0..n_steps {
             for (_, c) in runner
                 .step(&policy, how, config.agent.coord_sampling)
@@ -235,7 +235,7 @@ fn measured_loop(
         let acting = policy.clone();
         let (reports, updated) = std::thread::scope(|s| {
             let steps = s.spawn(|| {
-                comix::model::serial(|| {
+                comix::fast::serial(|| {
                     (0..k)
                         .map(|_| runner.step(&acting, how, CoordSampling::Gumbel))
                         .collect::<Vec<_>>()

@@ -5,9 +5,9 @@
 /// Run `$body` compiled for the widest vector unit this CPU has (AVX-512, AVX2 + FMA, or the
 /// baseline): the gate loops are plain scalar code that the compiler vectorises.
 macro_rules! multiversion {
-    ($(#[$doc:meta])* $name:ident($($arg:ident: $ty:ty),*) -> $ret:ty $body:block) => {
+    ($(#[$doc:meta])* $vis:vis $name:ident($($arg:ident: $ty:ty),*) -> $ret:ty $body:block) => {
         $(#[$doc])*
-        fn $name($($arg: $ty),*) -> $ret {
+        $vis fn $name($($arg: $ty),*) -> $ret {
             #[inline(always)]
             fn body($($arg: $ty),*) -> $ret $body
             #[cfg(target_arch = "x86_64")]
