@@ -49,13 +49,13 @@ fn exp(x: f32) -> f32 {
     e_r * two_n
 }
 
-/// σ(x) = 1 / (1 + e^−x), x clamped to ±80 (see [`super::layers::fast_sigmoid`]).
+/// σ(x) = 1 / (1 + e^−x), x clamped to ±80 (see [`crate::model::fast_sigmoid`]).
 #[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + exp(-x.clamp(-80.0, 80.0)))
 }
 
-/// tanh(x) = 2σ(2x) − 1, x clamped to ±40 (see [`super::layers::fast_tanh`]).
+/// tanh(x) = 2σ(2x) − 1, x clamped to ±40 (see [`crate::model::fast_tanh`]).
 #[inline(always)]
 fn tanh(x: f32) -> f32 {
     2.0 / (1.0 + exp(-2.0 * x.clamp(-40.0, 40.0))) - 1.0

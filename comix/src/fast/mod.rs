@@ -4,7 +4,7 @@
 //! * `simd.rs` — `multiversion!`: a hot loop compiled for AVX-512, AVX2 + FMA and the baseline,
 //!   the widest picked at run time;
 //! * `fused.rs` — a GRU step's gate arithmetic as one burn backend operation with a
-//!   hand-written backward ([`gru_gates`]);
+//!   hand-written backward (`gru_gates`);
 //! * `kernels.rs` — the optimisers' and the soft target update's per-parameter loops;
 //! * [`serial`] — burn's kernels on a one-thread pool, for threads that share the two cores.
 //!
