@@ -560,11 +560,34 @@ impl Config {
         })?;
         let (mut notes, mut problems) = (Vec::new(), Vec::new());
         move_old_train_keys(&mut table, &mut notes, &mut problems);
+        // Unknown keys of the file, all at once, before the overrides add their own.
+        let known = known_keys(&table);
+        unknown_keys(&table, &known, &known, "", &mut |key, hint| {
+            problems.push(format!("{key}: unknown key{hint}"));
+        });
+        let mut set_problems = Vec::new();
         for ov in overrides {
             if let Err(p) = apply_override(&mut table, ov, &mut notes) {
-                problems.push(p);
+                set_problems.push(p);
             }
         }
+        let known = known_keys(&table);
+        for ov in overrides {
+            let key = ov.split_once('=').map_or(ov.as_str(), |(k, _)| k.trim());
+            let key = key
+                .strip_prefix("train.")
+                .and_then(moved)
+                .map_or(key.to_string(), |new| format!("train.{new}"));
+            if let Some(hint) = unknown_key(&known, &key) {
+                set_problems.push(format!("--set {key}: unknown key{hint}"));
+            }
+        }
+        if !set_problems.is_empty() && problems.is_empty() {
+            return Err(Error::Overrides {
+                problems: set_problems,
+            });
+        }
+        problems.extend(set_problems);
         if !problems.is_empty() {
             return Err(invalid(problems));
         }
@@ -700,6 +723,98 @@ fn move_old_train_keys(
             Err(e) => problems.push(format!("train.{old}: {e}")),
         }
     }
+}
+
+/// Every key a config can have: the defaults as a table, with the env section of the table's
+/// `env.kind` and the keys that are not written when unset.
+fn known_keys(table: &toml::Table) -> toml::Table {
+    let kind = table
+        .get("env")
+        .and_then(|e| e.get("kind"))
+        .and_then(toml::Value::as_str);
+    let mut cfg = Config::default();
+    if kind == Some("predator_prey") {
+        cfg.env = EnvConfig::PredatorPrey(Default::default());
+    }
+    let mut known = toml::Table::try_from(&cfg).unwrap_or_default();
+    if let (Some(env), EnvConfig::Switch(_)) = (
+        known.get_mut("env").and_then(toml::Value::as_table_mut),
+        &cfg.env,
+    ) {
+        env.insert("start_seed".into(), toml::Value::Integer(0));
+    }
+    known
+}
+
+/// Call `report(key, hint)` for every key of `table` that `known` lacks (`hint`: a "did you
+/// mean" suffix, or empty).
+fn unknown_keys(
+    table: &toml::Table,
+    known: &toml::Table,
+    root: &toml::Table,
+    prefix: &str,
+    report: &mut dyn FnMut(String, String),
+) {
+    for (k, v) in table {
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match (known.get(k), v) {
+            (None, _) => report(path.clone(), suggestion(&all_paths(root, ""), &path)),
+            (Some(toml::Value::Table(kt)), toml::Value::Table(vt)) => {
+                unknown_keys(vt, kt, root, &path, report);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The hint for dotted `key` if `known` lacks it (`None`: the key exists).
+fn unknown_key(known: &toml::Table, key: &str) -> Option<String> {
+    let mut cur = known;
+    let parts: Vec<&str> = key.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        match cur.get(*part) {
+            Some(toml::Value::Table(t)) if i + 1 < parts.len() => cur = t,
+            Some(_) if i + 1 == parts.len() => return None,
+            _ => return Some(suggestion(&all_paths(known, ""), key)),
+        }
+    }
+    None
+}
+
+/// Every dotted leaf path of `table`.
+fn all_paths(table: &toml::Table, prefix: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for (k, v) in table {
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v {
+            toml::Value::Table(t) => out.extend(all_paths(t, &path)),
+            _ => out.push(path),
+        }
+    }
+    out
+}
+
+/// `" (did you mean X?)"` for the known path closest to `key` (Jaro-Winkler on the whole path
+/// or on its last part), or empty when none is close.
+fn suggestion(paths: &[String], key: &str) -> String {
+    let last = |p: &str| p.rsplit('.').next().unwrap_or(p).to_string();
+    let score = |p: &String| {
+        strsim::jaro_winkler(key, p).max(strsim::jaro_winkler(&last(key), &last(p)) - 0.02)
+    };
+    paths
+        .iter()
+        .map(|p| (score(p), p))
+        .filter(|(s, _)| *s >= 0.85)
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .map_or(String::new(), |(_, p)| format!(" (did you mean {p}?)"))
 }
 
 /// Set the dotted `path` below `table` to `value`, creating tables on the way; whether a value

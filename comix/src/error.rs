@@ -7,7 +7,7 @@ use std::path::PathBuf;
 pub enum Error {
     // Config files (load, parse, validate).
     /// A config file that cannot be read.
-    #[error("cannot read config {path}: {source}")]
+    #[error("cannot read config {path}")]
     Read {
         /// The config file.
         path: PathBuf,
@@ -30,6 +30,14 @@ pub enum Error {
         /// The config file (or the origin named for TOML text).
         path: PathBuf,
         /// One message per problem, each naming its key.
+        problems: Vec<String>,
+    },
+
+    /// `--set` overrides that name unknown keys or cannot be applied (the config file itself is
+    /// fine), every problem listed.
+    #[error("--set is invalid:\n  - {}", problems.join("\n  - "))]
+    Overrides {
+        /// One message per problem, each naming its `--set` key.
         problems: Vec<String>,
     },
 
@@ -61,7 +69,10 @@ impl Error {
     pub fn is_config(&self) -> bool {
         matches!(
             self,
-            Error::Read { .. } | Error::Parse { .. } | Error::Invalid { .. }
+            Error::Read { .. }
+                | Error::Parse { .. }
+                | Error::Invalid { .. }
+                | Error::Overrides { .. }
         )
     }
 }

@@ -4,12 +4,23 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
+/// `comix --version`: the crate version, the commit it was built from (`unknown` outside a git
+/// checkout) and the compute backend.
+pub static VERSION: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    format!(
+        "{} (commit {}, backend {})",
+        env!("CARGO_PKG_VERSION"),
+        env!("COMIX_COMMIT"),
+        comix::model::BACKEND
+    )
+});
+
 /// comix — CoMix multi-agent reinforcement learning as a distributed actor–learner system.
 ///
 /// Decentralised agents decide, step by step, whether to act selfishly or to coordinate with
 /// the peers whose intentions they hear; a learner trains them with QMIX.
 #[derive(Debug, Parser)]
-#[command(name = "comix", version, propagate_version = true)]
+#[command(name = "comix", version = VERSION.as_str(), propagate_version = true)]
 pub struct Cli {
     /// The command to run.
     #[command(subcommand)]
@@ -141,15 +152,25 @@ pub struct EvalArgs {
     /// A run directory written by `comix train` (holds config.toml and policy.bin).
     #[arg(long, value_name = "RUN_DIR")]
     pub checkpoint: PathBuf,
-    /// Greedy episodes to play.
-    #[arg(long, default_value_t = 100)]
-    pub episodes: usize,
+    /// Greedy episodes to play (default: 100; 1 with --render or --gif).
+    #[arg(long)]
+    pub episodes: Option<usize>,
     /// Env seed (default: the run's evaluation seed).
     #[arg(long)]
     pub seed: Option<u64>,
     /// Write the episodes as a JSON-lines trace (the `env rollout` schema).
     #[arg(long)]
     pub trace: Option<PathBuf>,
+    /// Show the episodes as text frames with a legend, animated on a terminal.
+    #[arg(long)]
+    pub render: bool,
+    /// Write the episodes as an animated GIF: grid, walls, agents coloured by id, goals or prey,
+    /// and who listens to whom as lines between agents.
+    #[arg(long, value_name = "OUT.gif")]
+    pub gif: Option<PathBuf>,
+    /// Frames per second of --render and --gif.
+    #[arg(long, default_value_t = 6.0)]
+    pub fps: f64,
     /// Also print the summary as one JSON line.
     #[arg(long)]
     pub json: bool,
@@ -191,6 +212,9 @@ pub struct PlotArgs {
     /// Chart title (default: the metric name).
     #[arg(long)]
     pub title: Option<String>,
+    /// Draw a dashed reference line at this y (repeatable), e.g. `--hline 36` for the target.
+    #[arg(long, value_name = "Y")]
+    pub hline: Vec<f64>,
 }
 
 /// `comix summarize`: the seeds table of trained runs.
@@ -260,11 +284,18 @@ pub enum EnvCommand {
         #[arg(long)]
         trace: Option<PathBuf>,
     },
-    /// Print the same episodes as text frames, one per step.
+    /// Print the same episodes as text frames, one per step (animated on a terminal).
     Render {
         /// The experiment config (its `env` section) and its overrides.
         #[command(flatten)]
         cfg: ConfigArgs,
+        /// Act with this run's policy (a run directory, or its best/) instead of random
+        /// actions; the env is then the run's own (its config.toml, plus --set).
+        #[arg(long, value_name = "RUN_DIR", conflicts_with = "config")]
+        checkpoint: Option<PathBuf>,
+        /// Frames per second on a terminal.
+        #[arg(long, default_value_t = 6.0)]
+        fps: f64,
         /// Seed of the environment and the policy (default: the config's seed).
         #[arg(long)]
         seed: Option<u64>,

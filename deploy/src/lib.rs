@@ -22,6 +22,21 @@ use comix::config::Config;
 
 /// Exit code for a bad configuration or bad arguments (as documented in the README).
 pub const EXIT_CONFIG: u8 = 2;
+/// Exit code of a run stopped by Ctrl-C (SIGINT) after its clean stop (checkpoint written), as
+/// shells report a process ended by SIGINT.
+pub const EXIT_INTERRUPTED: u8 = 130;
+
+/// A command that was stopped by Ctrl-C and stopped cleanly: exits [`EXIT_INTERRUPTED`].
+#[derive(Debug)]
+pub(crate) struct Interrupted;
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("interrupted")
+    }
+}
+
+impl std::error::Error for Interrupted {}
 
 /// Set up structured logging once, from `RUST_LOG` (default: `info` for our crates, `warn` else).
 pub fn init_tracing() {
@@ -33,13 +48,23 @@ pub fn init_tracing() {
     use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_ansi(std::io::stderr().is_terminal())
-        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal() && !no_color())
+        // Log lines print with the progress bar suspended, so they never tear it.
+        .with_writer(learner::progress::LogWriter::default)
         .init();
 }
 
-/// Map an error to the process exit code: 2 for configuration problems, 1 otherwise.
+/// Whether `NO_COLOR` asks for no colours (set and not empty, <https://no-color.org>).
+pub fn no_color() -> bool {
+    std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty())
+}
+
+/// Map an error to the process exit code: 2 for configuration problems, 130 for a clean stop
+/// after Ctrl-C, 1 otherwise.
 pub fn exit_code(err: &anyhow::Error) -> u8 {
+    if err.downcast_ref::<Interrupted>().is_some() {
+        return EXIT_INTERRUPTED;
+    }
     if err.chain().any(|e| {
         e.downcast_ref::<comix::Error>()
             .is_some_and(comix::Error::is_config)
@@ -58,7 +83,9 @@ pub fn main() -> std::process::ExitCode {
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {err:#}");
+            if err.downcast_ref::<Interrupted>().is_none() {
+                eprintln!("error: {err:#}");
+            }
             std::process::ExitCode::from(exit_code(&err))
         }
     }

@@ -140,6 +140,27 @@ impl Checkpoint {
     }
 }
 
+/// File name of the policy in the safetensors format, beside `policy.bin` (and in `best/`).
+pub const SAFETENSORS_FILE: &str = "policy.safetensors";
+
+/// Write `dir/policy.safetensors` for `net` (atomically), with the run's config, `which`
+/// (`latest` or `best`) and the step counters of `st` in its metadata.
+pub fn write_policy_safetensors(
+    dir: &Path,
+    cfg: &comix::config::Config,
+    net: &comix::model::CoMixNet,
+    which: &str,
+    st: &TrainerState,
+) -> Result<(), Error> {
+    let mut meta = std::collections::HashMap::new();
+    meta.insert(comix::model::export::CONFIG_KEY.to_string(), cfg.to_toml());
+    meta.insert("policy".to_string(), which.to_string());
+    meta.insert("env_steps".to_string(), st.env_steps.to_string());
+    meta.insert("updates".to_string(), st.updates.to_string());
+    let bytes = comix::model::export::to_safetensors(net, meta)?;
+    write_atomic(&dir.join(SAFETENSORS_FILE), &bytes)
+}
+
 /// The policy weights of a run directory (for evaluation).
 pub fn load_policy(dir: &Path) -> Result<Vec<u8>, Error> {
     let path: PathBuf = dir.join(POLICY_FILE);

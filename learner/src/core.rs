@@ -23,7 +23,7 @@ use crate::record::{BEST_DIR, EpisodeRecord};
 use comix::play::PlaySummary;
 
 /// How a training run ended.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct TrainSummary {
     /// Env steps taken, across resumes.
     pub env_steps: u64,
@@ -64,6 +64,7 @@ pub fn clear_run_outputs(run_dir: &Path) {
     let _ = std::fs::remove_file(run_dir.join("metrics.jsonl"));
     let _ = std::fs::remove_file(run_dir.join("summary.json"));
     let _ = std::fs::remove_dir_all(run_dir.join(BEST_DIR));
+    crate::tfevents::remove_event_files(run_dir);
 }
 
 /// Env seed of evaluation episodes, apart from every training seed.
@@ -254,6 +255,13 @@ impl Core {
         if self.rec.evaluation(&ev, &self.st)? {
             let policy = self.learner.policy_bytes()?;
             self.rec.save_best(&self.cfg, &policy, &ev, &self.st)?;
+            crate::checkpoint::write_policy_safetensors(
+                &self.run_dir.join(BEST_DIR),
+                &self.cfg,
+                &self.learner.online_net(),
+                "best",
+                &self.st,
+            )?;
         }
         Ok(ev)
     }
@@ -272,7 +280,14 @@ impl Core {
             learner: self.learner.state_bytes()?,
             policy: self.learner.policy_bytes()?,
         }
-        .save(&self.run_dir)
+        .save(&self.run_dir)?;
+        crate::checkpoint::write_policy_safetensors(
+            &self.run_dir,
+            &self.cfg,
+            &self.learner.online_net(),
+            "latest",
+            &self.st,
+        )
     }
 
     /// Print the progress line if it is time (`extra` is appended, e.g. cluster figures).
@@ -284,7 +299,7 @@ impl Core {
     pub fn finish(mut self, interrupted: bool) -> Result<TrainSummary, Error> {
         if self.rec.progress {
             self.rec.print_progress(&self.st, "");
-            eprintln!();
+            self.rec.finish_progress(&self.st);
         }
         self.sync_policy()?;
         self.checkpoint()?;

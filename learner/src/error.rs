@@ -12,7 +12,7 @@ pub enum Error {
     #[error(transparent)]
     Proto(#[from] proto::ProtoError),
     /// A file operation on `path` failed.
-    #[error("{what} {path}: {source}")]
+    #[error("{what} {path}")]
     Io {
         /// What was being done, e.g. `"reading"`, `"writing metrics"`.
         what: &'static str,

@@ -19,15 +19,33 @@ pub fn evaluate(
     seed: u64,
     trace: Option<&mut dyn Write>,
 ) -> Result<PlaySummary, Error> {
-    let mut env = make_env(&cfg.env, seed);
-    let info = env.info();
-    let mut chooser = GreedyPolicy::new(policy, &cfg.eval, info.n_agents, info.n_actions, seed);
     let out = Outputs {
         trace,
         render: None,
+        frames: None,
     };
-    play(&mut env, &mut chooser, episodes, seed, out)
-        .map_err(|e| Error::io("writing trace", std::path::Path::new("<trace>"), e))
+    evaluate_to(cfg, policy, episodes, seed, out)
+}
+
+/// [`evaluate`] with every output of [`comix::play::play`] (trace, text frames, frame sink:
+/// `comix eval --render`, `--gif`).
+pub fn evaluate_to(
+    cfg: &Config,
+    policy: &comix::model::Policy,
+    episodes: usize,
+    seed: u64,
+    out: Outputs<'_>,
+) -> Result<PlaySummary, Error> {
+    let mut env = make_env(&cfg.env, seed);
+    let info = env.info();
+    let mut chooser = GreedyPolicy::new(policy, &cfg.eval, info.n_agents, info.n_actions, seed);
+    play(&mut env, &mut chooser, episodes, seed, out).map_err(|e| {
+        Error::io(
+            "writing the episodes' output",
+            std::path::Path::new("<eval>"),
+            e,
+        )
+    })
 }
 
 /// Mean and population standard deviation.

@@ -18,8 +18,10 @@ pub mod eval;
 pub mod local;
 pub mod metrics;
 pub mod node;
+pub mod progress;
 pub mod record;
 pub mod summarize;
+pub mod tfevents;
 
 pub use error::Error;
 

@@ -1,6 +1,8 @@
 //! `metrics.jsonl`: one JSON object per line, `{"kind", "env_steps", "updates", "wall_s", <name>: value…}`,
 //! with metric names in cleanrl style (`charts/team_return`, `losses/td`, `coord/rate`,
-//! `perf/env_steps_per_s`). `comix plot` reads these files back.
+//! `perf/env_steps_per_s`). `comix plot` reads these files back. Each record also goes to the
+//! run's TensorBoard event file ([`crate::tfevents`]) as scalars of the same names, stepped by
+//! env steps.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Write};
@@ -9,11 +11,13 @@ use std::path::{Path, PathBuf};
 use serde_json::{Map, Value};
 
 use crate::Error;
+use crate::tfevents::EventWriter;
 
 /// Appends metric records to a run's `metrics.jsonl`.
 pub struct MetricsWriter {
     path: PathBuf,
     out: BufWriter<File>,
+    events: EventWriter,
 }
 
 /// Where a record sits on the run's axes.
@@ -30,17 +34,27 @@ pub struct Stamp {
 }
 
 impl MetricsWriter {
-    /// Open for appending (a resumed run continues the same file).
+    /// Open for appending (a resumed run continues the same file) and start a new TensorBoard
+    /// event file in the same directory.
     pub fn open(path: &Path) -> Result<Self, Error> {
         let file = OpenOptions::new()
             .create(true)
             .append(true)
             .open(path)
             .map_err(|e| Error::io("opening metrics", path, e))?;
+        let dir = path.parent().unwrap_or(Path::new("."));
         Ok(Self {
             path: path.to_path_buf(),
             out: BufWriter::new(file),
+            events: EventWriter::create(dir)?,
         })
+    }
+
+    /// Put the run's resolved config (TOML) into the event file as text (tag `config`).
+    pub fn config_text(&mut self, toml: &str) -> Result<(), Error> {
+        // Indented four spaces: a code block in TensorBoard's markdown.
+        let block: String = toml.lines().map(|l| format!("    {l}\n")).collect();
+        self.events.text(unix_now(), 0, "config", &block)
     }
 
     /// Write one record of `kind` ("episode", "train", "eval", "system").
@@ -60,15 +74,24 @@ impl MetricsWriter {
             }
         }
         let line = Value::Object(m).to_string();
-        writeln!(self.out, "{line}").map_err(|e| Error::io("writing metrics", &self.path, e))
+        writeln!(self.out, "{line}").map_err(|e| Error::io("writing metrics", &self.path, e))?;
+        self.events.scalars(unix_now(), at.env_steps, values)
     }
 
     /// Write the buffered records through to the file.
     pub fn flush(&mut self) -> Result<(), Error> {
         self.out
             .flush()
-            .map_err(|e| Error::io("writing metrics", &self.path, e))
+            .map_err(|e| Error::io("writing metrics", &self.path, e))?;
+        self.events.flush()
     }
+}
+
+fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default()
+        .as_secs_f64()
 }
 
 /// Read every record of a metrics file (lines that fail to parse are skipped and counted).

@@ -3,14 +3,16 @@
 //! the evaluation schedule and the best policy in `best/`. Metric names: docs/design.md
 //! "Diagnostics".
 
-use std::io::{IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use comix::config::Config;
+use comix::config::{AgentConfig, Config, Exploration};
+use comix::explore::epsilon;
 use comix::learn::{Learner, UpdateStats};
 use comix::play::PlaySummary;
 use comix::replay::Replay;
+use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use tracing::info;
 
@@ -18,6 +20,7 @@ use crate::Error;
 use crate::checkpoint::TrainerState;
 use crate::core::ratio;
 use crate::metrics::{MetricsWriter, Stamp};
+use crate::progress::{Progress, progress_line, term_width};
 
 /// One finished episode, from a local runner or an actor's `EpisodeStats`.
 #[derive(Clone, Debug, PartialEq)]
@@ -115,7 +118,10 @@ pub struct Recorder {
     last_gap: Option<f64>,
     /// Best evaluation return so far (its policy is in `run_dir/best/`).
     pub best_eval: Option<f64>,
-    tty: bool,
+    /// The progress bar, on a terminal with progress on.
+    bar: Option<ProgressBar>,
+    /// The acting settings (ε on the progress line).
+    agent: AgentConfig,
     /// Print the progress line to stderr.
     pub progress: bool,
     /// Env steps when this process started (the progress line's rate is over this session).
@@ -131,12 +137,14 @@ impl Recorder {
         resume: bool,
         progress: bool,
     ) -> Result<Self, Error> {
+        let mut metrics = MetricsWriter::open(&run_dir.join("metrics.jsonl"))?;
+        metrics.config_text(&cfg.to_toml())?;
         Ok(Self {
             name: cfg.name.clone(),
             budget: cfg.train.env_steps,
             eval_every: cfg.eval.every_episodes,
             run_dir: run_dir.to_path_buf(),
-            metrics: MetricsWriter::open(&run_dir.join("metrics.jsonl"))?,
+            metrics,
             started: Instant::now(),
             wall0: st.wall_s,
             window: Window::default(),
@@ -148,7 +156,9 @@ impl Recorder {
             last_eval: None,
             last_gap: None,
             best_eval: if resume { read_best(run_dir) } else { None },
-            tty: std::io::stderr().is_terminal(),
+            bar: (progress && std::io::stderr().is_terminal())
+                .then(|| crate::progress::bar(cfg.train.env_steps)),
+            agent: cfg.agent.clone(),
             progress,
             steps_at_start: st.env_steps,
         })
@@ -362,49 +372,57 @@ impl Recorder {
         self.metrics.flush()
     }
 
-    /// Print the progress line if it is time (`extra` is appended, e.g. cluster figures).
+    /// Redraw the progress bar, or off a terminal print the progress line every 10 s (`extra`
+    /// is appended, e.g. cluster figures).
     pub fn maybe_progress(&mut self, st: &TrainerState, extra: &str) {
-        let every = if self.tty { 0.5 } else { 10.0 };
+        let every = if self.bar.is_some() { 0.25 } else { 10.0 };
         if self.progress && self.last_print.elapsed().as_secs_f64() >= every {
             self.last_print = Instant::now();
             self.print_progress(st, extra);
         }
     }
 
-    /// Print the progress line now: steps, updates, episodes, last return and evaluation, action
-    /// gap, this session's rate and ETA, then `extra`; redrawn in place on a terminal.
+    /// Show the progress now: steps, the bar and ETA (h:mm:ss), evaluation and best so far,
+    /// last return, ε, this session's rate, updates, episodes, action gap, then `extra`; laid out
+    /// for the terminal's width ([`crate::progress::progress_line`]).
     pub fn print_progress(&self, st: &TrainerState, extra: &str) {
-        let budget = self.budget;
+        let p = self.progress_fields(st, extra);
+        match &self.bar {
+            Some(bar) => {
+                bar.set_position(st.env_steps.min(self.budget));
+                bar.set_message(progress_line(&p, term_width()));
+            }
+            None => eprintln!("{}", progress_line(&p, 160)),
+        }
+    }
+
+    /// Leave the bar's last line on the screen (the end of a run).
+    pub fn finish_progress(&self, st: &TrainerState) {
+        if let Some(bar) = &self.bar {
+            bar.abandon_with_message(progress_line(&self.progress_fields(st, ""), term_width()));
+        }
+    }
+
+    fn progress_fields(&self, st: &TrainerState, extra: &str) -> Progress {
         let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
         let done_here = st.env_steps.saturating_sub(self.steps_at_start) as f64;
         let rate = done_here / elapsed;
-        let eta = if rate > 0.0 {
-            budget.saturating_sub(st.env_steps) as f64 / rate
-        } else {
-            0.0
-        };
-        let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.2}"));
-        let line = format!(
-            "[{}] steps {}/{} ({:.0}%) | updates {} | episodes {} | return {} | eval {} | gap {} | {:.0} steps/s | ETA {:.0}s{}",
-            self.name,
-            st.env_steps,
-            budget,
-            100.0 * st.env_steps as f64 / budget as f64,
-            st.updates,
-            st.episodes,
-            fmt(self.last_return),
-            fmt(self.last_eval),
-            fmt(self.last_gap),
+        Progress {
+            name: self.name.clone(),
+            steps: st.env_steps,
+            budget: self.budget,
+            updates: st.updates,
+            episodes: st.episodes,
             rate,
-            eta,
-            extra
-        );
-        let mut err = std::io::stderr();
-        let _ = if self.tty {
-            write!(err, "\r{line}\x1b[K")
-        } else {
-            writeln!(err, "{line}")
-        };
+            eta_s: (rate > 0.0).then(|| self.budget.saturating_sub(st.env_steps) as f64 / rate),
+            last_return: self.last_return,
+            last_eval: self.last_eval,
+            best_eval: self.best_eval,
+            epsilon: (self.agent.exploration == Exploration::EpsilonGreedy)
+                .then(|| f64::from(epsilon(&self.agent, st.env_steps, self.budget))),
+            gap: self.last_gap,
+            extra: extra.to_string(),
+        }
     }
 }
 

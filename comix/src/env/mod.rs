@@ -24,6 +24,7 @@
 mod common;
 mod config;
 mod predator_prey;
+mod scene;
 mod switch;
 mod vec;
 
@@ -34,6 +35,7 @@ pub use config::{
     EnvConfig, PredatorPreyConfig, PredatorStart, PreyStart, SwitchConfig, SwitchStarts,
 };
 pub use predator_prey::PredatorPrey;
+pub use scene::Scene;
 pub use switch::Switch;
 pub use vec::{VecEnv, slot_seed};
 
@@ -155,6 +157,8 @@ pub trait MultiAgentEnv: Send {
     fn trace_step(&self, episode: u64, actions: &[usize]) -> serde_json::Value;
     /// A text frame of the current grid, ending with a newline.
     fn render(&self) -> String;
+    /// The current state in grid cells, for pictures (`comix eval --gif`).
+    fn scene(&self) -> Scene;
 }
 
 /// Either environment, dispatched statically (no boxing, no vtable in the hot loop).
@@ -224,6 +228,9 @@ impl MultiAgentEnv for AnyEnv {
     }
     fn render(&self) -> String {
         dispatch!(self, e => e.render())
+    }
+    fn scene(&self) -> Scene {
+        dispatch!(self, e => e.scene())
     }
 }
 

@@ -16,7 +16,7 @@ use serde_json::{Value, json};
 use super::common::{agent_symbol, cell_json, f32s_json, obs_json, round2};
 use super::{
     EnvConfig, EnvInfo, EpisodeSummary, MultiAgentEnv, N_ACTIONS, PredatorPreyConfig,
-    PredatorStart, STAY, StepOutcome,
+    PredatorStart, STAY, Scene, StepOutcome,
 };
 
 /// Capture reward, paid to every agent on a cell of the captured prey's neighbourhood.
@@ -527,6 +527,19 @@ impl MultiAgentEnv for PredatorPrey {
     /// Rows y = 0..X−1 top to bottom, two characters per cell: `##` wall, ` .` free, the agent's
     /// symbol (or `@` for a stack of several agents) then `*` if live prey are there. A legend
     /// line follows with each agent's cell and the prey count.
+    fn scene(&self) -> Scene {
+        let g = self.g;
+        let mut sc = Scene::empty(g, g);
+        for y in 0..g {
+            for x in 0..g {
+                sc.walls[y * g + x] = self.obstacle[self.cell(x, y)] != 0;
+            }
+        }
+        sc.agents = self.agent_positions();
+        sc.prey = self.prey_positions().into_iter().flatten().collect();
+        sc
+    }
+
     fn render(&self) -> String {
         let g = self.g;
         let mut s = String::with_capacity((2 * g + 1) * g + 64 + 8 * self.n);

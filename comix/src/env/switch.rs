@@ -13,7 +13,7 @@ use serde_json::{Value, json};
 
 use super::common::{agent_symbol, cell_json, f32s_json, obs_json, round2};
 use super::{
-    EnvInfo, EpisodeSummary, MultiAgentEnv, N_ACTIONS, STAY, StepOutcome, SwitchConfig,
+    EnvInfo, EpisodeSummary, MultiAgentEnv, N_ACTIONS, STAY, Scene, StepOutcome, SwitchConfig,
     SwitchStarts,
 };
 
@@ -383,6 +383,18 @@ impl MultiAgentEnv for Switch {
 
     /// Rows y = 0..2 top to bottom: `#` wall, `.` free, `0`–`3` agents, `a`–`d` the goal of
     /// agent 0–3 while nobody stands on it.
+    fn scene(&self) -> Scene {
+        let mut sc = Scene::empty(W, H);
+        for y in 0..H {
+            for x in 0..W {
+                sc.walls[y * W + x] = is_wall(x, y, self.corridor);
+            }
+        }
+        sc.agents = self.positions();
+        sc.goals = self.goal[..self.n].iter().map(|&g| xy(g)).collect();
+        sc
+    }
+
     fn render(&self) -> String {
         let mut s = String::with_capacity((W + 1) * H);
         for y in 0..H {

@@ -21,6 +21,7 @@
 //! bytes ([`Policy::to_bytes`]).
 
 mod codec;
+pub mod export;
 pub(crate) mod init;
 pub(crate) mod layers;
 mod mixer;
@@ -41,6 +42,15 @@ pub(crate) use codec::{
 pub(crate) use policy::{encode_net, to_vec};
 
 use burn::tensor::Device;
+
+/// The name of the backend [`default_device`] picks in this build (`comix --version`).
+pub const BACKEND: &str = if cfg!(feature = "ndarray") {
+    "ndarray"
+} else if cfg!(feature = "flex") {
+    "flex"
+} else {
+    "burn default"
+};
 
 /// The CPU device this build computes on: burn-ndarray with the `ndarray` feature (deprecated
 /// in burn 0.22, kept selectable), else Flex (the default backend); with neither feature,

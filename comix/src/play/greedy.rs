@@ -21,6 +21,8 @@ pub struct GreedyPolicy<'a> {
     state: RecurrentState,
     alive: Vec<bool>,
     present: Vec<bool>,
+    /// The last step's listening decisions `[n · n]`.
+    listen: Vec<bool>,
 }
 
 impl<'a> GreedyPolicy<'a> {
@@ -46,6 +48,7 @@ impl<'a> GreedyPolicy<'a> {
             state: RecurrentState::zeros(1, n, policy.hidden_len()),
             alive: vec![true; n],
             present: vec![false; n * n],
+            listen: vec![false; n * n],
         }
     }
 }
@@ -53,6 +56,10 @@ impl<'a> GreedyPolicy<'a> {
 impl Chooser for GreedyPolicy<'_> {
     fn start_episode(&mut self) {
         self.state.reset_row(0);
+    }
+
+    fn listen_matrix(&self) -> Option<&[bool]> {
+        Some(&self.listen)
     }
 
     /// Thesis §3.2.2's acting step for one env: own step (features, intent), the Coordinator
@@ -80,6 +87,7 @@ impl Chooser for GreedyPolicy<'_> {
             &mut self.rng,
             actions,
         );
+        self.listen.copy_from_slice(acted.listen());
         let a = self.alive.iter().filter(|&&x| x).count() as u64;
         Listening {
             listened: acted.listen().iter().filter(|&&l| l).count() as u64,

@@ -9,13 +9,14 @@
 //! actor act through [`crate::runner::Runner`] instead: E envs at once, with chunks for the replay.
 
 mod greedy;
+pub mod picture;
 mod random;
 
 use std::io::Write;
 
 use serde::{Deserialize, Serialize};
 
-use crate::env::MultiAgentEnv;
+use crate::env::{MultiAgentEnv, Scene};
 
 pub use greedy::{GreedyPolicy, listen_bias};
 pub use random::{RolloutOptions, UniformRandom, rollout_random};
@@ -27,6 +28,36 @@ pub trait Chooser {
     /// Every agent's action `[n]` for the env's current observations `[n · obs_dim]` and done
     /// flags `[n]`; what this step's listening was.
     fn choose(&mut self, obs: &[f32], done: &[bool], actions: &mut [usize]) -> Listening;
+    /// The last step's listening decisions `[n · n]`, row i = receiver (c_ik = 1: agent i took in
+    /// agent k's intent); `None` for a chooser without a Coordinator.
+    fn listen_matrix(&self) -> Option<&[bool]> {
+        None
+    }
+}
+
+/// One frame of an episode, for a [`FrameSink`]: the state after a reset (no actions) or a step.
+pub struct Frame<'a> {
+    /// Episode number within the call to [`play`].
+    pub episode: u64,
+    /// Env step within the episode (0 after the reset).
+    pub t: usize,
+    /// The state in grid cells.
+    pub scene: Scene,
+    /// The state as the env's text frame.
+    pub text: String,
+    /// The actions that led here and what they paid (`None` after a reset).
+    pub step: Option<(&'a [usize], &'a [f32])>,
+    /// Who listened to whom in the step that led here `[n · n]`.
+    pub listen: Option<&'a [bool]>,
+}
+
+/// Receives the frames of an episode (the terminal animation and the GIF of `comix eval`).
+pub trait FrameSink {
+    /// Take one frame.
+    ///
+    /// # Errors
+    /// Whatever writing the frame out returns.
+    fn frame(&mut self, frame: &Frame<'_>) -> std::io::Result<()>;
 }
 
 /// Listening of one step: listened pairs (i, k) and alive ordered pairs i ≠ k.
@@ -46,6 +77,8 @@ pub struct Outputs<'a> {
     pub trace: Option<&'a mut dyn Write>,
     /// A header line (`episode e t=… actions=[…] rewards=[…]`) and a frame per reset and step.
     pub render: Option<&'a mut dyn Write>,
+    /// Every frame with its scene and listening (animations, images).
+    pub frames: Option<&'a mut dyn FrameSink>,
 }
 
 /// What a number of episodes measured (also `best/best.json`'s and `summary.json`'s `eval`).
@@ -92,6 +125,16 @@ pub fn play<E: MultiAgentEnv>(
             let over = step.episode_over();
             rewards.copy_from_slice(step.rewards);
             out.step(env, ep, &actions, &rewards)?;
+            if let Some(sink) = out.frames.as_deref_mut() {
+                sink.frame(&Frame {
+                    episode: ep,
+                    t: env.t(),
+                    scene: env.scene(),
+                    text: env.render(),
+                    step: Some((actions.as_slice(), rewards.as_slice())),
+                    listen: chooser.listen_matrix(),
+                })?;
+            }
             if over {
                 break;
             }
@@ -110,6 +153,16 @@ impl Outputs<'_> {
         if let Some(w) = self.render.as_deref_mut() {
             writeln!(w, "episode {episode} t=0 reset")?;
             w.write_all(env.render().as_bytes())?;
+        }
+        if let Some(sink) = self.frames.as_deref_mut() {
+            sink.frame(&Frame {
+                episode,
+                t: 0,
+                scene: env.scene(),
+                text: env.render(),
+                step: None,
+                listen: None,
+            })?;
         }
         Ok(())
     }

@@ -68,6 +68,7 @@ pub fn rollout_random(
             // The two writers' lifetimes differ; shorten both to this call's.
             trace: trace.map(|w| w as &mut dyn Write),
             render: render.map(|w| w as &mut dyn Write),
+            frames: None,
         },
     )
 }

@@ -11,7 +11,7 @@ use learner::node::NodeOptions;
 use tracing::{info, warn};
 
 use crate::cli::{ActorArgs, LearnerArgs, TrainArgs};
-use crate::cmd::common::{print_eval, stop_flag};
+use crate::cmd::common::{print_run_report, stop_flag};
 
 fn endpoint_or(cfg_endpoint: &str, given: Option<&String>) -> anyhow::Result<String> {
     let e = given.cloned().unwrap_or_else(|| cfg_endpoint.to_string());
@@ -40,9 +40,12 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
         config.name, summary.env_steps, summary.updates, summary.episodes, summary.wall_s
     );
     if let Some(ev) = &summary.final_eval {
-        print_eval(&config, ev);
+        print_run_report(&config, &run_dir, ev);
     }
     println!("results: {}", run_dir.display());
+    if summary.interrupted && stop.load(Ordering::Relaxed) {
+        return Err(crate::Interrupted.into());
+    }
     Ok(())
 }
 
@@ -77,6 +80,9 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
         s.pace_wait_s,
         s.stop_reason
     );
+    if stop.load(Ordering::Relaxed) {
+        return Err(crate::Interrupted.into());
+    }
     Ok(())
 }
 
@@ -198,6 +204,9 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
             let _ = a.kill();
             let _ = a.wait();
         }
+    }
+    if forwarded && status.code() == Some(i32::from(crate::EXIT_INTERRUPTED)) {
+        return Err(crate::Interrupted.into());
     }
     anyhow::ensure!(status.success(), "the learner exited with {status}");
     Ok(())

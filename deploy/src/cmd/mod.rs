@@ -10,6 +10,7 @@ mod plot;
 mod probe;
 mod summarize;
 mod train;
+mod watch;
 
 use crate::cli::{Cli, Command};
 

@@ -9,6 +9,9 @@ use plotters::prelude::*;
 use crate::cli::{PlotArgs, XAxis};
 use learner::summarize::group_name;
 
+/// Curves with at most this many points get a marker on each.
+const MARKERS_UP_TO: usize = 200;
+
 /// One curve: (x, y) points sorted by x.
 type Series = Vec<(f64, f64)>;
 
@@ -37,26 +40,30 @@ fn read_series(run: &Path, metric: &str, x: XAxis, smooth: usize) -> anyhow::Res
     Ok(pts)
 }
 
-/// Mean and min/max across runs, on the union of x values (each run's last value carried).
-fn aggregate(series: &[Series]) -> (Series, Series, Series) {
+/// Mean and min/max across the runs present at each x of the union of their x values: a run is
+/// present from its first point to its last (holding its latest value in between), never
+/// carried past its end; the fourth series counts the runs present.
+fn aggregate(series: &[Series]) -> (Series, Series, Series, Vec<usize>) {
     let mut xs: Vec<f64> = series.iter().flat_map(|s| s.iter().map(|p| p.0)).collect();
     xs.sort_by(f64::total_cmp);
     xs.dedup();
-    let (mut mean, mut lo, mut hi) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut mean, mut lo, mut hi, mut count) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &x in &xs {
         let vals: Vec<f64> = series
             .iter()
+            .filter(|s| s.first().is_some_and(|p| p.0 <= x) && s.last().is_some_and(|p| x <= p.0))
             .filter_map(|s| s.iter().take_while(|p| p.0 <= x).last().map(|p| p.1))
             .collect();
-        if vals.len() < series.len() {
+        if vals.is_empty() {
             continue;
         }
         let m = vals.iter().sum::<f64>() / vals.len() as f64;
         mean.push((x, m));
         lo.push((x, vals.iter().copied().fold(f64::INFINITY, f64::min)));
         hi.push((x, vals.iter().copied().fold(f64::NEG_INFINITY, f64::max)));
+        count.push(vals.len());
     }
-    (mean, lo, hi)
+    (mean, lo, hi, count)
 }
 
 pub(crate) fn run(args: PlotArgs) -> anyhow::Result<()> {
@@ -69,9 +76,13 @@ pub(crate) fn run(args: PlotArgs) -> anyhow::Result<()> {
         }
         for (name, list) in groups {
             let n = list.len();
-            let (mean, lo, hi) = aggregate(&list);
+            let (mean, lo, hi, count) = aggregate(&list);
+            let fewer = count.iter().any(|&c| c < n);
             curves.push((
-                format!("{name} (mean of {n}, band = min..max)"),
+                format!(
+                    "{name} (mean of {n}{}, band = min..max)",
+                    if fewer { " where present" } else { "" }
+                ),
                 mean,
                 Some((lo, hi)),
             ));
@@ -113,6 +124,10 @@ fn draw(out: &PathBuf, args: &PlotArgs, curves: &[Curve]) -> anyhow::Result<()> 
     for &(x, y) in all {
         x0 = x0.min(x);
         x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    for &y in &args.hline {
         y0 = y0.min(y);
         y1 = y1.max(y);
     }
@@ -158,6 +173,24 @@ fn draw(out: &PathBuf, args: &PlotArgs, curves: &[Curve]) -> anyhow::Result<()> 
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
             });
+        // Markers on the measured points (evaluations are a few dozen), not on dense curves.
+        if pts.len() <= MARKERS_UP_TO {
+            chart
+                .draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+    }
+    for &y in &args.hline {
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(x0, y), (x1, y)],
+                6,
+                4,
+                BLACK.mix(0.6).stroke_width(1),
+            ))
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .label(format!("y = {y}"))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.6)));
     }
     chart
         .configure_series_labels()
@@ -185,9 +218,24 @@ mod tests {
     fn aggregate_takes_mean_and_band() {
         let a = vec![(0.0, 1.0), (10.0, 3.0)];
         let b = vec![(0.0, 3.0), (10.0, 5.0)];
-        let (m, lo, hi) = aggregate(&[a, b]);
+        let (m, lo, hi, n) = aggregate(&[a, b]);
         assert_eq!(m, vec![(0.0, 2.0), (10.0, 4.0)]);
         assert_eq!(lo[1], (10.0, 3.0));
         assert_eq!(hi[1], (10.0, 5.0));
+        assert_eq!(n, vec![2, 2]);
+    }
+
+    #[test]
+    fn a_shorter_run_is_not_carried_past_its_end() {
+        let long = vec![(0.0, 1.0), (10.0, 3.0), (20.0, 5.0)];
+        let short = vec![(0.0, 3.0), (10.0, 9.0)];
+        let (m, lo, hi, n) = aggregate(&[long, short]);
+        assert_eq!(n, vec![2, 2, 1]);
+        assert_eq!(m[2], (20.0, 5.0), "only the long run is there at 20");
+        assert_eq!(
+            (lo[2], hi[2]),
+            ((20.0, 5.0), (20.0, 5.0)),
+            "no band from a run that ended"
+        );
     }
 }

@@ -20,7 +20,7 @@ pub(crate) fn run(args: SummarizeArgs) -> anyhow::Result<()> {
         match summarize_run(dir, &opts) {
             Ok(r) => reports.push(r),
             // A run without a policy yet (still warming up) or a stray directory: say so, go on.
-            Err(e) => eprintln!("skipping {}: {e}", dir.display()),
+            Err(e) => eprintln!("skipping {}: {:#}", dir.display(), anyhow::Error::from(e)),
         }
     }
     anyhow::ensure!(!reports.is_empty(), "no run could be summarized");
