@@ -67,6 +67,9 @@ pub struct ActorSummary {
     /// Why it stopped, e.g. `stop: <reason>` (a `Control::Stop`), `interrupted` or
     /// `learner did not come back`.
     pub stop_reason: String,
+    /// No learner answered within `join_timeout`, at the start or after losing it (a failure,
+    /// not a stop).
+    pub lost_learner: bool,
 }
 
 /// A fresh epoch id: differs between restarts of the same actor number.
@@ -98,8 +101,28 @@ struct Links {
 }
 
 impl Links {
-    fn open(run: &RunId, id: u32, learner: &str) -> Result<Self, Error> {
-        let session = Session::open(&SessionSettings::member(learner))?;
+    /// Connect to the learner: retrying forever, or for `join_timeout` when given (then a
+    /// learner that never listens is `Ok(None)`, as one that never answers).
+    fn open(
+        run: &RunId,
+        id: u32,
+        learner: &str,
+        join_timeout: Option<Duration>,
+    ) -> Result<Option<Self>, Error> {
+        let session = match join_timeout {
+            None => Session::open(&SessionSettings::member(learner))?,
+            Some(t) => match Session::open_bounded(learner, t) {
+                Ok(s) => s,
+                Err(e) => {
+                    warn!(actor = id, %learner, error = %e, "could not reach the learner");
+                    return Ok(None);
+                }
+            },
+        };
+        Ok(Some(Self::on(session, run, id)?))
+    }
+
+    fn on(session: Session, run: &RunId, id: u32) -> Result<Self, Error> {
         Ok(Self {
             transitions: session.sender(keys::transitions(run, id), Qos::RELIABLE)?,
             episodes: session.sender(keys::episodes(run, id), Qos::RELIABLE)?,
@@ -297,7 +320,15 @@ impl<'a> ActorNode<'a> {
     ) -> Result<Result<Self, ActorSummary>, Error> {
         let run = RunId::new(cfg.name.clone())?;
         let info = cfg.env.info();
-        let mut links = Links::open(&run, opts.id, &opts.learner)?;
+        let no_learner = || ActorSummary {
+            epochs: 1,
+            stop_reason: "no learner answered".into(),
+            lost_learner: true,
+            ..ActorSummary::default()
+        };
+        let Some(mut links) = Links::open(&run, opts.id, &opts.learner, opts.join_timeout)? else {
+            return Ok(Err(no_learner()));
+        };
         let agents: Vec<Agent> = (0..info.n_agents)
             .map(|i| Agent::new(&links.session, &run, opts.id, i as u16))
             .collect::<Result<_, _>>()?;
@@ -305,11 +336,7 @@ impl<'a> ActorNode<'a> {
         let epoch = new_epoch(opts.id);
         links.announce(epoch)?;
         let Some(first) = links.wait_for_weights(opts.join_timeout, stop) else {
-            return Ok(Err(ActorSummary {
-                epochs: 1,
-                stop_reason: "no learner answered".into(),
-                ..ActorSummary::default()
-            }));
+            return Ok(Err(no_learner()));
         };
         let policy =
             Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(|e| Error::Weights {
@@ -425,6 +452,7 @@ impl<'a> ActorNode<'a> {
             let reason = if self.stop.load(Ordering::Relaxed) {
                 "interrupted"
             } else {
+                self.summary.lost_learner = true;
                 "learner did not come back"
             };
             return Ok(Some(reason.into()));

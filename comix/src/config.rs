@@ -194,6 +194,9 @@ pub enum CoordLoss {
     True,
 }
 
+/// The most env instances one process hosts (`train.n_envs`, `comix actor --envs`).
+pub const MAX_ENVS: usize = 4096;
+
 /// Training (`[train]`): the budget and logging here, the rest in sections (docs/design.md "The update").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -965,7 +968,7 @@ impl AgentConfig {
 impl TrainConfig {
     fn validate(&self, r: &mut Rules) {
         r.at_least_one("train.env_steps", self.env_steps);
-        r.count("train.n_envs", self.n_envs, 1, 4096);
+        r.count("train.n_envs", self.n_envs, 1, MAX_ENVS);
         r.at_least_one("train.log_every", self.log_every);
         r.at_least_one("train.checkpoint_every", self.checkpoint_every);
         self.td.validate(r, &self.replay);

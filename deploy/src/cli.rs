@@ -104,6 +104,9 @@ pub struct LearnerArgs {
     /// supervisor such as docker compose).
     #[arg(long, conflicts_with = "resume")]
     pub auto_resume: bool,
+    /// Start over even if <runs>/<name> holds a run (its outputs are removed first).
+    #[arg(long, conflicts_with_all = ["resume", "auto_resume"])]
+    pub overwrite: bool,
     /// Results root: the run goes to <runs>/<name>.
     #[arg(long, default_value = "runs")]
     pub runs: PathBuf,

@@ -26,8 +26,16 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
     let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
     let run_dir = args.runs.join(&config.name);
     let stop = stop_flag()?;
-    let resume = args.resume
-        || (args.auto_resume && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists());
+    let held = run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists();
+    let resume = args.resume || (args.auto_resume && held);
+    if !resume && held {
+        anyhow::ensure!(
+            args.overwrite,
+            "{} already holds a run; use --resume to continue it, --overwrite to start over, or --set name=OTHER",
+            run_dir.display()
+        );
+        learner::core::clear_run_outputs(&run_dir);
+    }
     let opts = NodeOptions {
         run_dir: run_dir.clone(),
         listen,
@@ -52,6 +60,13 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
 pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     let config = crate::load_config(args.cfg.config.as_deref(), &args.cfg.set)?;
     let learner = endpoint_or(&config.cluster.learner_endpoint, args.learner.as_ref())?;
+    if let Some(e) = args.envs {
+        let max = comix::config::MAX_ENVS;
+        anyhow::ensure!(
+            (1..=max).contains(&e),
+            "--envs {e}: must be in 1..={max}, like train.n_envs"
+        );
+    }
     let stop = stop_flag()?;
     let opts = ActorOptions {
         id: args.id,
@@ -83,6 +98,14 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     if stop.load(Ordering::Relaxed) {
         return Err(crate::Interrupted.into());
     }
+    anyhow::ensure!(
+        !s.lost_learner,
+        "actor {}: {} within --join-timeout {}",
+        args.id,
+        s.stop_reason,
+        args.join_timeout
+            .map_or("(none)".into(), |t| format!("{t} s"))
+    );
     Ok(())
 }
 
@@ -107,29 +130,60 @@ fn spawn(exe: &Path, args: &[String], log: Option<&Path>) -> anyhow::Result<Chil
         .with_context(|| format!("starting {} {}", exe.display(), args.join(" ")))
 }
 
+/// The cluster's config, run directory and results root: fresh, from `--config`, `--set` and
+/// `--seed` under `--runs`; resumed, from the run's own `config.toml` (plus `--set`) in the
+/// directory `--resume` names, whose parent is then the root.
+fn cluster_run(args: &TrainArgs) -> anyhow::Result<(comix::config::Config, PathBuf, PathBuf)> {
+    match &args.resume {
+        Some(dir) => {
+            let name = dir
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .ok_or_else(|| {
+                    anyhow::anyhow!("--resume {}: not a run directory", dir.display())
+                })?;
+            // The learner finds the run as <root>/<name>: the directory's name is the run's.
+            let mut set = args.cfg.set.clone();
+            set.push(format!("name={name}"));
+            let config = crate::load_config(Some(&dir.join("config.toml")), &set)?;
+            let root = match dir.parent() {
+                Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+                _ => PathBuf::from("."),
+            };
+            Ok((config, dir.clone(), root))
+        }
+        None => {
+            let mut set = args.cfg.set.clone();
+            if let Some(seed) = args.seed {
+                set.push(format!("seed={seed}"));
+            }
+            let config = crate::load_config(args.cfg.config.as_deref(), &set)?;
+            let run_dir = args.runs.join(&config.name);
+            Ok((config, run_dir, args.runs.clone()))
+        }
+    }
+}
+
 /// The local cluster: the learner and N actors as processes on loopback; the learner's
 /// progress line is the cluster's; Ctrl-C is forwarded; actors log to `runs/<name>/actor-K.log`.
 pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<()> {
     anyhow::ensure!((1..=64).contains(&n_actors), "--actors must be in 1..=64");
-    let mut set = args.cfg.set.clone();
-    if let Some(seed) = args.seed {
-        set.push(format!("seed={seed}"));
-    }
-    let config = crate::load_config(args.cfg.config.as_deref(), &set)?;
+    let (config, run_dir, runs_root) = cluster_run(args)?;
+    let resume = args.resume.is_some();
     let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
     let connect = listen.replace("0.0.0.0", "127.0.0.1");
-    let run_dir: PathBuf = args.runs.join(&config.name);
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    if args.resume.is_none()
-        && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists()
-        && !args.overwrite
-    {
+    let held = run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists();
+    if resume {
+        anyhow::ensure!(held, "{} holds no checkpoint to resume", run_dir.display());
+    } else if held && !args.overwrite {
         anyhow::bail!(
-            "{} already holds a run; add --overwrite to start over or --set name=OTHER",
+            "{} already holds a run; use --resume {} to continue it, --overwrite to start over, or --set name=OTHER",
+            run_dir.display(),
             run_dir.display()
         );
     }
-    if args.overwrite {
+    if !resume && args.overwrite {
         learner::core::clear_run_outputs(&run_dir);
     }
     // Every process reads the same resolved config.
@@ -138,7 +192,7 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
         .with_context(|| format!("writing {}", launch.display()))?;
     let exe = std::env::current_exe().context("locating the comix binary")?;
     let cfg_arg = launch.to_string_lossy().into_owned();
-    let runs_arg = args.runs.to_string_lossy().into_owned();
+    let runs_arg = runs_root.to_string_lossy().into_owned();
 
     let stop = stop_flag()?;
     let mut learner_args = vec![
@@ -152,6 +206,9 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
     ];
     if args.quiet {
         learner_args.push("--quiet".into());
+    }
+    if resume {
+        learner_args.push("--resume".into());
     }
     let mut learner = spawn(&exe, &learner_args, None)?;
     let mut actors: Vec<Child> = Vec::new();

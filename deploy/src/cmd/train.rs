@@ -81,6 +81,10 @@ pub(crate) fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     println!("{}", describe_policy(dir));
     let watching = args.render || args.gif.is_some();
     let episodes = args.episodes.unwrap_or(if watching { 1 } else { 100 });
+    anyhow::ensure!(
+        episodes >= 1,
+        "--episodes {episodes}: evaluate at least one episode"
+    );
     let mut writer = match &args.trace {
         Some(p) => Some(BufWriter::new(
             File::create(p).with_context(|| format!("creating {}", p.display()))?,
