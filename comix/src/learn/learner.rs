@@ -19,8 +19,7 @@ use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
 use crate::env::EnvInfo;
 use crate::fast::serial;
 use crate::model::{
-    self, CoMixNet, Coordinator, Mixer, NetDims, QNet, default_device, mean_intent,
-    mean_intent_alternatives, plans,
+    self, CoMixNet, Coordinator, Mixer, NetDims, QNet, SeqTape, default_device, plans,
 };
 use crate::replay::Batch;
 
@@ -234,23 +233,18 @@ impl Learner {
         let q_net = &self.online.q;
         // x_t = FE(o_t) for every step at once. // [n, (C+1)·B, h]
         let x_all = q_net.features(inp.obs.clone());
-        // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, B, h] each
-        let mut h_t = inp.h0.clone();
-        let mut hs = Vec::with_capacity(c);
-        for t in 0..c {
-            h_t = q_net.recur(x_all.clone().narrow(1, t * b, b), h_t);
-            hs.push(h_t.clone());
-        }
-        let h_seq = Tensor::cat(hs, 1); // [n, R, h]
+        // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, R, h], [n, B, h]
+        let (h_seq, h_t) = q_net.unroll(x_all.clone().narrow(1, 0, c * b), inp.h0.clone(), b);
         let q_self = q_net.q_self(h_seq.clone()); // [n, R, A]
-        let intents = q_net.intents(inp.table.clone()); // [n, R, n, h]
-        let (q, q_coord) = match &intents {
-            Some(u) => {
-                let (mean, any) = mean_intent(u.clone(), inp.listen.clone());
+        // E_i's first layer for every sender; its last runs after the mean. // [n, R, n, h]
+        let intents = q_net.intents.as_ref().map(|e| e.hidden(inp.table.clone()));
+        let (q, q_coord) = match (&intents, &q_net.intents) {
+            (Some(u), Some(e)) => {
+                let (mean, any) = e.listened(u.clone(), inp.listen.clone());
                 let comb = q_net.combine(q_self.clone(), h_seq.clone(), mean, any);
                 (comb.q, comb.q_coord)
             }
-            None => (q_self.clone(), q_self.zeros_like()),
+            _ => (q_self.clone(), q_self.zeros_like()),
         };
         OnlineUnroll {
             x_all,
@@ -539,7 +533,7 @@ impl Learner {
 
     /// Step 5b: the hard target copy on its period, and the Polyak average of the acting
     /// weights θ̄ ← (1 − τ)θ̄ + τθ (the soft target update runs with the optimiser step).
-    fn update_targets(&mut self) {
+    pub(super) fn update_targets(&mut self) {
         let hard = self.train.target.update == TargetUpdate::Hard;
         if hard && self.updates.is_multiple_of(self.train.target.hard_every) {
             self.target_q = self.online.q.valid();
@@ -557,10 +551,9 @@ impl Learner {
     }
 
     /// The Coordinator's branch of the update, on its own thread: its replay over the stored
-    /// messages of chunks `0..k` (gradient), whose end state goes to the Q branch at once
-    /// (double Q); then L_C (thesis eq. 3.8, opt-out refinement) from the gains the Q branch
-    /// sends ([`Self::lc_gains`]), its backward, and its gradient norm (the Coordinator is not
-    /// clipped, docs/design.md "The update"; the norm only guards the step).
+    /// messages of chunks `0..k` ([`Self::coord_replay`]), whose end state goes to the Q branch
+    /// at once (double Q); then L_C from the gains the Q branch sends ([`Self::lc_gains`]) and
+    /// its backward ([`Self::coord_loss`]).
     pub(super) fn coord_branch(
         &self,
         coord: &Coordinator,
@@ -570,21 +563,57 @@ impl Learner {
         k: usize,
         (from_main, to_main): (Receiver<Option<Tensor<3>>>, SyncSender<Tensor<3>>),
     ) -> Result<CoordGrads, Error> {
-        let d = self.dims;
-        let (n, b, c) = (d.n_agents, inp.b, inp.c);
+        let replayed = self.coord_replay(coord, hc0, inp, present_now, k);
+        // The Q branch may have returned early (an error); nothing then waits for it.
+        let _ = to_main.send(replayed.hc_end.clone());
+        let gain = from_main.recv().map_err(|_| side_failed())?;
+        self.coord_loss(coord, replayed, gain, inp, present_now, k)
+    }
+
+    /// Step 2: the Coordinator over the stored messages of chunks `0..k`, with gradient.
+    pub(super) fn coord_replay(
+        &self,
+        coord: &Coordinator,
+        hc0: &Tensor<3>,
+        inp: &Inputs,
+        present_now: &Tensor<3>,
+        k: usize,
+    ) -> Replayed {
+        let (c, b) = (inp.c, inp.b);
         let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
-        // [n, C·k, n, 2] logits with gradient; the state after step C−1 (no gradient).
-        let (logits, hc_end) = coord.forward_seq(
+        // [n, C·k, n, 2] logits with gradient; the state after step C−1 (no gradient); the
+        // tape that forms the recurrence's weight gradients after the backward.
+        let (logits, hc_end, tape) = coord.replay_seq(
             sub(inp.own.clone()),
             table_chunks(inp.table.clone(), c, b, 0, k),
             sub(present_now.clone()),
             hc0.clone().narrow(1, 0, k),
             k,
         );
-        // The Q branch may have returned early (an error); nothing then waits for it.
-        let _ = to_main.send(hc_end.without_autodiff()); // [n, k, 2hc]
-        let Some(gain) = from_main.recv().map_err(|_| side_failed())? else {
-            // No intents (no comm): no L_C.
+        Replayed {
+            logits,
+            hc_end: hc_end.without_autodiff(),
+            tape,
+        }
+    }
+
+    /// L_C (thesis eq. 3.8, opt-out refinement) of the replay from the Q branch's gains
+    /// (`None`: no intents, no comm, no L_C), its backward, and its gradient norm (the
+    /// Coordinator is not clipped, docs/design.md "The update"; the norm only guards the step).
+    pub(super) fn coord_loss(
+        &self,
+        coord: &Coordinator,
+        replayed: Replayed,
+        gain: Option<Tensor<3>>,
+        inp: &Inputs,
+        present_now: &Tensor<3>,
+        k: usize,
+    ) -> Result<CoordGrads, Error> {
+        let d = self.dims;
+        let (n, b, c) = (d.n_agents, inp.b, inp.c);
+        let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
+        let Replayed { logits, tape, .. } = replayed;
+        let Some(gain) = gain else {
             return Ok(CoordGrads {
                 grads: Vec::new(),
                 norm: 0.0,
@@ -630,10 +659,7 @@ impl Learner {
             vec![loss.clone().without_autodiff(), listened, good, entropy],
             0,
         ));
-        let grads = host_grads(
-            coord,
-            &mut GradientsParams::from_grads(loss.backward(), coord),
-        );
+        let grads = coord_host_grads(coord, loss.clone(), tape);
         let norm = global_norm(&grads);
         Ok(CoordGrads {
             grads,
@@ -735,11 +761,12 @@ impl Learner {
     }
 
     /// gain_ik = max(0, w̄_i · (maxQ_i(mask with (i, k) flipped) − maxQ_i(mask as chosen))),
-    /// re-running only the combination step with the alternative masks; no gradient.
+    /// re-running only the combination step with the alternative masks; no gradient; 0 at the
+    /// self pair. `u`: E_i's first layer ([`crate::model::IntentNet::hidden`]).
     /// `coord_loss = inverse / true`: one alternative per receiver (full inversion / listen to
     /// all), its gain repeated over k. All inputs plain; returns `[n, R, n]`.
     #[allow(clippy::too_many_arguments)]
-    fn coordination_gain(
+    pub(super) fn coordination_gain(
         &self,
         qnet: &QNet,
         u: Tensor<4>,
@@ -750,8 +777,10 @@ impl Learner {
         present: Tensor<3>,
         states: Tensor<2>,
     ) -> Tensor<3> {
-        let [n, rows, a] = q.dims();
-        let hd = h.dims()[2];
+        let [n, rows, _] = q.dims();
+        let Some(e) = &qnet.intents else {
+            return q.zeros_like().narrow(2, 0, n);
+        };
         let max_q = q.max_dim(2); // [n, R, 1]
         let w_bar = if self.train.coord.weights {
             // w̄_i = mean over hm of |A1_target(s)| for agent i.
@@ -764,28 +793,26 @@ impl Learner {
         };
         match self.train.coord.loss {
             CoordLoss::Optout => {
-                // Alternative k flips every receiver's decision about sender k (only row i of
-                // the mask matters for Q_i, so this is "(i, k) flipped" for every i at once).
-                let eye = Tensor::<2>::eye(n, &self.plain).reshape([1, 1, n, n]); // [·, ·, k, j]
+                if n < 2 {
+                    return max_q.zeros_like(); // [1, R, 1]: no peer
+                }
+                // Alternative p of receiver i flips its decision about sender j = p + [p ≥ i]
+                // alone (the self pair has no decision; only row i of the mask matters for Q_i).
+                let flips = peer_flips(n, &self.plain); // [n, 1, n−1, n]
                 let c4 = chosen.reshape([n, rows, 1, n]);
-                let flipped = c4.clone() + eye.clone() - c4 * eye.mul_scalar(2.0); // XOR at j = k
-                let alt = flipped * present.reshape([n, rows, 1, n]); // [n, R, K = n, n]
-                let (mean, any) = mean_intent_alternatives(u, alt); // [n, R·K, h]
-                let repeat = |t: Tensor<3>, w: usize| {
-                    t.reshape([n, rows, 1, w])
-                        .expand([n, rows, n, w])
-                        .reshape([n, rows * n, w])
-                };
-                let alt_q = qnet.combine(repeat(q_self, a), repeat(h, hd), mean, any).q;
-                let alt_max = alt_q.max_dim(2).reshape([n, rows, n]); // [n, R, K]
-                relu((alt_max - max_q) * w_bar)
+                let flipped = c4.clone() + flips.clone() - c4 * flips.mul_scalar(2.0); // XOR
+                let alt = flipped * present.reshape([n, rows, 1, n]); // [n, R, n−1, n]
+                let (mean, any) = e.listened_alternatives(u, alt); // [n, R·(n−1), h]
+                let alt_q = qnet.combine_alternatives(q_self, h, mean, any, n - 1);
+                let alt_max = alt_q.max_dim(2).reshape([n, rows, n - 1]);
+                to_sender_positions(relu((alt_max - max_q) * w_bar)) // [n, R, n]
             }
             CoordLoss::Inverse | CoordLoss::True => {
                 let alt = match self.train.coord.loss {
                     CoordLoss::Inverse => (chosen.neg() + 1.0) * present.clone(),
                     _ => present.clone(),
                 };
-                let (mean, any) = mean_intent(u, alt);
+                let (mean, any) = e.listened(u, alt);
                 let alt_max = qnet.combine(q_self, h, mean, any).q.max_dim(2); // [n, R, 1]
                 relu((alt_max - max_q) * w_bar).expand([n, rows, n])
             }
@@ -953,6 +980,15 @@ pub(super) struct OnlinePlain {
     q: Tensor<3>,
 }
 
+/// The Coordinator's replay ([`Learner::coord_replay`]).
+pub(super) struct Replayed {
+    /// `[n, C·k, n, 2]` with gradient
+    logits: Tensor<4>,
+    /// `[n, k, 2hc]` the state after step C−1, plain
+    pub(super) hc_end: Tensor<3>,
+    tape: SeqTape,
+}
+
 /// What the Coordinator's branch hands back: its gradients, their norm, and
 /// `[L_C, listened pairs, good pairs, Σ decision entropy]`.
 pub(super) struct CoordGrads {
@@ -1011,7 +1047,7 @@ pub(super) struct Grads {
 
 impl Grads {
     /// Every loss and gradient norm is finite (else the update must not step).
-    fn finite(&self) -> bool {
+    pub(super) fn finite(&self) -> bool {
         let (coord_loss, norm_c) = self
             .coord
             .as_ref()
@@ -1026,6 +1062,63 @@ impl Grads {
         .iter()
         .all(|v| v.is_finite())
     }
+}
+
+/// The Coordinator's host gradients of `loss` (traversal order) after a
+/// [`Coordinator::replay_seq`]: W_own, b_own, W_peer, W_hh and b_hh entered it as constants, so
+/// theirs come from the tape (model/coord_seq.rs), the heads' from autodiff.
+pub(super) fn coord_host_grads(
+    coord: &Coordinator,
+    loss: Tensor<1>,
+    tape: SeqTape,
+) -> Vec<Option<Vec<f32>>> {
+    let mut g = loss.backward();
+    let taped = tape.grads(&mut g);
+    let mut grads = host_grads(coord, &mut GradientsParams::from_grads(g, coord));
+    for (slot, grad) in grads.iter_mut().zip(taped) {
+        debug_assert!(
+            slot.is_none(),
+            "a taped parameter also had an autodiff gradient"
+        );
+        *slot = grad;
+    }
+    grads
+}
+
+/// `flips[i, 0, p, j]` = 1 where j is receiver i's p-th peer, p + [p ≥ i]. // [n, 1, n−1, n]
+fn peer_flips(n: usize, device: &Device) -> Tensor<4> {
+    let v: Vec<f32> = (0..n * (n - 1) * n)
+        .map(|x| {
+            let (i, p, j) = (x / ((n - 1) * n), (x / n) % (n - 1), x % n);
+            f32::from(u8::from(j == p + usize::from(p >= i)))
+        })
+        .collect();
+    Tensor::from_data(TensorData::new(v, [n, 1, n - 1, n]), device)
+}
+
+/// Per-peer values `[n, R, n−1]` (receiver i's p-th peer, as [`peer_flips`]) at sender
+/// positions `[n, R, n]`, 0 at the self pair.
+fn to_sender_positions(per_peer: Tensor<3>) -> Tensor<3> {
+    let [n, rows, _] = per_peer.dims();
+    let device = per_peer.device();
+    let pick: Vec<i64> = (0..n * n)
+        .map(|ij| {
+            let (i, j) = (ij / n, ij % n);
+            (i * (n - 1) + if j == i { 0 } else { j - usize::from(j > i) }) as i64
+        })
+        .collect();
+    let not_self: Vec<f32> = (0..n * n)
+        .map(|ij| f32::from(u8::from(ij / n != ij % n)))
+        .collect();
+    let not_self = Tensor::<3>::from_data(TensorData::new(not_self, [n, 1, n]), &device);
+    let pick = Tensor::<1, Int>::from_data(TensorData::new(pick, [n * n]), &device);
+    per_peer
+        .swap_dims(0, 1) // [R, n, n−1]
+        .reshape([rows, n * (n - 1)])
+        .select(1, pick)
+        .reshape([rows, n, n])
+        .swap_dims(0, 1)
+        * not_self
 }
 
 /// pair_mask: i ≠ k, both alive, at the loss-carrying steps of chunks `0..k`. // [n, C·k, n]
@@ -1143,13 +1236,7 @@ fn greedy_unroll(
     let [n, tb, _] = x.dims();
     let steps = tb / b;
     let kept = (steps - keep_from) * b;
-    let mut h = h0;
-    let mut hs = Vec::with_capacity(steps);
-    for t in 0..steps {
-        h = qnet.recur(x.clone().narrow(1, t * b, b), h);
-        hs.push(h.clone());
-    }
-    let h_seq = Tensor::cat(hs, 1); // [n, T·B, h]
+    let (h_seq, _) = qnet.unroll(x.clone(), h0, b); // [n, T·B, h]
     let q_self = qnet.q_self(h_seq.clone()); // [n, T·B, A]
     let (Some(coord), Some(hc)) = (coord, hc0) else {
         return q_self.narrow(1, keep_from * b, kept);
@@ -1167,10 +1254,10 @@ fn greedy_unroll(
         .float()
         .reshape([n, kept, n])
         * present.narrow(1, keep_from * b, kept);
-    let Some(u) = qnet.intents(table.narrow(0, keep_from * b, kept)) else {
+    let Some(e) = &qnet.intents else {
         return q_self.narrow(1, keep_from * b, kept);
     };
-    let (mean, any) = mean_intent(u, listen);
+    let (mean, any) = e.listened(e.hidden(table.narrow(0, keep_from * b, kept)), listen);
     qnet.combine(
         q_self.narrow(1, keep_from * b, kept),
         h_seq.narrow(1, keep_from * b, kept),

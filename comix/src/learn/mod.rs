@@ -24,15 +24,19 @@
 //! fixed, so an update is deterministic.
 //!
 //! [`Learner::state_bytes`] / [`Learner::load_state`] hold everything for an exact resume.
+//! [`Learner::profile`] runs an update's parts one after another and times them, beside their
+//! multiply-adds ([`update_costs`]), for `comix bench train` (docs/design.md "Speed").
 
 mod batch;
 mod diagnostics;
 mod learner;
 mod optim;
+mod profile;
 mod schedule;
 
 pub use crate::replay::Batch;
 pub use learner::{Learner, UpdateStats};
+pub use profile::{Part, update_costs};
 
 #[cfg(test)]
 mod tests;

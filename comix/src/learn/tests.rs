@@ -12,7 +12,7 @@ use super::*;
 use crate::Error;
 use crate::config::{AgentConfig, Combine, Config, CoordLoss, TargetUpdate, TdLoss};
 use crate::env::EnvInfo;
-use crate::model::{Mixer, Policy, RecurrentState, default_device};
+use crate::model::{Mixer, Policy, RecurrentState, default_device, mean_intent};
 
 fn info(n: usize) -> EnvInfo {
     EnvInfo {
@@ -908,4 +908,96 @@ fn greedy_batch(learner: &Learner, batch: &Batch) -> Batch {
         }
     }
     out
+}
+
+/// Random `[n, rows, n]` 0/1 flags off the diagonal (a present or listened mask).
+fn random_pairs(n: usize, rows: usize, seed: u64, p: f64) -> Vec<f32> {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    (0..n * rows * n)
+        .map(|x| {
+            let (i, j) = (x / (rows * n), x % n);
+            f32::from(u8::from(i != j && rng.random_bool(p)))
+        })
+        .collect()
+}
+
+#[test]
+fn the_gains_equal_flipping_each_pair_alone_and_rerunning_the_combination() {
+    for combine in [Combine::Additive, Combine::Gated] {
+        let (n, rows) = (4, 5);
+        let cfg = config(true, combine);
+        let learner = Learner::new(&cfg, &info(n));
+        let net = learner.online().valid();
+        let q_net = &net.q;
+        let e = q_net.intents.as_ref().unwrap();
+        let d = learner.dims();
+        let dev = default_device();
+        let mut init = crate::model::init::Init::new(4);
+        let mut random = |shape: [usize; 3]| {
+            Tensor::<3>::from_data(
+                TensorData::new(init.normal(shape.iter().product(), 1.0), shape),
+                &dev,
+            )
+        };
+        let table = random([rows, n, d.msg_dim()]);
+        let h = random([n, rows, d.hidden]);
+        let q_self = random([n, rows, d.n_actions]);
+        let states = random([1, rows, d.state_dim]).reshape([rows, d.state_dim]);
+        let present_v = random_pairs(n, rows, 1, 0.8);
+        let chosen_v: Vec<f32> = random_pairs(n, rows, 2, 0.5)
+            .iter()
+            .zip(&present_v)
+            .map(|(c, p)| c * p)
+            .collect();
+        let mask =
+            |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [n, rows, n]), &dev);
+        // The plain composition: every intent through both layers, the mean, the combination.
+        let u_full = e.forward(table.clone());
+        let max_q_of = |listen: Tensor<3>| {
+            let (mean, any) = mean_intent(u_full.clone(), listen);
+            let q = q_net.combine(q_self.clone(), h.clone(), mean, any).q;
+            crate::model::to_vec(q.max_dim(2)) // [n·R]
+        };
+        let (mean, any) = mean_intent(u_full.clone(), mask(&chosen_v));
+        let q = q_net.combine(q_self.clone(), h.clone(), mean, any).q;
+        let base = max_q_of(mask(&chosen_v));
+        let w_bar =
+            crate::model::to_vec(learner.target_mixer.w_bar(states.clone()).swap_dims(0, 1)); // [n·R]
+        let got = crate::model::to_vec(learner.coordination_gain(
+            q_net,
+            e.hidden(table),
+            q_self.clone(),
+            h.clone(),
+            q,
+            mask(&chosen_v),
+            mask(&present_v),
+            states,
+        )); // [n, R, n]
+        for i in 0..n {
+            for k in 0..n {
+                if i == k {
+                    for r in 0..rows {
+                        assert_eq!(got[(i * rows + r) * n + k], 0.0, "self pair");
+                    }
+                    continue;
+                }
+                let mut alt = chosen_v.clone();
+                for r in 0..rows {
+                    let at = (i * rows + r) * n + k;
+                    alt[at] = (1.0 - alt[at]) * present_v[at];
+                }
+                let flipped = max_q_of(mask(&alt));
+                for r in 0..rows {
+                    let ir = i * rows + r;
+                    let want = ((flipped[ir] - base[ir]) * w_bar[ir]).max(0.0);
+                    let g = got[ir * n + k];
+                    assert!(
+                        (g - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                        "{combine:?} gain ({i}, {k}) row {r}: {g} vs {want}"
+                    );
+                }
+            }
+        }
+        assert!(got.iter().any(|&g| g > 0.0), "some flip must gain");
+    }
 }

@@ -21,6 +21,7 @@
 //! bytes ([`Policy::to_bytes`]).
 
 mod codec;
+mod coord_seq;
 pub mod export;
 pub(crate) mod init;
 pub(crate) mod layers;
@@ -28,6 +29,7 @@ mod mixer;
 mod net;
 mod policy;
 
+pub use coord_seq::SeqTape;
 pub use layers::{Dense, StackedGruCell, StackedLayerNorm, StackedLinear, fast_sigmoid, fast_tanh};
 pub use mixer::Mixer;
 pub use net::{

@@ -6,12 +6,10 @@
 
 use burn::module::{Module, Param};
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use super::init::{Init, WeightInit};
-use super::layers::{
-    Dense, StackedGruCell, StackedLayerNorm, StackedLinear, fast_sigmoid, gru_update,
-};
+use super::layers::{Dense, StackedGruCell, StackedLayerNorm, StackedLinear, fast_sigmoid};
 use crate::config::{AgentConfig, Combine};
 use crate::env::EnvInfo;
 
@@ -140,6 +138,36 @@ impl IntentNet {
         let h = u.dims()[2];
         u.reshape([n, rows, n, h])
     }
+
+    /// The first layer for every receiver i and sender j, `relu(l1_i(m_j))`: `table [rows, n, P]`
+    /// → `[n, rows, n, h]`. The last layer is linear, so it runs after the mean over the
+    /// listened senders ([`Self::listened`]): n times fewer rows.
+    pub fn hidden(&self, table: Tensor<3>) -> Tensor<4> {
+        let [rows, n, p] = table.dims();
+        let x = table.reshape([1, rows * n, p]).expand([n, rows * n, p]); // [n, rows·n, P]
+        let u = relu(self.l1.forward(x)); // [n, rows·n, h]
+        let h = u.dims()[2];
+        u.reshape([n, rows, n, h])
+    }
+
+    /// The mean listened intent ū_i = mean_j E_i(m_j) = l2_i(mean_j hidden_ij) (l2 is linear), 0
+    /// where nobody is listened to, from [`Self::hidden`] and `listen [n, rows, n]`:
+    /// (`ū [n, rows, h]`, `any [n, rows, 1]`), as [`mean_intent`] of [`Self::forward`].
+    pub fn listened(&self, hidden: Tensor<4>, listen: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let (mean, any) = mean_intent(hidden, listen);
+        (self.l2.forward(mean) * any.clone(), any)
+    }
+
+    /// The same for `k` alternative masks per receiver and row, `listen [n, rows, k, n]` →
+    /// (`ū [n, rows·k, h]`, `any [n, rows·k, 1]`), as [`mean_intent_alternatives`].
+    pub fn listened_alternatives(
+        &self,
+        hidden: Tensor<4>,
+        listen: Tensor<4>,
+    ) -> (Tensor<3>, Tensor<3>) {
+        let (mean, any) = mean_intent_alternatives(hidden, listen);
+        (self.l2.forward(mean) * any.clone(), any)
+    }
 }
 
 /// Thesis eq. 3.1 (`combine = additive`): `Q_coord_i = head2_i(GRU2_i(ū_i, h'_i))`.
@@ -241,6 +269,21 @@ impl QNet {
         self.gru.forward(x, h)
     }
 
+    /// `h'_t = GRU_i(x_t, h'_{t−1})` over the T steps of `x [n, T·b, h]` from `h0 [n, b, h]`:
+    /// (`h_seq [n, T·b, h]`, the state after the last step `[n, b, h]`). The input projection
+    /// of every step runs first, in one product (it does not depend on the state).
+    pub fn unroll(&self, x: Tensor<3>, h0: Tensor<3>, b: usize) -> (Tensor<3>, Tensor<3>) {
+        let steps = x.dims()[1] / b;
+        let gi = self.gru.ih.forward(x); // [n, T·b, 3h]
+        let mut h = h0;
+        let mut hs = Vec::with_capacity(steps);
+        for t in 0..steps {
+            h = self.gru.step(gi.clone().narrow(1, t * b, b), h);
+            hs.push(h.clone());
+        }
+        (Tensor::cat(hs, 1), h)
+    }
+
     /// `Q_self_i = Hd_i(LN_i(h'_i))`: `[n, rows, h] → [n, rows, A]`. The carried hidden stays
     /// the un-normalised h'.
     pub fn q_self(&self, h: Tensor<3>) -> Tensor<3> {
@@ -286,6 +329,47 @@ impl QNet {
         } else {
             let q_coord = q_self.zeros_like();
             Combined { q: q_self, q_coord }
+        }
+    }
+}
+
+impl QNet {
+    /// [`Self::combine`] for `k` alternatives per row: `q_self [n, rows, A]`, `h [n, rows, h]`,
+    /// and ū, any of every alternative (`[n, rows·k, ·]`, alternative-minor) → Q_i
+    /// `[n, rows·k, A]`. What does not depend on ū runs once per row: GRU2's hidden
+    /// projection (additive), the h' half of F_i's first layer (gated).
+    pub fn combine_alternatives(
+        &self,
+        q_self: Tensor<3>,
+        h: Tensor<3>,
+        mean_intent: Tensor<3>,
+        any: Tensor<3>,
+        k: usize,
+    ) -> Tensor<3> {
+        let [n, rows, a] = q_self.dims();
+        let repeat = |t: Tensor<3>| {
+            let w = t.dims()[2];
+            t.reshape([n, rows, 1, w])
+                .expand([n, rows, k, w])
+                .reshape([n, rows * k, w])
+        };
+        if let Some(add) = &self.additive {
+            let gi = add.gru.ih.forward(mean_intent); // [n, rows·k, 3h]
+            let gh = repeat(add.gru.hh.forward(h.clone())); // [n, rows·k, 3h]
+            let h2 = crate::fast::gru_gates(gi, gh, repeat(h));
+            repeat(q_self) + add.head.forward(h2) * any
+        } else if let Some(g) = &self.gated {
+            // F_i's first layer on [h', ū] is h'·W_h + ū·W_u + b.
+            let hd = h.dims()[2];
+            let w = g.f1.weight.val(); // [n, 2h, h]
+            let from_h = repeat(h.matmul(w.clone().narrow(1, 0, hd))); // [n, rows·k, h]
+            let pre = from_h + mean_intent.matmul(w.narrow(1, hd, hd)) + g.f1.bias.val();
+            let gate = fast_sigmoid(g.f2.forward(relu(pre)));
+            let q_self = repeat(q_self);
+            q_self.clone() + q_self * gate * any
+        } else {
+            let _ = a;
+            repeat(q_self)
         }
     }
 }
@@ -404,7 +488,10 @@ impl Coordinator {
 
     /// [`Self::forward`] over T consecutive steps of `b` rows each (row `t·b + r`), the state
     /// carried from step to step: inputs `[n, T·b, …]` / `[T·b, n, P]`, `h0 [n, b, 2hc]`.
-    /// Projections and heads run once for all steps; only the recurrence loops.
+    /// The input projections of every step and position run before the recurrence
+    /// (`model/coord_seq.rs`); only the hidden projections loop. On the autodiff device the
+    /// gradient flows through every part; the learner's replay uses
+    /// [`Self::replay_seq`] instead, which forms the weight gradients in one product each.
     pub fn forward_seq(
         &self,
         own: Tensor<3>,
@@ -413,103 +500,7 @@ impl Coordinator {
         h0: Tensor<3>,
         b: usize,
     ) -> (Tensor<4>, Tensor<3>) {
-        let [n, rows, p] = own.dims();
-        let (hc, g) = (self.hidden, 3 * self.hidden);
-        let device = own.device();
-        if n < 2 {
-            return (Tensor::zeros([n, rows, n, 2], &device), h0);
-        }
-        let (k_len, slots) = (n - 1, 2 * n);
-        let steps = rows / b;
-        // Sequence position k of receiver i is sender j(i, k) = k + [k ≥ i]; the backward slot
-        // of i reads i's sequence reversed.
-        let sender = |i: usize, k: usize| k + usize::from(k >= i);
-        let seq_sender = |s: usize, k: usize| {
-            let (dir, i) = (s / n, s % n);
-            sender(i, if dir == 0 { k } else { k_len - 1 - k })
-        };
-        let index = |v: Vec<i64>| {
-            let len = v.len();
-            Tensor::<1, Int>::from_data(TensorData::new(v, [len]), &device)
-        };
-        // senders[k][s] = the sender at position k of slot s.
-        let senders: Vec<Tensor<1, Int>> = (0..k_len)
-            .map(|k| index((0..slots).map(|s| seq_sender(s, k) as i64).collect()))
-            .collect();
-        // W_peer per slot, a strided view (gemm reads it in place). // [2n, P, 3hc]
-        let w_peer = self.peer.val().reshape([p, slots, g]).swap_dims(0, 1);
-        let mask_pick: Vec<i64> = (0..slots)
-            .flat_map(|s| (0..k_len).map(move |k| ((s % n) * n + seq_sender(s, k)) as i64))
-            .collect();
-        // mask[s, r, k] = present[i, r, j], j = seq_sender(s, k). // [2n, rows, n−1, 1]
-        let mask = present
-            .permute([1, 0, 2])
-            .reshape([rows, n * n])
-            .select(1, index(mask_pick))
-            .reshape([rows, slots, k_len, 1])
-            .permute([1, 0, 2, 3]);
-
-        // The recurrence: T steps × (n − 1) positions, both directions of all receivers at once.
-        let mut h = Tensor::cat(vec![h0.clone().narrow(2, 0, hc), h0.narrow(2, hc, hc)], 0); // [2n, b, hc]
-        let mut outs = Vec::with_capacity(steps);
-        for t in 0..steps {
-            // gi[s, r, k] = m_i W_own + b + m_j W_peer[s], j = seq_sender(s, k): the receiver
-            // part once per step, the sender part per position from the gathered messages
-            // (constants), so no projection is made for the self pair and nothing is sliced
-            // out of a larger product (whose backward would scatter into zeros).
-            let own_proj = self
-                .own
-                .forward(own.clone().narrow(1, t * b, b)) // [n, b, 2·3hc]
-                .reshape([n, b, 2, g])
-                .permute([2, 0, 1, 3])
-                .reshape([slots, b, g]);
-            let table_t = table.clone().narrow(0, t * b, b); // [b, n, P]
-            let mask_t = mask.clone().narrow(1, t * b, b);
-            let mut out_t = Vec::with_capacity(k_len);
-            for (k, senders_k) in senders.iter().enumerate() {
-                let m_k = mask_t.clone().narrow(2, k, 1).reshape([slots, b, 1]);
-                let m_j = table_t.clone().select(1, senders_k.clone()).swap_dims(0, 1); // [2n, b, P]
-                let gi = own_proj.clone() + m_j.matmul(w_peer.clone()); // [2n, b, 3hc]
-                let h_new = gru_update(gi, &self.hh, h.clone(), hc);
-                // Present: take the step; absent: skip it (state unchanged, output 0).
-                h = h.clone() + (h_new - h) * m_k.clone();
-                out_t.push(h.clone() * m_k);
-            }
-            outs.push(Tensor::stack::<4>(out_t, 2)); // [2n, b, n−1, hc]
-        }
-        let out = Tensor::cat(outs, 1); // [2n, rows, n−1, hc], backward half reversed
-        let scores = Tensor::cat(
-            vec![out.clone().narrow(0, 0, n), out.narrow(0, n, n).flip([2])],
-            3,
-        ); // [n, rows, n−1, 2hc]
-        let h1 = Tensor::cat(vec![h.clone().narrow(0, 0, n), h.narrow(0, n, n)], 2); // [n, b, 2hc]
-        let mut z = scores.reshape([n, rows * k_len, 2 * hc]);
-        if let Some(ln) = &self.ln {
-            z = ln.forward(z);
-        }
-        let logits = self.head2.forward(relu(self.head1.forward(z))); // [n, rows·(n−1), 2]
-        // Back to sender positions j: logit (i, j) sits at k = j − [j > i]; the self pair reads
-        // position 0 and is zeroed.
-        let pick: Vec<i64> = (0..n)
-            .flat_map(|i| {
-                (0..n).map(move |j| {
-                    (i * k_len + if j == i { 0 } else { j - usize::from(j > i) }) as i64
-                })
-            })
-            .collect();
-        let not_self: Vec<f32> = (0..n * n)
-            .map(|ij| f32::from(u8::from(ij / n != ij % n)))
-            .collect();
-        let not_self = Tensor::<4>::from_data(TensorData::new(not_self, [n, 1, n, 1]), &device);
-        let logits = logits
-            .reshape([n, rows, k_len, 2])
-            .permute([1, 0, 2, 3])
-            .reshape([rows, n * k_len, 2])
-            .select(1, index(pick))
-            .reshape([rows, n, n, 2])
-            .permute([1, 0, 2, 3])
-            * not_self;
-        (logits, h1)
+        self.run_seq(own, table, present, h0, b)
     }
 }
 
@@ -562,7 +553,7 @@ pub fn plans(x: Tensor<3>, q_self: Tensor<3>, alive: Tensor<3>) -> Tensor<3> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::model::default_device;
     use crate::model::layers::tests::{
@@ -601,7 +592,7 @@ mod tests {
     }
 
     /// Randomise every bias (zero at init) so the tests see them.
-    fn with_random_biases(net: CoMixNet, seed: u64) -> CoMixNet {
+    pub(crate) fn with_random_biases(net: CoMixNet, seed: u64) -> CoMixNet {
         struct Shake(Init);
         impl burn::module::ModuleMapper for Shake {
             fn map_float<const D: usize>(
@@ -706,6 +697,56 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_unroll_equals_one_recur_per_step() {
+        let dev = default_device();
+        let d = dims(true, Combine::Additive, true, 2);
+        let net = with_random_biases(CoMixNet::new(d, 2, &dev), 3);
+        let (n, b, steps, h) = (d.n_agents, 2, 4, d.hidden);
+        let mut init = Init::new(6);
+        let x = random(&mut init, [n, steps * b, h], &dev);
+        let h0 = random(&mut init, [n, b, h], &dev);
+        let (h_seq, h_last) = net.q.unroll(x.clone(), h0.clone(), b);
+        let mut state = h0;
+        let mut want = Vec::new();
+        for t in 0..steps {
+            state = net.q.recur(x.clone().narrow(1, t * b, b), state);
+            want.push(state.clone());
+        }
+        assert_close(&data(h_seq), &data(Tensor::cat(want, 1)), 1e-6, "h_seq");
+        assert_close(&data(h_last), &data(state), 1e-6, "h_last");
+    }
+
+    #[test]
+    fn the_listened_mean_equals_the_mean_of_every_intent() {
+        let dev = default_device();
+        let d = NetDims {
+            n_agents: 4,
+            ..dims(true, Combine::Additive, false, 2)
+        };
+        let net = with_random_biases(CoMixNet::new(d, 8, &dev), 2);
+        let e = net.q.intents.as_ref().unwrap();
+        let (n, rows) = (d.n_agents, 3);
+        let mut init = Init::new(5);
+        let table = random(&mut init, [rows, n, d.msg_dim()], &dev);
+        // Row 0: nobody listened to (ū must be 0, not l2's bias); the others mixed.
+        let listen_v: Vec<f32> = (0..n * rows * n)
+            .map(|x| {
+                let (i, r, j) = (x / (rows * n), (x / n) % rows, x % n);
+                f32::from(u8::from(r > 0 && i != j && (i + j + r) % 2 == 0))
+            })
+            .collect();
+        let listen = Tensor::<3>::from_data(TensorData::new(listen_v, [n, rows, n]), &dev);
+        let (want, want_any) = mean_intent(e.forward(table.clone()), listen.clone());
+        let (got, any) = e.listened(e.hidden(table.clone()), listen.clone());
+        assert_close(&data(got), &data(want), 1e-5, "ū");
+        assert_eq!(data(any), data(want_any));
+        let alt = listen.reshape([n, rows, 1, n]).expand([n, rows, 2, n]);
+        let (want, _) = mean_intent_alternatives(e.forward(table.clone()), alt.clone());
+        let (got, _) = e.listened_alternatives(e.hidden(table), alt);
+        assert_close(&data(got), &data(want), 1e-5, "ū of alternatives");
     }
 
     /// Naive BiGRU of receiver i over an explicit (shortened) sender list, one row.

@@ -15,7 +15,7 @@ use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 
 use super::codec;
-use super::net::{CoMixNet, NetDims, mean_intent};
+use super::net::{CoMixNet, NetDims};
 use crate::Error;
 use crate::config::AgentConfig;
 use crate::env::EnvInfo;
@@ -419,10 +419,11 @@ impl Policy {
             };
         }
 
-        // Intents u_ij = E_i(m_j), mean over the listened peers, combination.
-        let u = intent_net.forward(table); // [n, E, n, h]
+        // Intents u_ij = E_i(m_j), mean over the listened peers (E_i's last layer after the
+        // mean, `IntentNet::listened`), combination.
+        let u = intent_net.hidden(table); // [n, E, n, h]
         let listen_t = Tensor::<3>::from_data(TensorData::new(listen_f, [n, rows, n]), dev);
-        let (mean, any) = mean_intent(u, listen_t);
+        let (mean, any) = intent_net.listened(u, listen_t);
         let q_t = self
             .net
             .q

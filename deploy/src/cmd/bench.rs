@@ -8,7 +8,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 
 use comix::config::CoordSampling;
 use comix::explore::ActionSelection;
-use comix::learn::Learner;
+use comix::learn::{Learner, Part, update_costs};
 use comix::model::Policy;
 use comix::replay::Replay;
 use comix::runner::Runner;
@@ -141,6 +141,16 @@ fn bench_train(
         learner.update(&b)?;
     }
     let upd_s = start.elapsed().as_secs_f64() / n_updates as f64;
+    // Where the time goes: as many more updates, their parts one after another, each timed.
+    let mut part_s = [0.0f64; Part::ALL.len()];
+    for _ in 0..n_updates {
+        let b = replay
+            .sample(t.batch_size, t.chunk_len, &mut rng)
+            .unwrap_or_else(|| batch.clone());
+        for (slot, (_, took)) in part_s.iter_mut().zip(learner.profile(&b)?) {
+            *slot += took.as_secs_f64() / n_updates as f64;
+        }
+    }
     let start = Instant::now();
     for _ in 0..n_updates {
         policy.load_bytes(&learner.policy_bytes()?)?;
@@ -184,6 +194,11 @@ fn bench_train(
         t.batch_size,
         t.chunk_len
     );
+    print_parts(
+        &update_costs(&learner.dims(), &config.train),
+        &part_s,
+        upd_s,
+    );
     println!(
         "  weight sync   {:>9.3} ms in process (shared tensors); {:.2} ms as bytes out + in (actors)",
         sync_s * 1e3,
@@ -201,6 +216,40 @@ fn bench_train(
         loop_s
     );
     Ok(())
+}
+
+/// The profile's table: per part the multiply-adds counted from the sizes, the serial ms and
+/// their rate; then the sums beside the threaded update's ms.
+fn print_parts(costs: &[(Part, f64)], part_s: &[f64], threaded_s: f64) {
+    println!(
+        "    {:<22} {:>10} {:>9} {:>13}",
+        "part (serial)", "G mul-add", "ms", "G mul-add/s"
+    );
+    let (mut macs, mut secs) = (0.0, 0.0);
+    for ((part, cost), s) in costs.iter().zip(part_s) {
+        let rate = if *cost > 0.0 {
+            format!("{:.1}", cost / s / 1e9)
+        } else {
+            "–".into()
+        };
+        println!(
+            "    {:<22} {:>10.3} {:>9.1} {:>13}",
+            part.name(),
+            cost / 1e9,
+            s * 1e3,
+            rate
+        );
+        macs += cost;
+        secs += s;
+    }
+    println!(
+        "    {:<22} {:>10.3} {:>9.1} {:>13.1}   (threaded update {:.1} ms)",
+        "sum",
+        macs / 1e9,
+        secs * 1e3,
+        macs / secs / 1e9,
+        threaded_s * 1e3
+    );
 }
 
 /// The trainer's loop for `runner_steps` vectorised steps (acting beside the updates owed so
