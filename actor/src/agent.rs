@@ -111,6 +111,9 @@ pub struct InboxCounters {
     pub decode_errors: u64,
     /// Intents whose shapes did not fit this actor (wrong n_envs / msg_dim / agent index).
     pub rejected: u64,
+    /// Frames dropped because the inbox was full (a flood; the inbox never makes its own
+    /// agents' puts wait).
+    pub dropped: u64,
 }
 
 /// The intents of one step that arrived in time.
@@ -129,10 +132,11 @@ pub struct Inbox {
 }
 
 impl Inbox {
-    /// Subscribe to the intents of actor `actor`'s agents (`comix/<run>/a2a/<actor>/*`, FIFO of
-    /// 4096 frames).
+    /// Subscribe to the intents of actor `actor`'s agents (`comix/<run>/a2a/<actor>/*`, 4096
+    /// frames in order, more dropped and counted: this thread is also what publishes the
+    /// agents' intents into it, so a full queue must not make it wait).
     pub fn new(session: &Session, run: &RunId, actor: u32) -> Result<Self, Error> {
-        let receiver = session.receiver(keys::a2a_actor(run, actor), Queue::Fifo(4096))?;
+        let receiver = session.receiver(keys::a2a_actor(run, actor), Queue::Dropping(4096))?;
         Ok(Self {
             receiver,
             counters: InboxCounters::default(),
@@ -194,6 +198,7 @@ impl Inbox {
             }
         }
         self.counters.decode_errors = self.receiver.decode_errors();
+        self.counters.dropped = self.receiver.dropped();
         self.counters.missing += expect
             .iter()
             .zip(&arrived)
@@ -275,5 +280,70 @@ mod tests {
         assert_eq!(got.arrived, [true, false]);
         assert_eq!(inbox.counters.late, 1);
         assert_eq!(inbox.counters.missing, 1);
+    }
+
+    #[test]
+    fn a_flood_on_the_inbox_is_dropped_and_counted_and_never_blocks_a_put() {
+        let s = std::sync::Arc::new(session());
+        let run = RunId::new("flood-test").unwrap();
+        let (n, e, p) = (2, 1, 3);
+        let mut inbox = Inbox::new(&s, &run, 7).unwrap();
+        let messages = vec![0.5f32; e * n * p];
+        let (greedy, alive) = (vec![0usize; e * n], vec![true; e * n]);
+        let old = StepId {
+            actor: 7,
+            epoch: 1,
+            step: 0,
+        };
+        // 10 000 intents of an old step (a duplicate actor id does this by accident) while
+        // nobody reads: with a queue that makes the put wait, this never returns.
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let flooder = {
+            let (s, run, messages) = (s.clone(), run.clone(), messages.clone());
+            let (greedy, alive) = (greedy.clone(), alive.clone());
+            std::thread::spawn(move || {
+                let mut agent = Agent::new(&s, &run, 7, 1).unwrap();
+                for _ in 0..10_000 {
+                    agent
+                        .publish_intent(old, 1, n, &messages, &greedy, &alive)
+                        .unwrap();
+                }
+                done_tx.send(()).unwrap();
+            })
+        };
+        done_rx
+            .recv_timeout(Duration::from_secs(20))
+            .expect("the flood's puts returned");
+        flooder.join().unwrap();
+        // The queue holds the first 4096; the rest were dropped and counted.
+        let at = StepId { step: 5, ..old };
+        let got = inbox.collect(
+            at,
+            &[true, false],
+            e,
+            p,
+            Duration::from_millis(200),
+            &mut vec![0.0; e * n * p],
+        );
+        assert_eq!(got.arrived, [false, false]);
+        assert_eq!(inbox.counters.dropped, 10_000 - 4096);
+        assert_eq!(inbox.counters.late, 4096);
+        // The next step's intent arrives as usual.
+        let mut agent = Agent::new(&s, &run, 7, 0).unwrap();
+        let next = StepId { step: 6, ..old };
+        agent
+            .publish_intent(next, 1, n, &messages, &greedy, &alive)
+            .unwrap();
+        let mut table = vec![0.0f32; e * n * p];
+        let got = inbox.collect(
+            next,
+            &[true, false],
+            e,
+            p,
+            Duration::from_secs(5),
+            &mut table,
+        );
+        assert_eq!(got.arrived, [true, false]);
+        assert_eq!(&table[..p], &messages[..p]);
     }
 }

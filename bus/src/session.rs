@@ -2,6 +2,7 @@
 //! publishers and subscribers, presence, the latest-weights queryable and its query.
 
 use std::marker::PhantomData;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -16,7 +17,7 @@ use zenoh::query::Queryable;
 use crate::BusError;
 use crate::error::zenoh_err;
 use crate::presence::{Presence, Token};
-use crate::topic::{Encoded, Inner, Qos, Queue, Receiver, Sender};
+use crate::topic::{DroppingQueue, Encoded, Inner, Qos, Queue, Receiver, Sender};
 
 /// One process's Zenoh session.
 pub struct Session {
@@ -89,6 +90,25 @@ impl Session {
                     .wait()
                     .map_err(zenoh_err("declaring a subscriber"))?,
             ),
+            Queue::Dropping(n) => {
+                let (tx, rx) = std::sync::mpsc::sync_channel(n);
+                let dropped = Arc::new(AtomicU64::new(0));
+                let count = dropped.clone();
+                // Runs on the putting thread for a local publisher: it must never wait.
+                let sub = b
+                    .callback(move |sample| {
+                        if tx.try_send(sample).is_err() {
+                            count.fetch_add(1, Ordering::Relaxed);
+                        }
+                    })
+                    .wait()
+                    .map_err(zenoh_err("declaring a subscriber"))?;
+                Inner::Dropping(DroppingQueue {
+                    _sub: sub,
+                    rx,
+                    dropped,
+                })
+            }
         };
         Ok(Receiver::new(inner))
     }

@@ -49,6 +49,11 @@ pub enum Queue {
     Fifo(usize),
     /// Only the newest this many (older ones are overwritten): for statuses.
     Latest(usize),
+    /// Every frame, in order, up to this many; past that, new frames are dropped and counted
+    /// ([`Receiver::dropped`]), and nothing ever waits. For a subscription whose reader also
+    /// publishes to it: with a [`Queue::Fifo`], a put into a full queue that only the putting
+    /// thread drains would wait forever (an actor's A2A inbox under a flood).
+    Dropping(usize),
 }
 
 /// A message encoded once, to be put and also kept (e.g. served to joining actors).
@@ -101,6 +106,30 @@ impl<M: Message> Sender<M> {
 pub(crate) enum Inner {
     Fifo(Subscriber<FifoChannelHandler<Sample>>),
     Ring(Subscriber<RingChannelHandler<Sample>>),
+    Dropping(DroppingQueue),
+}
+
+/// [`Queue::Dropping`]: the subscription's callback offers each frame to a bounded channel and
+/// counts the ones that did not fit.
+pub(crate) struct DroppingQueue {
+    pub(crate) _sub: Subscriber<()>,
+    pub(crate) rx: std::sync::mpsc::Receiver<Sample>,
+    pub(crate) dropped: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl DroppingQueue {
+    fn try_recv(&self) -> Option<Sample> {
+        self.rx.try_recv().ok()
+    }
+
+    fn recv_timeout(&self, timeout: Duration) -> Result<Option<Sample>, String> {
+        use std::sync::mpsc::RecvTimeoutError;
+        match self.rx.recv_timeout(timeout) {
+            Ok(s) => Ok(Some(s)),
+            Err(RecvTimeoutError::Timeout) => Ok(None),
+            Err(RecvTimeoutError::Disconnected) => Err("the subscription is closed".into()),
+        }
+    }
 }
 
 /// One frame as it arrived, not decoded yet (a receiver that stages input keeps these).
@@ -143,7 +172,8 @@ pub enum Next<M> {
     Closed,
 }
 
-/// A typed subscriber; bad frames are counted in [`Receiver::decode_errors`], logged, skipped.
+/// A typed subscriber; bad frames are counted in [`Receiver::decode_errors`], logged (at
+/// counts 1, 2, 4, 8, …), skipped.
 pub struct Receiver<M> {
     inner: Inner,
     decode_errors: u64,
@@ -164,25 +194,35 @@ impl<M: Message> Receiver<M> {
         self.decode_errors
     }
 
+    /// Frames dropped because the queue was full ([`Queue::Dropping`]; 0 for the others).
+    pub fn dropped(&self) -> u64 {
+        match &self.inner {
+            Inner::Dropping(q) => q.dropped.load(std::sync::atomic::Ordering::Relaxed),
+            _ => 0,
+        }
+    }
+
     /// The next frame already queued, undecoded.
     pub fn try_frame(&self) -> Option<Frame> {
         let got = match &self.inner {
-            Inner::Fifo(s) => s.try_recv(),
-            Inner::Ring(s) => s.try_recv(),
+            Inner::Fifo(s) => s.try_recv().ok().flatten(),
+            Inner::Ring(s) => s.try_recv().ok().flatten(),
+            Inner::Dropping(q) => q.try_recv(),
         };
-        got.ok().flatten().map(|sample| Frame { sample })
+        got.map(|sample| Frame { sample })
     }
 
     /// Wait up to `timeout` for a frame, undecoded; `Err` when the subscription is closed.
     pub fn frame_timeout(&self, timeout: Duration) -> Result<Option<Frame>, BusError> {
         let got = match &self.inner {
-            Inner::Fifo(s) => s.recv_timeout(timeout),
-            Inner::Ring(s) => s.recv_timeout(timeout),
+            Inner::Fifo(s) => s.recv_timeout(timeout).map_err(|e| e.to_string()),
+            Inner::Ring(s) => s.recv_timeout(timeout).map_err(|e| e.to_string()),
+            Inner::Dropping(q) => q.recv_timeout(timeout),
         };
         got.map(|s| s.map(|sample| Frame { sample }))
-            .map_err(|e| BusError::Zenoh {
+            .map_err(|message| BusError::Zenoh {
                 what: "receiving",
-                message: e.to_string(),
+                message,
             })
     }
 
@@ -192,7 +232,18 @@ impl<M: Message> Receiver<M> {
             Ok(m) => Some(m),
             Err(e) => {
                 self.decode_errors += 1;
-                warn!(key = %frame.key(), error = %e, "dropped a bad {}", M::NAME);
+                // Rate-limited: the 1st, 2nd, 4th, 8th … bad frame is logged, with the count
+                // (a flood of junk must not become a flood of log lines).
+                if self.decode_errors.is_power_of_two() {
+                    warn!(
+                        key = %frame.key(),
+                        error = %e,
+                        count = self.decode_errors,
+                        "dropped a bad {} ({} so far; logged at powers of two)",
+                        M::NAME,
+                        self.decode_errors
+                    );
+                }
                 None
             }
         }

@@ -234,3 +234,152 @@ fn an_actor_refuses_bad_env_counts_and_fails_when_no_learner_answers() {
         "{err}"
     );
 }
+
+#[test]
+fn a_second_learner_on_a_running_run_fails_and_a_killed_learner_leaves_no_lock_behind() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("tiny.toml"), TINY).unwrap();
+    let learner = |extra: &[&str]| {
+        let mut args = vec!["learner", "--config", "tiny.toml", "--quiet"];
+        args.extend_from_slice(extra);
+        let listen = free_endpoint();
+        Command::new(env!("CARGO_BIN_EXE_comix"))
+            .args(&args)
+            .args(["--listen", &listen])
+            .current_dir(d)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("run comix learner")
+    };
+    // The first learner waits for actors that never come, holding the run.
+    let mut first = learner(&[]);
+    let config = d.join("runs/tiny/config.toml");
+    let start = Instant::now();
+    while !config.exists() {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the first learner never started"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // A second one, even with --overwrite, fails at once and clears nothing.
+    let second = comix_bounded(
+        d,
+        &[
+            "learner",
+            "--config",
+            "tiny.toml",
+            "--overwrite",
+            "--listen",
+            &free_endpoint(),
+            "--quiet",
+        ],
+        Duration::from_secs(60),
+    );
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "{err}");
+    assert!(
+        err.contains("another process is running this run")
+            && err.contains(&first.id().to_string()),
+        "{err}"
+    );
+    assert!(config.exists(), "the running run's config was kept");
+    // So does a one-process trainer on the same run.
+    let local = comix_bounded(
+        d,
+        &[
+            "train",
+            "--local",
+            "--config",
+            "tiny.toml",
+            "--overwrite",
+            "--quiet",
+        ],
+        Duration::from_secs(60),
+    );
+    assert!(!local.status.success());
+    assert!(String::from_utf8_lossy(&local.stderr).contains("another process is running this run"));
+    // SIGKILL releases the lock with the process: the next learner starts (and waits for
+    // actors until this test stops it).
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let mut next = learner(&["--overwrite"]);
+    std::thread::sleep(Duration::from_secs(3));
+    let still_running = next.try_wait().unwrap().is_none();
+    let _ = next.kill();
+    let out = next.wait_with_output().unwrap();
+    assert!(
+        still_running,
+        "the learner after a killed one exited: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Whether process `pid` is gone (or a zombie nobody has reaped yet).
+fn gone(pid: &str) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Err(_) => true,
+        Ok(stat) => stat
+            .rsplit(')')
+            .next()
+            .is_some_and(|rest| rest.trim_start().starts_with('Z')),
+    }
+}
+
+#[test]
+fn the_clusters_children_stop_cleanly_when_the_launcher_is_killed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("tiny.toml"), TINY).unwrap();
+    let mut launcher = Command::new(env!("CARGO_BIN_EXE_comix"))
+        .args([
+            "train",
+            "--actors",
+            "1",
+            "--config",
+            "tiny.toml",
+            "--quiet",
+            "--listen",
+            &free_endpoint(),
+            "--set",
+            "train.env_steps=100000000",
+        ])
+        .current_dir(d)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("run the cluster");
+    // The learner writes its pid into the run's lock; wait until it trains.
+    let run = d.join("runs/tiny");
+    let start = Instant::now();
+    let learner_pid = loop {
+        let pid = std::fs::read_to_string(run.join("lock")).unwrap_or_default();
+        let metrics = std::fs::metadata(run.join("metrics.jsonl")).map_or(0, |m| m.len());
+        if !pid.trim().is_empty() && metrics > 0 {
+            break pid.trim().to_string();
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(90),
+            "the cluster never trained"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(!run.join("summary.json").exists());
+    launcher.kill().unwrap();
+    launcher.wait().unwrap();
+    let start = Instant::now();
+    while !gone(&learner_pid) {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the learner (pid {learner_pid}) outlived its launcher"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // `summary.json` is written only by a run's end, after its last checkpoint.
+    let summary = std::fs::read_to_string(run.join("summary.json"))
+        .expect("the learner stopped cleanly, through its end of run");
+    assert!(summary.contains("\"interrupted\": true"), "{summary}");
+    assert!(run.join("checkpoint.bin").exists());
+}

@@ -354,6 +354,68 @@ fn ctrl_c_stops_a_run_cleanly_with_exit_130_and_a_checkpoint() {
     assert!(dir.path().join("runs/tiny/checkpoint.bin").exists());
 }
 
+#[test]
+fn sigterm_and_a_doubled_sigint_both_stop_cleanly_with_a_checkpoint() {
+    // SIGTERM alone (docker stop); two SIGINTs 20 ms apart (a terminal's Ctrl-C reaching the
+    // process group, then the launcher's forwarded one).
+    for signals in [&[libc::SIGTERM][..], &[libc::SIGINT, libc::SIGINT][..]] {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_comix"))
+            .args([
+                "train",
+                "--local",
+                "--config",
+                "tiny.toml",
+                "--quiet",
+                "--set",
+                "train.env_steps=100000000",
+            ])
+            .current_dir(dir.path())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let metrics = dir.path().join("runs/tiny/metrics.jsonl");
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while std::fs::metadata(&metrics).map_or(true, |m| m.len() == 0) {
+            assert!(Instant::now() < deadline, "the run never wrote metrics");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        for &sig in signals {
+            // SAFETY: kill(2) on the child we spawned and have not reaped.
+            unsafe {
+                libc::kill(child.id() as libc::pid_t, sig);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let status = loop {
+            if let Some(st) = child.try_wait().unwrap() {
+                break st;
+            }
+            assert!(Instant::now() < deadline, "no clean stop within 60 s");
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        let mut out = String::new();
+        child
+            .stdout
+            .take()
+            .unwrap()
+            .read_to_string(&mut out)
+            .unwrap();
+        assert_eq!(status.code(), Some(130), "{signals:?}: {out}");
+        assert!(
+            out.contains("interrupted; resume with --resume"),
+            "{signals:?}: {out}"
+        );
+        assert!(
+            dir.path().join("runs/tiny/checkpoint.bin").exists(),
+            "{signals:?}: a checkpoint"
+        );
+    }
+}
+
 /// Run comix on a pseudo-terminal (80 columns) and return everything it wrote there.
 fn on_a_terminal(dir: &Path, args: &[&str], no_color: bool) -> String {
     let (mut master, mut slave) = (0, 0);

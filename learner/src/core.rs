@@ -13,7 +13,7 @@ use comix::replay::{Chunk, Replay};
 use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
-use tracing::info;
+use tracing::{info, warn};
 
 use crate::Error;
 use crate::checkpoint::{Checkpoint, TrainerState};
@@ -58,6 +58,56 @@ pub fn prepare_run_dir(cfg: &Config, run_dir: &Path, resume: bool) -> Result<(),
     crate::checkpoint::write_atomic(&path, cfg.to_toml().as_bytes())
 }
 
+/// The lock a learner holds on its run directory for as long as it runs (`run_dir/lock`, an
+/// exclusive `flock`, so a learner that dies — even by SIGKILL — releases it): a second
+/// learner on the same run would interleave `metrics.jsonl` and overwrite the checkpoint, and
+/// `--overwrite` would delete a live run's outputs.
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+/// The file [`RunLock`] locks, holding the holder's process id.
+pub const LOCK_FILE: &str = "lock";
+
+impl RunLock {
+    /// Take the lock on `run_dir` (created if missing), or say who holds it.
+    pub fn acquire(run_dir: &Path) -> Result<Self, Error> {
+        use std::io::{Read, Seek, Write};
+        std::fs::create_dir_all(run_dir)
+            .map_err(|e| Error::io("creating run directory", run_dir, e))?;
+        let path = run_dir.join(LOCK_FILE);
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| Error::io("opening", &path, e))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                return Err(Error::RunDir {
+                    path: run_dir.to_path_buf(),
+                    reason: format!(
+                        "another process is running this run (pid {}, holding {}); stop it first, or --set name=OTHER",
+                        holder.trim(),
+                        path.display()
+                    ),
+                });
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(Error::io("locking", &path, e)),
+        }
+        let pid = std::process::id().to_string();
+        file.set_len(0)
+            .and_then(|()| file.rewind())
+            .and_then(|()| file.write_all(pid.as_bytes()))
+            .map_err(|e| Error::io("writing", &path, e))?;
+        Ok(Self { _file: file })
+    }
+}
+
 /// Forget a previous run's outputs in `run_dir` (`--overwrite`): its metrics, summary and
 /// best policy; the checkpoint is replaced by the new run's first one.
 pub fn clear_run_outputs(run_dir: &Path) {
@@ -89,6 +139,8 @@ pub struct Core {
     pub st: TrainerState,
     /// Metrics, progress line, evaluation schedule and best policy.
     pub rec: Recorder,
+    /// Periodic checkpoints that could not be written (each logged; training went on).
+    pub checkpoint_failures: u64,
 }
 
 impl Core {
@@ -131,6 +183,7 @@ impl Core {
             replay: Replay::new(cfg.train.replay.capacity),
             st,
             rec,
+            checkpoint_failures: 0,
         })
     }
 
@@ -207,8 +260,16 @@ impl Core {
             self.rec
                 .train_window(&self.st, &self.replay, &self.learner)?;
         }
-        if self.st.updates.is_multiple_of(t.checkpoint_every) {
-            self.checkpoint()?;
+        if self.st.updates.is_multiple_of(t.checkpoint_every)
+            && let Err(e) = self.checkpoint()
+        {
+            // The previous checkpoint is intact (written atomically): keep training, say so.
+            self.checkpoint_failures += 1;
+            warn!(
+                error = %e,
+                failures = self.checkpoint_failures,
+                "could not write the checkpoint; the previous one is kept and training goes on"
+            );
         }
         Ok(Some(stats))
     }

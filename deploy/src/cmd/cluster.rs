@@ -26,6 +26,9 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
     let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
     let run_dir = args.runs.join(&config.name);
     let stop = stop_flag()?;
+    // Held until this learner ends: a second one on this run fails here, before it clears or
+    // writes anything.
+    let _lock = learner::core::RunLock::acquire(&run_dir)?;
     let held = run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists();
     let resume = args.resume || (args.auto_resume && held);
     if !resume && held {
@@ -76,7 +79,7 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     };
     let s = actor::node::run(&config, &opts, &stop)?;
     println!(
-        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {}, bad control {} status {}, paced {} times ({} ran out, {:.1} s); {}",
+        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {} dropped {}, bad control {} status {}, paced {} times ({} ran out, {:.1} s); {}",
         args.id,
         s.env_steps,
         s.episodes,
@@ -88,6 +91,7 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
         s.inbox.late,
         s.inbox.missing,
         s.inbox.decode_errors,
+        s.inbox.dropped,
         s.control_decode_errors,
         s.status_decode_errors,
         s.pace_waits,
@@ -120,6 +124,21 @@ fn interrupt(child: &Child) {
 fn spawn(exe: &Path, args: &[String], log: Option<&Path>) -> anyhow::Result<Child> {
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null());
+    // A child gets SIGTERM — a clean stop with a checkpoint — when the launcher dies, even
+    // by SIGKILL, instead of running on as an orphan.
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: prctl(2) is async-signal-safe, the only call between fork and exec here.
+        unsafe {
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
     if let Some(log) = log {
         let f =
             std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
@@ -183,6 +202,9 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
             run_dir.display()
         );
     }
+    // A run another learner is running now is not cleared or joined; the lock is the
+    // learner's own once it starts.
+    drop(learner::core::RunLock::acquire(&run_dir)?);
     if !resume && args.overwrite {
         learner::core::clear_run_outputs(&run_dir);
     }
@@ -227,8 +249,9 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
     }
     info!(actors = n_actors, %listen, run = %config.name, "local cluster started");
 
-    // Wait for the learner; forward Ctrl-C once.
+    // Wait for the learner; forward Ctrl-C once; report each actor that failed once.
     let mut forwarded = false;
+    let mut reported = vec![false; actors.len()];
     let status = loop {
         if stop.load(Ordering::Relaxed) && !forwarded {
             forwarded = true;
@@ -241,9 +264,11 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
             break st;
         }
         for (k, a) in actors.iter_mut().enumerate() {
-            if let Ok(Some(st)) = a.try_wait()
+            if !reported[k]
+                && let Ok(Some(st)) = a.try_wait()
                 && !st.success()
             {
+                reported[k] = true;
                 warn!(actor = k, status = %st, "actor exited");
             }
         }

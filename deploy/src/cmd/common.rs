@@ -11,20 +11,25 @@ use comix::config::Config;
 use comix::play::{PlaySummary, RolloutOptions, rollout_random};
 use learner::record::{BEST_DIR, BestRecord};
 
-/// A flag raised by the first Ctrl-C (finish the step, checkpoint, stop); a second exits.
+/// A flag raised by the first SIGINT, SIGTERM or SIGHUP (finish the step, checkpoint, stop;
+/// `docker stop` and a container's PID 1 included). A second signal does not abort the clean
+/// stop — a terminal's Ctrl-C reaches every process of the group and the launcher forwards one
+/// more — only a third does (exit 130 without a checkpoint).
 pub(crate) fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
+    let signals = std::sync::atomic::AtomicU32::new(0);
     ctrlc::set_handler(move || {
-        if s.swap(true, Ordering::SeqCst) {
-            // Second Ctrl-C: give up on a clean stop.
-            std::process::exit(130);
+        s.store(true, Ordering::SeqCst);
+        match signals.fetch_add(1, Ordering::SeqCst) {
+            0 => eprintln!(
+                "\nstopping: finishing the step and writing a checkpoint (signal twice more to abort)"
+            ),
+            1 => eprintln!("still stopping cleanly (once more to abort without a checkpoint)"),
+            _ => std::process::exit(130),
         }
-        eprintln!(
-            "\nstopping: finishing the step and writing a checkpoint (Ctrl-C again to abort)"
-        );
     })
-    .context("installing the Ctrl-C handler")?;
+    .context("installing the signal handler")?;
     Ok(stop)
 }
 

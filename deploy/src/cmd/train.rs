@@ -35,6 +35,8 @@ pub(crate) fn run_train(args: TrainArgs) -> anyhow::Result<()> {
             (cfg, dir, false)
         }
     };
+    // Held until this run ends (a second trainer or learner on it fails here).
+    let _lock = learner::core::RunLock::acquire(&run_dir)?;
     if !resume && run_dir.join(learner::checkpoint::CHECKPOINT_FILE).exists() && !args.overwrite {
         anyhow::bail!(
             "{} already holds a run; use --resume {} to continue it, --overwrite to start over, or --set name=OTHER",
