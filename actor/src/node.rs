@@ -72,6 +72,15 @@ pub struct ActorSummary {
     pub lost_learner: bool,
 }
 
+/// How far a weights broadcast's version may run ahead of the applied one: the learner
+/// publishes one version at a time, so a jump past this is not its broadcast.
+pub const MAX_VERSION_STEP: u64 = 1 << 20;
+
+/// Whether a broadcast of version `offered` may follow the applied `current`.
+pub fn believable_step(current: u64, offered: u64) -> bool {
+    offered > current && offered - current <= MAX_VERSION_STEP
+}
+
 /// A fresh epoch id: differs between restarts of the same actor number.
 fn new_epoch(id: u32) -> u64 {
     let nanos = SystemTime::now()
@@ -411,6 +420,21 @@ impl<'a> ActorNode<'a> {
             if w.version <= self.version {
                 continue;
             }
+            if !believable_step(self.version, w.version) {
+                // A replayed record with a forged version would otherwise take this actor over
+                // for good (nothing the learner publishes later would be newer). A learner
+                // restart moves the version further, but through a rejoin (`rejoin`).
+                self.summary.weights_rejected += 1;
+                if self.summary.weights_rejected.is_power_of_two() {
+                    warn!(
+                        version = w.version,
+                        current = self.version,
+                        rejected = self.summary.weights_rejected,
+                        "weights too far ahead of the learner's; kept the current ones"
+                    );
+                }
+                continue;
+            }
             match self.policy.load_bytes(&w.record) {
                 Ok(()) => {
                     self.version = w.version;
@@ -638,5 +662,23 @@ impl<'a> ActorNode<'a> {
         );
         self.links.close();
         summary
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_broadcast_is_believed_one_bounded_step_ahead_only() {
+        assert!(believable_step(5, 6));
+        assert!(believable_step(5, 5 + MAX_VERSION_STEP));
+        assert!(!believable_step(5, 5), "not newer");
+        assert!(!believable_step(5, 4), "older");
+        assert!(!believable_step(5, 6 + MAX_VERSION_STEP), "too far ahead");
+        assert!(
+            !believable_step(0, 1 << 62),
+            "the replayed record of the attack"
+        );
     }
 }

@@ -383,3 +383,97 @@ fn the_clusters_children_stop_cleanly_when_the_launcher_is_killed() {
     assert!(summary.contains("\"interrupted\": true"), "{summary}");
     assert!(run.join("checkpoint.bin").exists());
 }
+
+/// The actor's closing line in `actor-0.log`: (weights version, applied, rejected).
+fn actor_weights(log: &str) -> (u64, u64, u64) {
+    let line = log
+        .lines()
+        .find(|l| l.starts_with("actor 0:"))
+        .unwrap_or_else(|| panic!("no closing line in {log}"));
+    let after = line.split("weights v").nth(1).unwrap();
+    let version = after.split(' ').next().unwrap().parse().unwrap();
+    let inside = after.split('(').nth(1).unwrap();
+    let applied = inside.split(' ').next().unwrap().parse().unwrap();
+    let rejected = inside
+        .split(", ")
+        .nth(1)
+        .unwrap()
+        .split(' ')
+        .next()
+        .unwrap();
+    (version, applied, rejected.parse().unwrap())
+}
+
+#[test]
+fn a_replayed_weights_record_with_a_forged_version_does_not_take_over_the_actor() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("tiny.toml"), TINY).unwrap();
+    let ep = free_endpoint();
+    let mut launcher = Command::new(env!("CARGO_BIN_EXE_comix"))
+        .args([
+            "train",
+            "--actors",
+            "1",
+            "--config",
+            "tiny.toml",
+            "--quiet",
+            "--listen",
+            &ep,
+            "--set",
+            "train.env_steps=100000000",
+        ])
+        .current_dir(d)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("run the cluster");
+    let run = d.join("runs/tiny");
+    let start = Instant::now();
+    while std::fs::metadata(run.join("metrics.jsonl")).map_or(0, |m| m.len()) == 0 {
+        assert!(
+            start.elapsed() < Duration::from_secs(90),
+            "the cluster never trained"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // A stranger on the bus captures the latest weights and re-publishes them as version 2^62.
+    let stranger = bus::Session::open(&proto::bus::SessionSettings::member(&ep)).unwrap();
+    let id = proto::keys::RunId::new("tiny".to_string()).unwrap();
+    let captured: proto::Weights = stranger
+        .fetch_latest(proto::keys::weights_latest(&id), Duration::from_secs(10))
+        .expect("the learner answers");
+    let forged = proto::Weights::new(1 << 62, captured.updates, 0, captured.record.clone());
+    let out = stranger
+        .sender::<proto::Weights>(proto::keys::weights(&id), bus::Qos::RELIABLE)
+        .unwrap();
+    for _ in 0..5 {
+        out.put(&forged).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // Training goes on for a while, then a clean stop.
+    std::thread::sleep(Duration::from_secs(2));
+    // SAFETY: kill(2) on the child we spawned and have not reaped.
+    unsafe {
+        libc::kill(launcher.id() as libc::pid_t, libc::SIGINT);
+    }
+    let start = Instant::now();
+    while launcher.try_wait().unwrap().is_none() {
+        if start.elapsed() > Duration::from_secs(60) {
+            let _ = launcher.kill();
+            panic!("the cluster did not stop");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let log = std::fs::read_to_string(run.join("actor-0.log")).unwrap();
+    let (version, applied, rejected) = actor_weights(&log);
+    assert!(
+        rejected >= 5,
+        "the forged broadcasts were refused: {rejected}"
+    );
+    assert!(
+        version < 1 << 40,
+        "the actor kept the learner's versions: v{version}"
+    );
+    assert!(applied > 1, "and went on applying them: {applied}");
+}

@@ -62,6 +62,9 @@ pub struct IngestCounters {
     pub waits_for_data: u64,
     /// Chunks dropped unread because the staging queue was over its bound (oldest first).
     pub backlog_dropped: u64,
+    /// Chunks (or episodes) acted with a weights version this learner has not published: a
+    /// forgery or another run's data, dropped (a lag cannot be negative).
+    pub future_version: u64,
 }
 
 /// Per-actor bookkeeping.
@@ -203,7 +206,20 @@ impl Intake {
             );
             return None;
         }
-        let lag = version.saturating_sub(m.policy_version);
+        if m.policy_version > version {
+            c.future_version += 1;
+            if c.future_version.is_power_of_two() {
+                warn!(
+                    actor = m.actor,
+                    policy_version = m.policy_version,
+                    version,
+                    count = c.future_version,
+                    "dropped a chunk acted with weights not published yet"
+                );
+            }
+            return None;
+        }
+        let lag = version - m.policy_version;
         if lag > self.max_policy_lag {
             c.too_old += 1;
             return None;
@@ -340,6 +356,11 @@ impl<'a> LearnerNode<'a> {
         while let Some(d) = self.links.episodes.try_next() {
             let m = d.msg;
             self.intake.counters.episodes_received += 1;
+            if m.policy_version > self.version {
+                // Not acted with anything this learner published: not this run's episode.
+                self.intake.counters.future_version += 1;
+                continue;
+            }
             let rec = EpisodeRecord {
                 team_return: m.team_return,
                 length: m.length as usize,
@@ -352,7 +373,7 @@ impl<'a> LearnerNode<'a> {
                 intents_missing: m.intents_missing,
                 intents_late: m.intents_late,
             };
-            let lag = self.version.saturating_sub(m.policy_version) as f64;
+            let lag = (self.version - m.policy_version) as f64;
             self.core.record_episode(&rec, &[("lag/episode", lag)])?;
         }
         self.intake.counters.episode_decode_errors = self.links.episodes.decode_errors();
