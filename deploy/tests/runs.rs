@@ -405,7 +405,8 @@ fn actor_weights(log: &str) -> (u64, u64, u64) {
 }
 
 #[test]
-fn a_replayed_weights_record_with_a_forged_version_does_not_take_over_the_actor() {
+fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the_learner_episodes()
+{
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     std::fs::write(d.join("tiny.toml"), TINY).unwrap();
@@ -451,6 +452,30 @@ fn a_replayed_weights_record_with_a_forged_version_does_not_take_over_the_actor(
         out.put(&forged).unwrap();
         std::thread::sleep(Duration::from_millis(100));
     }
+    // And 1 000 episode summaries of a made-up actor epoch under actor 0's key.
+    let episodes = stranger
+        .sender::<proto::EpisodeStats>(proto::keys::episodes(&id, 0), bus::Qos::RELIABLE)
+        .unwrap();
+    for k in 0..1000 {
+        episodes
+            .put(&proto::EpisodeStats {
+                actor: 0,
+                epoch: 42,
+                policy_version: 1,
+                env_slot: 0,
+                episode: k,
+                length: 20,
+                team_return: 99.0,
+                agent_returns: vec![49.5, 49.5],
+                success: Some(true),
+                captures: None,
+                listened_pairs: 0,
+                alive_pairs: 0,
+                intents_late: 0,
+                intents_missing: 0,
+            })
+            .unwrap();
+    }
     // Training goes on for a while, then a clean stop.
     std::thread::sleep(Duration::from_secs(2));
     // SAFETY: kill(2) on the child we spawned and have not reaped.
@@ -476,4 +501,12 @@ fn a_replayed_weights_record_with_a_forged_version_does_not_take_over_the_actor(
         "the actor kept the learner's versions: v{version}"
     );
     assert!(applied > 1, "and went on applying them: {applied}");
+    let ingest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("ingest.json")).unwrap()).unwrap();
+    assert_eq!(ingest["episodes_unknown"], 1000, "{ingest}");
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert!(
+        !metrics.contains("99.0"),
+        "no forged episode reached the metrics"
+    );
 }

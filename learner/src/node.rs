@@ -65,6 +65,9 @@ pub struct IngestCounters {
     /// Chunks (or episodes) acted with a weights version this learner has not published: a
     /// forgery or another run's data, dropped (a lag cannot be negative).
     pub future_version: u64,
+    /// Episode summaries from an actor epoch never seen on presence, or under another actor's
+    /// key: dropped.
+    pub episodes_unknown: u64,
 }
 
 /// Per-actor bookkeeping.
@@ -173,6 +176,15 @@ impl Intake {
         }
     }
 
+    /// Whether `(actor, epoch)` was ever seen on presence (live now, or earlier).
+    fn known(&self, actor: u32, epoch: u64) -> bool {
+        self.live.contains(&(actor, epoch))
+            || self
+                .actors
+                .get(&actor)
+                .is_some_and(|a| a.epochs.contains(&epoch))
+    }
+
     /// Check one staged chunk against the run at weights `version`: the replay stream and
     /// chunk it makes, or `None` (counted and logged) when it must be dropped.
     fn admit(
@@ -181,22 +193,18 @@ impl Intake {
         rx: &mut Receiver<TransitionChunk>,
         version: u64,
     ) -> Option<(u64, Chunk)> {
-        let c = &mut self.counters;
-        c.chunks_received += 1;
+        self.counters.chunks_received += 1;
         let Some(m) = rx.decode(frame) else {
-            c.decode_errors += 1;
+            self.counters.decode_errors += 1;
             return None;
         };
+        let known = self.known(m.actor, m.epoch);
+        let c = &mut self.counters;
         if keys::parse_actor_from_transitions(frame.key()) != Some(m.actor) {
             c.shape_errors += 1;
             warn!(key = %frame.key(), actor = m.actor, "chunk published under another actor's key");
             return None;
         }
-        let known = self.live.contains(&(m.actor, m.epoch))
-            || self
-                .actors
-                .get(&m.actor)
-                .is_some_and(|a| a.epochs.contains(&m.epoch));
         if !known {
             c.unknown_epoch += 1;
             warn!(
@@ -356,6 +364,22 @@ impl<'a> LearnerNode<'a> {
         while let Some(d) = self.links.episodes.try_next() {
             let m = d.msg;
             self.intake.counters.episodes_received += 1;
+            // Like chunks: from a known actor epoch, under that actor's own key (a stranger's
+            // episodes would trigger evaluations and fill the metrics).
+            let own_key = keys::parse_actor_from_episodes(&d.key) == Some(m.actor);
+            if !own_key || !self.intake.known(m.actor, m.epoch) {
+                self.intake.counters.episodes_unknown += 1;
+                if self.intake.counters.episodes_unknown.is_power_of_two() {
+                    warn!(
+                        key = %d.key,
+                        actor = m.actor,
+                        epoch = m.epoch,
+                        count = self.intake.counters.episodes_unknown,
+                        "dropped an episode from an unknown actor epoch or another actor's key"
+                    );
+                }
+                continue;
+            }
             if m.policy_version > self.version {
                 // Not acted with anything this learner published: not this run's episode.
                 self.intake.counters.future_version += 1;

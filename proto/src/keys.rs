@@ -226,6 +226,14 @@ pub fn parse_actor_from_transitions(key: &str) -> Option<u32> {
     }
 }
 
+/// Actor of a key made by [`episodes`]; `None` for any other key.
+pub fn parse_actor_from_episodes(key: &str) -> Option<u32> {
+    match split_run_key(key)?.as_slice() {
+        ["episodes", actor] => parse_canonical_u32(actor),
+        _ => None,
+    }
+}
+
 /// The chunks after `comix/<run>/`, if `key` starts that way with a valid run id.
 fn split_run_key(key: &str) -> Option<Vec<&str>> {
     let mut chunks = key.split('/');
@@ -360,6 +368,25 @@ mod tests {
             "comix/bad run/transitions/1",
         ] {
             assert_eq!(parse_actor_from_transitions(bad), None, "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn parse_actor_inverts_episodes() {
+        for actor in [0, 1, 42, u32::MAX] {
+            assert_eq!(
+                parse_actor_from_episodes(&episodes(&run(), actor)),
+                Some(actor)
+            );
+        }
+        for bad in [
+            "comix/r/episodes/*",
+            "comix/r/episodes/01",
+            "comix/r/episodes/1/2",
+            "comix/r/transitions/1",
+            "comix/bad run/episodes/1",
+        ] {
+            assert_eq!(parse_actor_from_episodes(bad), None, "{bad:?}");
         }
     }
 
