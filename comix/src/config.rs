@@ -56,6 +56,23 @@ pub enum Combine {
     Gated,
 }
 
+/// Which per-agent parts of the network share one set of weights across agents (issue 27;
+/// docs/design.md "Sharing"). The thesis gives every agent its own (`none`); the QMIX/pymarl
+/// convention shares them and tells the agents apart by an id input.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Share {
+    /// Thesis: GRU_i, Q_self head, E_i, the combination and the Coordinator per agent.
+    #[default]
+    None,
+    /// One Coordinator for every receiver (one set of weights per direction); the receiver is
+    /// told apart by the one-hot id in its own message m_i.
+    Coord,
+    /// Every per-agent part shared; the feature extractor reads the agent's one-hot id
+    /// beside its observation.
+    All,
+}
+
 /// How the Coordinator's two logits become a listen/ignore decision while training.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -95,6 +112,8 @@ pub struct AgentConfig {
     pub combine: Combine,
     /// `false` = the "no comm" ablation: Q_i = Q_self_i, no Coordinator.
     pub comm: bool,
+    /// Per-agent weights (`none`, the thesis) or shared across agents (`coord`, `all`).
+    pub share: Share,
     /// How the Coordinator decides while training: `gumbel` (default, hard Gumbel-softmax,
     /// thesis §3.2.2) or `argmax` (the release); evaluation always takes the argmax.
     pub coord_sampling: CoordSampling,
@@ -127,6 +146,7 @@ impl Default for AgentConfig {
             layer_norm: false,
             combine: Combine::Additive,
             comm: true,
+            share: Share::None,
             coord_sampling: CoordSampling::Gumbel,
             gumbel_tau: 1.0,
             exploration: Exploration::EpsilonGreedy,

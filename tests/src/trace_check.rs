@@ -33,10 +33,10 @@ pub const SWITCH_FIXED_STARTS: [Cell; 4] = [(1, 0), (5, 0), (1, 2), (5, 2)];
 /// Switch grid: 7 columns × 3 rows.
 pub const SWITCH_GRID: (i64, i64) = (7, 3);
 
-/// Capture reward paid to every agent on a neighbour cell of a captured prey (docs/design.md "Predator-Prey").
+/// Capture reward paid to every agent on a neighbour cell of a captured prey, by default (docs/design.md "Predator-Prey").
 pub const CAPTURE_REWARD: f64 = 5.0;
 
-/// Tag reward paid to every agent standing on a live prey at its turn (docs/design.md "Predator-Prey").
+/// Tag reward paid to every agent standing on a live prey at its turn, by default (docs/design.md "Predator-Prey").
 pub const TAG_REWARD: f64 = 0.1;
 
 /// Displacement of an action (docs/design.md "Environments"): 0 = x+1, 1 = y−1, 2 = x−1, 3 = y+1, 4 = stay.
@@ -129,6 +129,10 @@ pub struct Expect {
     pub same_starts: bool,
     /// Switch: the start cells must be exactly these (non-random starts).
     pub fixed_starts: Option<Vec<Cell>>,
+    /// Predator-Prey: paid per agent on a live prey (`env.tag_reward`).
+    pub tag_reward: f64,
+    /// Predator-Prey: paid per agent around a captured prey (`env.capture_reward`).
+    pub capture_reward: f64,
     /// Predator-Prey: number of prey.
     pub n_prey: usize,
     /// Predator-Prey: view radius v (view side 2v+1).
@@ -154,6 +158,8 @@ impl Expect {
             step_cost: 0.0,
             same_starts: true,
             fixed_starts: None,
+            tag_reward: TAG_REWARD,
+            capture_reward: CAPTURE_REWARD,
             n_prey: 0,
             view: 0,
             central_wall: false,
@@ -178,6 +184,8 @@ impl Expect {
             step_cost: 0.0,
             same_starts: false,
             fixed_starts: None,
+            tag_reward: TAG_REWARD,
+            capture_reward: CAPTURE_REWARD,
             n_prey,
             view,
             central_wall: false,
@@ -1154,7 +1162,7 @@ fn pp_step(
             (None, None) => {
                 for (i, &c) in pos.iter().enumerate() {
                     if neighbours.contains(&c) {
-                        rewards[i] += CAPTURE_REWARD;
+                        rewards[i] += expect.capture_reward;
                     }
                 }
                 ep.prey[p] = None;
@@ -1176,7 +1184,7 @@ fn pp_step(
             (Some(_), Some(c)) => {
                 for (i, &a) in pos.iter().enumerate() {
                     if a == cur {
-                        rewards[i] += TAG_REWARD;
+                        rewards[i] += expect.tag_reward;
                         report.tags += 1;
                     }
                 }

@@ -56,6 +56,8 @@ fn expect_for(cfg: &EnvConfig) -> Expect {
                 c.horizon as u64,
             );
             e.step_cost = f64::from(c.step_cost);
+            e.tag_reward = f64::from(c.tag_reward);
+            e.capture_reward = f64::from(c.capture_reward);
             e.central_wall = c.central_wall;
             e.stacked_start = c.predator_start == PredatorStart::Stacked;
             e.spawn_excludes_last = c.prey_start == PreyStart::Release;
@@ -437,9 +439,11 @@ fn predator_prey_options_follow_the_rules() -> Result<()> {
     c.predator_start = PredatorStart::Scattered;
     c.central_wall = true;
     c.step_cost = -0.01;
+    c.tag_reward = 0.01;
+    c.capture_reward = 3.0;
     c.horizon = 200;
     traced_rollout(
-        "predator_prey_4 scattered, wall, step cost",
+        "predator_prey_4 scattered, wall, step cost, other rewards",
         &EnvConfig::PredatorPrey(c),
         20,
         9,

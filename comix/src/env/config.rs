@@ -132,6 +132,11 @@ pub struct PredatorPreyConfig {
     pub horizon: usize,
     /// Reward every agent gets every step, added to tag and capture rewards (0).
     pub step_cost: f32,
+    /// Paid to every agent standing on a live prey, once per prey and step (0.1, the release;
+    /// the pursuit task the release follows pays 0.01). REFERENCE-IMPLEMENTATION.md §16.
+    pub tag_reward: f32,
+    /// Paid to every agent on a cell of a captured prey's neighbourhood (5, the release).
+    pub capture_reward: f32,
 }
 
 impl Default for PredatorPreyConfig {
@@ -160,6 +165,8 @@ impl PredatorPreyConfig {
             prey_start: PreyStart::Uniform,
             horizon: 500,
             step_cost: 0.0,
+            tag_reward: 0.1,
+            capture_reward: 5.0,
         }
     }
 
@@ -294,6 +301,12 @@ impl EnvConfig {
                     c.step_cost.is_finite(),
                     format!("env.step_cost: must be finite, got {}", c.step_cost),
                 );
+                for (key, v) in [
+                    ("tag_reward", c.tag_reward),
+                    ("capture_reward", c.capture_reward),
+                ] {
+                    check(v.is_finite(), format!("env.{key}: must be finite, got {v}"));
+                }
                 check(
                     !c.central_wall || c.grid >= 8,
                     format!(
@@ -399,6 +412,8 @@ mod tests {
             horizon: 0,
             central_wall: true,
             step_cost: f32::NAN,
+            tag_reward: f32::INFINITY,
+            capture_reward: f32::NAN,
             ..Default::default()
         });
         let p = c.validate();
@@ -409,6 +424,8 @@ mod tests {
             "n_prey",
             "horizon",
             "step_cost",
+            "tag_reward",
+            "capture_reward",
             "central_wall",
         ] {
             assert!(

@@ -19,11 +19,6 @@ use super::{
     PredatorStart, STAY, Scene, StepOutcome,
 };
 
-/// Capture reward, paid to every agent on a cell of the captured prey's neighbourhood.
-const CAPTURE_REWARD: f64 = 5.0;
-/// Tag reward, paid to every agent standing on a live prey (once per prey).
-const TAG_REWARD: f64 = 0.1;
-
 /// The Predator-Prey environment (docs/design.md "Predator-Prey").
 pub struct PredatorPrey {
     cfg: PredatorPreyConfig,
@@ -435,7 +430,7 @@ impl MultiAgentEnv for PredatorPrey {
                 for (acc, &a) in self.reward_acc.iter_mut().zip(&self.agents) {
                     let gap = a.abs_diff(c);
                     if gap == 1 || gap == ph {
-                        *acc += CAPTURE_REWARD;
+                        *acc += f64::from(self.cfg.capture_reward);
                     }
                 }
                 continue;
@@ -443,7 +438,7 @@ impl MultiAgentEnv for PredatorPrey {
             if self.agent_cnt[c] > 0 {
                 for (acc, &a) in self.reward_acc.iter_mut().zip(&self.agents) {
                     if a == c {
-                        *acc += TAG_REWARD;
+                        *acc += f64::from(self.cfg.tag_reward);
                     }
                 }
             }
@@ -658,6 +653,25 @@ mod tests {
         );
         let out = e.step(&[S; 4]);
         assert_eq!(out.rewards, &[0.0, (0.1f64 + 0.1) as f32, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_configured_tag_and_capture_rewards_are_paid() {
+        let mut e = PredatorPrey::new(
+            &PredatorPreyConfig {
+                n_prey: 2,
+                tag_reward: 0.01,
+                capture_reward: 2.0,
+                ..PredatorPreyConfig::thesis(4)
+            },
+            11,
+        );
+        // Prey 0 in the corner, caught by agents 0 and 1; agent 2 tags prey 1.
+        e.place(
+            &[(1, 0), (0, 1), (12, 12), (5, 5)],
+            &[Some((0, 0)), Some((12, 12))],
+        );
+        assert_eq!(e.step(&[S; 4]).rewards, &[2.0, 2.0, 0.01, 0.0]);
     }
 
     #[test]
@@ -962,9 +976,9 @@ mod tests {
             assert_eq!(after.is_none(), captured, "capture of prey at ({px},{py})");
             for (r, a) in rewards.iter_mut().zip(&agents) {
                 if captured && nbrs.contains(a) {
-                    *r += CAPTURE_REWARD;
+                    *r += f64::from(e.cfg.capture_reward);
                 } else if !captured && *a == (px, py) {
-                    *r += TAG_REWARD;
+                    *r += f64::from(e.cfg.tag_reward);
                 }
             }
             if let Some((ax, ay)) = after {

@@ -87,7 +87,7 @@ pub fn update_costs(dims: &NetDims, train: &TrainConfig) -> Vec<(Part, f64)> {
     let hc = dims.coord_hidden as f64;
     // Per (agent, row): the feature extractor, the GRU, the Q_self head.
     let fe: f64 = {
-        let d = dims.obs_dim as f64;
+        let d = dims.fe_input() as f64;
         if dims.fe_layers == 3 {
             d * 4.0 * h + 4.0 * h * 2.0 * h + 2.0 * h * h
         } else {
@@ -105,15 +105,27 @@ pub fn update_costs(dims: &NetDims, train: &TrainConfig) -> Vec<(Part, f64)> {
             crate::config::Combine::Gated => (2.0 * h * h + h * a, h * h + h * a, h * h),
         };
         let alternative = n * h + h * h + depends_on_u;
-        (n * p * h + h * h, n * h, combine, alternative, once)
+        // One shared E (`share = all`) runs its first layer once per sender, not per receiver.
+        let first = if dims.q_slots() == 1 {
+            p * h
+        } else {
+            n * p * h
+        };
+        (first + h * h, n * h, combine, alternative, once)
     } else {
         (0.0, 0.0, 0.0, 0.0, 0.0)
     };
     // Per (row): every receiver's BiGRU over its n − 1 peers (2n slots), then the heads.
     let coord = if dims.comm && dims.n_agents > 1 {
         let g = 3.0 * hc;
-        let per_slot_position = p * g + hc * g; // m_j·W_peer + h·W_hh
-        2.0 * n * (n - 1.0) * per_slot_position
+        // m_j·W_peer per slot and position, or once per sender and direction when one
+        // Coordinator serves every receiver (`agent.share`).
+        let peer = if dims.coord_slots() == 1 {
+            2.0 * n * p * g
+        } else {
+            2.0 * n * (n - 1.0) * p * g
+        };
+        peer + 2.0 * n * (n - 1.0) * hc * g // h·W_hh
             + n * 2.0 * p * g // m_i·W_own, both directions
             + n * (n - 1.0) * (2.0 * hc * hc + hc * 2.0)
     } else {

@@ -10,7 +10,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use super::batch::{Inputs, greedy_steps, n_step_targets};
 use super::*;
 use crate::Error;
-use crate::config::{AgentConfig, Combine, Config, CoordLoss, TargetUpdate, TdLoss};
+use crate::config::{AgentConfig, Combine, Config, CoordLoss, Share, TargetUpdate, TdLoss};
 use crate::env::EnvInfo;
 use crate::model::{Mixer, Policy, RecurrentState, default_device, mean_intent};
 
@@ -435,19 +435,68 @@ fn state_round_trip_gives_an_identical_next_update_and_corruption_is_an_error() 
 
 #[test]
 fn loss_decreases_on_a_fixed_batch() {
-    let mut cfg = config(true, Combine::Additive);
-    cfg.train.td.loss = TdLoss::Mse;
-    cfg.train.optim.lr = 1e-3;
+    for (share, combine) in [
+        (Share::None, Combine::Additive),
+        (Share::Coord, Combine::Additive),
+        (Share::All, Combine::Additive),
+        (Share::All, Combine::Gated),
+    ] {
+        let mut cfg = config(true, combine);
+        cfg.agent.share = share;
+        cfg.train.td.loss = TdLoss::Mse;
+        cfg.train.optim.lr = 1e-3;
+        let inf = info(3);
+        let batch = acted_batch(&cfg, &inf, 8, 2, 6);
+        let mut learner = Learner::new(&cfg, &inf);
+        let losses: Vec<f32> = (0..50)
+            .map(|_| learner.update(&batch).unwrap().td_loss)
+            .collect();
+        let first = losses[..5].iter().sum::<f32>() / 5.0;
+        let last = losses[45..].iter().sum::<f32>() / 5.0;
+        assert!(
+            last < 0.5 * first,
+            "{share:?} {combine:?}: TD loss {first} → {last}: {losses:?}"
+        );
+        assert_eq!(learner.updates(), 50);
+    }
+}
+
+#[test]
+fn shared_weights_are_fewer_round_trip_and_refuse_another_sharing_s_bytes() {
     let inf = info(3);
-    let batch = acted_batch(&cfg, &inf, 8, 2, 6);
-    let mut learner = Learner::new(&cfg, &inf);
-    let losses: Vec<f32> = (0..50)
-        .map(|_| learner.update(&batch).unwrap().td_loss)
+    let sizes: Vec<(Share, usize, Vec<u8>)> = [Share::None, Share::Coord, Share::All]
+        .into_iter()
+        .map(|share| {
+            let mut cfg = config(true, Combine::Additive);
+            cfg.agent.share = share;
+            let mut learner = Learner::new(&cfg, &inf);
+            learner.update(&acted_batch(&cfg, &inf, 2, 2, 3)).unwrap();
+            let bytes = learner.policy_bytes().unwrap();
+            let p = Policy::from_bytes(&cfg.agent, &inf, &bytes).unwrap();
+            assert_eq!(p.to_bytes().unwrap(), bytes, "{share:?}: bytes round trip");
+            let params: usize = crate::model::export::named_parameters(p.net())
+                .iter()
+                .map(|(_, _, v)| v.len())
+                .sum();
+            (share, params, bytes)
+        })
         .collect();
-    let first = losses[..5].iter().sum::<f32>() / 5.0;
-    let last = losses[45..].iter().sum::<f32>() / 5.0;
-    assert!(last < 0.5 * first, "TD loss {first} → {last}: {losses:?}");
-    assert_eq!(learner.updates(), 50);
+    assert!(
+        sizes[0].1 > sizes[1].1 && sizes[1].1 > sizes[2].1,
+        "parameters none > coord > all: {:?}",
+        sizes.iter().map(|s| (s.0, s.1)).collect::<Vec<_>>()
+    );
+    // A policy of one sharing mode refuses another's weights (the sizes header differs).
+    for (share, _, _) in &sizes {
+        let agent = AgentConfig {
+            share: *share,
+            ..config(true, Combine::Additive).agent
+        };
+        for (other, _, bytes) in &sizes {
+            let loaded = Policy::from_bytes(&agent, &inf, bytes);
+            assert_eq!(loaded.is_ok(), share == other, "{share:?} ← {other:?}");
+        }
+    }
 }
 
 #[test]

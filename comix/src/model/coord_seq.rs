@@ -14,7 +14,7 @@
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
-use super::layers::gru_update;
+use super::layers::{fold, grouped_affine, grouped_matmul, gru_update};
 use super::net::Coordinator;
 use crate::fast::gru_gates;
 
@@ -27,6 +27,10 @@ struct Layout {
     slots: usize,
     /// `senders[k][s]`: the sender at position k of slot s.
     senders: Vec<Tensor<1, Int>>,
+    /// The same on the host: `seq_senders[k][s]`.
+    seq_senders: Vec<Vec<usize>>,
+    /// `peer_rows[k][s]` = dir(s)·n + sender: the row of a per-direction, per-sender table.
+    peer_rows: Vec<Tensor<1, Int>>,
     /// `mask[s, r, k]` = present[i, r, j], j the sender at position k of slot s. // [2n, rows, n−1, 1]
     mask: Tensor<4>,
 }
@@ -42,12 +46,18 @@ impl Layout {
             let (dir, i) = (s / n, s % n);
             sender(i, if dir == 0 { k } else { k_len - 1 - k })
         };
-        let senders = (0..k_len)
-            .map(|k| {
-                index(
-                    (0..slots).map(|s| seq_sender(s, k) as i64).collect(),
-                    device,
-                )
+        let seq_senders: Vec<Vec<usize>> = (0..k_len)
+            .map(|k| (0..slots).map(|s| seq_sender(s, k)).collect())
+            .collect();
+        let senders = seq_senders
+            .iter()
+            .map(|v| index(v.iter().map(|&j| j as i64).collect(), device))
+            .collect();
+        let peer_rows = seq_senders
+            .iter()
+            .map(|v| {
+                let rows = v.iter().enumerate().map(|(s, &j)| ((s / n) * n + j) as i64);
+                index(rows.collect(), device)
             })
             .collect();
         let mask_pick: Vec<i64> = (0..slots)
@@ -64,6 +74,8 @@ impl Layout {
             k_len,
             slots,
             senders,
+            seq_senders,
+            peer_rows,
             mask,
         }
     }
@@ -92,31 +104,62 @@ fn index(v: Vec<i64>, device: &Device) -> Tensor<1, Int> {
     Tensor::<1, Int>::from_data(TensorData::new(v, [len]), device)
 }
 
+/// What the replay keeps of the senders' side to form W_peer's gradient.
+enum PeerInputs {
+    /// Per-receiver W_peer: per position k, the messages every slot read. // [2n, rows, P] each
+    PerSlot(Vec<Tensor<3>>),
+    /// One W_peer per direction (`agent.share`): the message table. // [rows, n, P]
+    Table(Tensor<3>),
+}
+
 /// Input projections of every position k and row: `gi[k] = m_i·W_own + b + m_j·W_peer[s]`,
-/// j the sender at k (`[2n, rows, 3hc]` each); with the gathered peer messages `[2n, rows, P]`.
+/// j the sender at k (`[2n, rows, 3hc]` each), and what the replay needs of the inputs.
 /// The weights are given: the Coordinator's own, or their plain copies (the replay).
+///
+/// With one W_peer per direction (a shared Coordinator) `m_j·W_peer` does not depend on the
+/// receiver, so it runs once per sender and direction and each slot gathers its sender's.
 fn input_projections(
     lay: &Layout,
     own_w: (Tensor<3>, Tensor<3>),
     peer_w: Tensor<2>,
     own: Tensor<3>,
     table: &Tensor<3>,
-) -> (Vec<Tensor<3>>, Vec<Tensor<3>>) {
+) -> (Vec<Tensor<3>>, PeerInputs) {
     let [n, rows, p] = own.dims();
-    let (slots, g) = (lay.slots, peer_w.dims()[1] / lay.slots);
+    let g = own_w.0.dims()[2] / 2;
+    // Weight slots: 2n, or 2 when one Coordinator serves every receiver (`agent.share`).
+    let w_slots = peer_w.dims()[1] / g;
     // The receiver part, both directions, all rows at once. // [2n, rows, 3hc]
-    let own_proj = (own.matmul(own_w.0) + own_w.1)
+    let own_proj = grouped_affine(own, own_w.0, own_w.1)
         .reshape([n, rows, 2, g])
         .permute([2, 0, 1, 3])
-        .reshape([slots, rows, g]);
+        .reshape([lay.slots, rows, g]);
+    if w_slots == 2 && lay.slots > 2 {
+        // Every sender's message through both directions' W_peer. // [2n (dir·n + j), rows, 3hc]
+        let proj = table
+            .clone()
+            .reshape([rows * n, p])
+            .matmul(peer_w)
+            .reshape([rows, n, 2, g])
+            .permute([2, 1, 0, 3])
+            .reshape([2 * n, rows, g]);
+        let gi = (0..lay.k_len)
+            .map(|k| own_proj.clone() + proj.clone().select(0, lay.peer_rows[k].clone()))
+            .collect();
+        return (gi, PeerInputs::Table(table.clone()));
+    }
     // W_peer per slot, a strided view (gemm reads it in place). // [2n, P, 3hc]
-    let w_peer = peer_w.reshape([p, slots, g]).swap_dims(0, 1);
-    (0..lay.k_len)
+    let w_peer = peer_w.reshape([p, w_slots, g]).swap_dims(0, 1);
+    let (gi, m_j) = (0..lay.k_len)
         .map(|k| {
             let m_j = lay.peer_messages(table, k); // [2n, rows, P]
-            (own_proj.clone() + m_j.clone().matmul(w_peer.clone()), m_j)
+            (
+                own_proj.clone() + grouped_matmul(m_j.clone(), w_peer.clone()),
+                m_j,
+            )
         })
-        .unzip()
+        .unzip();
+    (gi, PeerInputs::PerSlot(m_j))
 }
 
 impl Coordinator {
@@ -181,7 +224,7 @@ impl Coordinator {
         }
         let table = plain(table);
         let lay = Layout::new(plain(present), &device);
-        let (gi, m_j) = input_projections(
+        let (gi, peer_inputs) = input_projections(
             &lay,
             (plain(self.own.weight.val()), plain(self.own.bias.val())),
             self.peer.val().without_autodiff(),
@@ -193,13 +236,15 @@ impl Coordinator {
         let mut h = split_directions(h0, hc); // [2n, b, hc]
         let mut tape = SeqTape {
             n,
+            weight_slots: w_hh.dims()[0],
             b,
             steps: rows / b,
             gi: Vec::new(),
             gh: Vec::new(),
             h_prev: Vec::new(),
             own,
-            m_j,
+            peer_inputs,
+            assign: sender_assignment(&lay, &device),
         };
         let mut outs = Vec::with_capacity(rows / b * lay.k_len);
         for t in 0..rows / b {
@@ -211,7 +256,7 @@ impl Coordinator {
                 let gh_leaf = Tensor::<3>::zeros([slots, b, g], &device)
                     .autodiff()
                     .require_grad();
-                let gh = h.clone().matmul(w_hh.clone()) + b_hh.clone() + gh_leaf.clone();
+                let gh = grouped_affine(h.clone(), w_hh.clone(), b_hh.clone()) + gh_leaf.clone();
                 tape.h_prev.push(plain(h.clone()));
                 let h_new = gru_gates(gi_leaf.clone(), gh, h.clone());
                 h = h.clone() + (h_new - h) * m_k.clone();
@@ -270,6 +315,20 @@ impl Coordinator {
     }
 }
 
+/// `assign[dir, j, i·(n−1) + k]` = 1 where slot `dir·n + i` reads sender j at position k.
+/// // [2, n, n·(n−1)]
+fn sender_assignment(lay: &Layout, device: &Device) -> Tensor<3> {
+    let (n, k_len) = (lay.n, lay.k_len);
+    let mut a = vec![0.0f32; 2 * n * n * k_len];
+    for (k, senders) in lay.seq_senders.iter().enumerate() {
+        for (s, &j) in senders.iter().enumerate() {
+            let (dir, i) = (s / n, s % n);
+            a[(dir * n + j) * n * k_len + i * k_len + k] = 1.0;
+        }
+    }
+    Tensor::from_data(TensorData::new(a, [2, n, n * k_len]), device)
+}
+
 /// `[n, b, 2hc]` (forward | backward) → `[2n, b, hc]` (slot `dir·n + i`).
 fn split_directions(h0: Tensor<3>, hc: usize) -> Tensor<3> {
     Tensor::cat(vec![h0.clone().narrow(2, 0, hc), h0.narrow(2, hc, hc)], 0)
@@ -280,6 +339,8 @@ fn split_directions(h0: Tensor<3>, hc: usize) -> Tensor<3> {
 /// gi and gh and the state before the step; the inputs the projections were made of.
 pub struct SeqTape {
     n: usize,
+    /// W_hh's slots: 2n, or 2 with one Coordinator for every receiver.
+    weight_slots: usize,
     b: usize,
     steps: usize,
     gi: Vec<Tensor<3>>,
@@ -288,21 +349,26 @@ pub struct SeqTape {
     h_prev: Vec<Tensor<3>>,
     /// `[n, rows, P]` plain
     own: Tensor<3>,
-    /// per position k, `[2n, rows, P]` plain
-    m_j: Vec<Tensor<3>>,
+    /// The senders' side of the input projections, plain.
+    peer_inputs: PeerInputs,
+    /// `[2, n, n·(n−1)]` 0/1: `assign[dir, j, i·(n−1) + k]` = 1 where receiver i's slot of
+    /// direction dir reads sender j at position k (sums the slots' gradients per sender).
+    assign: Tensor<3>,
 }
 
 impl SeqTape {
     fn empty(n: usize, own: Tensor<3>) -> Self {
         Self {
             n,
+            weight_slots: 2 * n,
             b: 0,
             steps: 0,
             gi: Vec::new(),
             gh: Vec::new(),
             h_prev: Vec::new(),
+            assign: Tensor::zeros([2, n, 0], &own.device()),
             own,
-            m_j: Vec::new(),
+            peer_inputs: PeerInputs::PerSlot(Vec::new()),
         }
     }
 
@@ -344,13 +410,44 @@ impl SeqTape {
         let d_gi_all = by_position(&d_gi); // [2n, (n−1)·rows, 3hc]
         let d_gh_all = by_position(&d_gh);
         let h_all = by_position(&self.h_prev); // [2n, (n−1)·rows, hc]
-        let m_all = Tensor::cat(self.m_j, 1); // [2n, (n−1)·rows, P]
-        let p = m_all.dims()[2];
-        let d_peer = m_all
-            .swap_dims(1, 2)
-            .matmul(d_gi_all.clone()) // [2n, P, 3hc]
-            .swap_dims(0, 1)
-            .reshape([p, slots * g]);
+        // With shared weights (`agent.share`) the slots of one weight slot fold together, so
+        // one product also sums their gradients (`layers::fold`).
+        let (ws, wo) = (self.weight_slots, self.weight_slots / 2);
+        let d_peer = match self.peer_inputs {
+            PeerInputs::PerSlot(m_j) => {
+                let m_all = Tensor::cat(m_j, 1); // [2n, (n−1)·rows, P]
+                let p = m_all.dims()[2];
+                fold(m_all, ws)
+                    .swap_dims(1, 2)
+                    .matmul(fold(d_gi_all.clone(), ws)) // [2n | 2, P, 3hc]
+                    .swap_dims(0, 1)
+                    .reshape([p, ws * g])
+            }
+            PeerInputs::Table(table) => {
+                // Each sender's gradient summed over the slots that read it, per direction,
+                // then one product with the table. // [2, n (sender), rows·3hc]
+                let per_sender = self.assign.matmul(
+                    d_gi_all.clone().reshape([slots, k_len, rows * g]).reshape([
+                        2,
+                        n * k_len,
+                        rows * g,
+                    ]),
+                );
+                let p = table.dims()[2];
+                let d = per_sender
+                    .reshape([2, n, rows, g])
+                    .permute([0, 2, 1, 3])
+                    .reshape([2, rows * n, g]);
+                let t = table.reshape([rows * n, p]).transpose(); // [P, rows·n]
+                let cols: Vec<Tensor<2>> = (0..2)
+                    .map(|dir| {
+                        t.clone()
+                            .matmul(d.clone().narrow(0, dir, 1).reshape([rows * n, g]))
+                    })
+                    .collect();
+                Tensor::cat(cols, 1) // [P, 2·3hc]
+            }
+        };
         // Σ_k dgi, each receiver's two directions side by side. // [n, rows, 2·3hc]
         let d_own_proj = d_gi_all
             .reshape([slots, k_len, rows, g])
@@ -358,10 +455,14 @@ impl SeqTape {
             .reshape([2, n, rows, g])
             .permute([1, 2, 0, 3])
             .reshape([n, rows, 2 * g]);
-        let d_own_w = self.own.swap_dims(1, 2).matmul(d_own_proj.clone()); // [n, P, 2·3hc]
-        let d_own_b = d_own_proj.sum_dim(1); // [n, 1, 2·3hc]
-        let d_hh_w = h_all.swap_dims(1, 2).matmul(d_gh_all.clone()); // [2n, hc, 3hc]
-        let d_hh_b = d_gh_all.sum_dim(1); // [2n, 1, 3hc]
+        let d_own_proj = fold(d_own_proj, wo);
+        let d_own_w = fold(self.own, wo)
+            .swap_dims(1, 2)
+            .matmul(d_own_proj.clone()); // [n | 1, P, 2·3hc]
+        let d_own_b = d_own_proj.sum_dim(1); // [n | 1, 1, 2·3hc]
+        let (h_all, d_gh_all) = (fold(h_all, ws), fold(d_gh_all, ws));
+        let d_hh_w = h_all.swap_dims(1, 2).matmul(d_gh_all.clone()); // [2n | 2, hc, 3hc]
+        let d_hh_b = d_gh_all.sum_dim(1); // [2n | 2, 1, 3hc]
         let host = |t: Tensor<3>| Some(super::to_vec(t));
         vec![
             host(d_own_w),
@@ -376,7 +477,7 @@ impl SeqTape {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Combine;
+    use crate::config::{Combine, Share};
     use crate::model::CoMixNet;
     use crate::model::NetDims;
     use crate::model::default_device;
@@ -407,6 +508,76 @@ mod tests {
         NetDims {
             n_agents: 4,
             ..dims(true, Combine::Additive, ln, 2)
+        }
+    }
+
+    fn dims4_shared(ln: bool, share: Share) -> NetDims {
+        NetDims { share, ..dims4(ln) }
+    }
+
+    /// `t [g, a, b]` with each weight slot repeated `r` times in place: `[g·r, a, b]`.
+    fn repeat_slots(t: Tensor<3>, r: usize) -> Tensor<3> {
+        let [g, a, b] = t.dims();
+        t.reshape([g, 1, a, b])
+            .expand([g, r, a, b])
+            .reshape([g * r, a, b])
+    }
+
+    /// The per-receiver Coordinator whose every receiver holds `shared`'s weights.
+    fn tiled(shared: &Coordinator, n: usize) -> Coordinator {
+        let [p, two_g] = shared.peer.val().dims();
+        let g = two_g / 2;
+        let peer = shared
+            .peer
+            .val()
+            .reshape([p, 2, 1, g])
+            .expand([p, 2, n, g])
+            .reshape([p, 2 * n * g]);
+        let lin = |l: &crate::model::layers::StackedLinear, r: usize| {
+            crate::model::layers::StackedLinear {
+                weight: burn::module::Param::from_tensor(repeat_slots(l.weight.val(), r)),
+                bias: burn::module::Param::from_tensor(repeat_slots(l.bias.val(), r)),
+            }
+        };
+        Coordinator {
+            own: lin(&shared.own, n),
+            peer: burn::module::Param::from_tensor(peer),
+            hh: lin(&shared.hh, n),
+            ln: shared
+                .ln
+                .as_ref()
+                .map(|ln| crate::model::layers::StackedLayerNorm {
+                    gamma: burn::module::Param::from_tensor(repeat_slots(ln.gamma.val(), n)),
+                    beta: burn::module::Param::from_tensor(repeat_slots(ln.beta.val(), n)),
+                }),
+            head1: lin(&shared.head1, n),
+            head2: lin(&shared.head2, n),
+            hidden: shared.hidden,
+        }
+    }
+
+    #[test]
+    fn a_shared_coordinator_equals_every_receiver_holding_its_weights() {
+        let dev = default_device();
+        for ln in [false, true] {
+            let d = dims4_shared(ln, Share::Coord);
+            let net = with_random_biases(CoMixNet::new(d, 3, &dev), 7);
+            let shared = net.coord.as_ref().unwrap();
+            // One set of weights per direction, not per receiver.
+            assert_eq!(shared.hh.weight.val().dims()[0], 2, "W_hh slots");
+            assert_eq!(shared.own.weight.val().dims()[0], 1, "W_own slots");
+            assert_eq!(
+                shared.peer.val().dims()[1],
+                2 * 3 * d.coord_hidden,
+                "W_peer"
+            );
+            let per_receiver = tiled(shared, d.n_agents);
+            let (own, table, present, h0) = inputs(&d, 11);
+            let (l, h) =
+                shared.forward_seq(own.clone(), table.clone(), present.clone(), h0.clone(), 2);
+            let (l_ref, h_ref) = per_receiver.forward_seq(own, table, present, h0, 2);
+            assert_close(&data(l), &data(l_ref), 1e-5, "logits");
+            assert_close(&data(h), &data(h_ref), 1e-5, "final state");
         }
     }
 
@@ -466,8 +637,13 @@ mod tests {
                 p.map(|t| t.autodiff().require_grad())
             }
         }
-        for ln in [false, true] {
-            let d = dims4(ln);
+        for (ln, share) in [
+            (false, Share::None),
+            (true, Share::None),
+            (false, Share::Coord),
+            (true, Share::All),
+        ] {
+            let d = dims4_shared(ln, share);
             let net = with_random_biases(CoMixNet::new(d, 5, &default_device()), 9);
             let net = burn::module::Module::map(net, &mut Leaves);
             let coord = net.coord.as_ref().unwrap();

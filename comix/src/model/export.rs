@@ -81,6 +81,12 @@ pub fn to_safetensors(
     ] {
         metadata.insert(k.into(), v.to_string());
     }
+    let share = match d.share {
+        crate::config::Share::None => "none",
+        crate::config::Share::Coord => "coord",
+        crate::config::Share::All => "all",
+    };
+    metadata.insert("dims.share".into(), share.into());
     safetensors::serialize(views, Some(metadata)).map_err(|e| err(e.to_string()))
 }
 

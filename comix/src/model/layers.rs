@@ -5,6 +5,10 @@
 //! tensor with a leading slot axis, `[s, in, out]`, and one batched matmul applies slot k's
 //! weights to slot k's rows: inputs are laid out slot-major, `[s, rows, in]`. No `Vec` of
 //! per-agent modules, no loop over agents.
+//!
+//! A stack may hold fewer weight slots `g` than its input has slots `s` (`agent.share`): then
+//! `s / g` consecutive input slots share one set of weights (slot k uses weights `k / (s/g)`),
+//! and the input is folded to `[g, (s/g)·rows, in]` for one larger product ([`fold`]).
 
 use burn::module::{Module, Param};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -73,10 +77,42 @@ impl StackedLinear {
         }
     }
 
-    /// `[s, rows, in] → [s, rows, out]`
+    /// `[s, rows, in] → [s, rows, out]` (s a multiple of the weight slots g).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        x.matmul(self.weight.val()) + self.bias.val()
+        grouped_affine(x, self.weight.val(), self.bias.val())
     }
+
+    /// g, the number of weight slots.
+    pub fn slots(&self) -> usize {
+        self.weight.val().dims()[0]
+    }
+}
+
+/// `x [s, rows, in] · w [g, in, out]` → `[s, rows, out]`, input slot k through weights
+/// `k / (s/g)`.
+pub fn grouped_matmul(x: Tensor<3>, w: Tensor<3>) -> Tensor<3> {
+    let [s, rows, _] = x.dims();
+    let [g, _, out] = w.dims();
+    fold(x, g).matmul(w).reshape([s, rows, out])
+}
+
+/// `x [s, rows, in] · w [g, in, out] + b [g, 1, out]` → `[s, rows, out]`, as
+/// [`grouped_matmul`].
+pub fn grouped_affine(x: Tensor<3>, w: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
+    let [s, rows, _] = x.dims();
+    let [g, _, out] = w.dims();
+    (fold(x, g).matmul(w) + b).reshape([s, rows, out])
+}
+
+/// `[s, rows, D]` → `[g, (s/g)·rows, D]` (s a multiple of g): a view of the same memory, so
+/// that s/g consecutive slots meet one set of weights in one product.
+pub fn fold(x: Tensor<3>, g: usize) -> Tensor<3> {
+    let [s, rows, d] = x.dims();
+    assert!(g > 0 && s % g == 0, "{s} input slots over {g} weight slots");
+    if g == s {
+        return x;
+    }
+    x.reshape([g, s / g * rows, d])
 }
 
 /// `s` GRU cells (PyTorch `GRUCell` semantics, gates r, z, n in that order, `reset_after`):
@@ -204,10 +240,12 @@ impl StackedLayerNorm {
         }
     }
 
-    /// `[s, rows, D] → [s, rows, D]`
+    /// `[s, rows, D] → [s, rows, D]` (s a multiple of the slots g).
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let (var, mean) = x.clone().var_mean_bias(2); // [s, rows, 1] each
-        (x - mean) / (var + Self::EPS).sqrt() * self.gamma.val() + self.beta.val()
+        let dims = x.dims();
+        let x = fold(x, self.gamma.val().dims()[0]);
+        let (var, mean) = x.clone().var_mean_bias(2); // [g, rows', 1] each
+        ((x - mean) / (var + Self::EPS).sqrt() * self.gamma.val() + self.beta.val()).reshape(dims)
     }
 }
 

@@ -102,6 +102,7 @@ mod tests {
             layer_norm: false,
             combine: Combine::Additive,
             comm: true,
+            share: crate::config::Share::None,
         }
     }
 

@@ -9,8 +9,11 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::init::{Init, WeightInit};
-use super::layers::{Dense, StackedGruCell, StackedLayerNorm, StackedLinear, fast_sigmoid};
-use crate::config::{AgentConfig, Combine};
+use super::layers::{
+    Dense, StackedGruCell, StackedLayerNorm, StackedLinear, fast_sigmoid, grouped_affine,
+    grouped_matmul,
+};
+use crate::config::{AgentConfig, Combine, Share};
 use crate::env::EnvInfo;
 
 /// Every size and switch that shapes the network; two networks with equal `NetDims` have the
@@ -39,6 +42,8 @@ pub struct NetDims {
     pub combine: Combine,
     /// `false`: Q_i = Q_self_i and no Coordinator exists.
     pub comm: bool,
+    /// Which per-agent parts share their weights across agents (`agent.share`).
+    pub share: Share,
 }
 
 impl NetDims {
@@ -56,7 +61,38 @@ impl NetDims {
             layer_norm: agent.layer_norm,
             combine: agent.combine,
             comm: agent.comm,
+            share: agent.share,
         }
+    }
+
+    /// Weight slots of the Q side's per-agent parts (GRU_i, LN_i, Q_self head, E_i, the
+    /// combination): n, or 1 with `share = all`.
+    pub fn q_slots(&self) -> usize {
+        if self.share == Share::All {
+            1
+        } else {
+            self.n_agents
+        }
+    }
+
+    /// Receivers with their own Coordinator weights: n, or 1 with `share = coord | all`.
+    pub fn coord_slots(&self) -> usize {
+        if self.share == Share::None {
+            self.n_agents
+        } else {
+            1
+        }
+    }
+
+    /// The feature extractor's input: the observation d, and the agent's one-hot id (n) beside
+    /// it with `share = all` (shared weights tell the agents apart by it, as in pymarl).
+    pub fn fe_input(&self) -> usize {
+        self.obs_dim
+            + if self.share == Share::All {
+                self.n_agents
+            } else {
+                0
+            }
     }
 
     /// P = n + h + A: message `[onehot_n(i), x_i, onehot_A(â_i)]`.
@@ -70,9 +106,10 @@ impl NetDims {
         self.hidden + if self.comm { 2 * self.coord_hidden } else { 0 }
     }
 
-    /// The sizes as integers, for weight headers (order fixed; append only).
-    pub(crate) fn to_words(self) -> [u64; 11] {
-        [
+    /// The sizes as integers, for weight headers (order fixed; append only: `share` is
+    /// appended only when not `none`, so the records of earlier builds still load).
+    pub(crate) fn to_words(self) -> Vec<u64> {
+        let mut words = vec![
             self.n_agents as u64,
             self.obs_dim as u64,
             self.n_actions as u64,
@@ -87,7 +124,13 @@ impl NetDims {
                 Combine::Gated => 1,
             },
             u64::from(self.comm),
-        ]
+        ];
+        match self.share {
+            Share::None => {}
+            Share::Coord => words.push(1),
+            Share::All => words.push(2),
+        }
+        words
     }
 }
 
@@ -101,10 +144,11 @@ pub struct FeatureExtractor {
 impl FeatureExtractor {
     fn new(init: &mut Init, dims: &NetDims, device: &Device) -> Self {
         let h = dims.hidden;
+        let d = dims.fe_input();
         let sizes: Vec<usize> = if dims.fe_layers == 3 {
-            vec![dims.obs_dim, 4 * h, 2 * h, h]
+            vec![d, 4 * h, 2 * h, h]
         } else {
-            vec![dims.obs_dim, 2 * h, h]
+            vec![d, 2 * h, h]
         };
         let layers = sizes
             .windows(2)
@@ -132,20 +176,32 @@ impl IntentNet {
     /// `u_ij = E_i(m_j)` for every receiver i and sender j: `table [rows, n, P]` →
     /// `[n (receiver), rows, n (sender), h]`.
     pub fn forward(&self, table: Tensor<3>) -> Tensor<4> {
-        let [rows, n, p] = table.dims();
-        let x = table.reshape([1, rows * n, p]).expand([n, rows * n, p]); // [n, rows·n, P]
-        let u = self.l2.forward(relu(self.l1.forward(x))); // [n, rows·n, h]
+        let [rows, n, _] = table.dims();
+        let u = self.per_receiver(table, |x| self.l2.forward(relu(self.l1.forward(x))));
         let h = u.dims()[2];
         u.reshape([n, rows, n, h])
+    }
+
+    /// `f` on every message for every receiver: `table [rows, n, P]` → `[n, rows·n, ·]`. With
+    /// one shared E (`share = all`) it runs once per message and the result is repeated.
+    fn per_receiver(&self, table: Tensor<3>, f: impl Fn(Tensor<3>) -> Tensor<3>) -> Tensor<3> {
+        let [rows, n, p] = table.dims();
+        let x = table.reshape([1, rows * n, p]);
+        if self.l1.slots() == 1 {
+            let u = f(x); // [1, rows·n, ·]
+            let w = u.dims()[2];
+            u.expand([n, rows * n, w])
+        } else {
+            f(x.expand([n, rows * n, p])) // [n, rows·n, ·]
+        }
     }
 
     /// The first layer for every receiver i and sender j, `relu(l1_i(m_j))`: `table [rows, n, P]`
     /// → `[n, rows, n, h]`. The last layer is linear, so it runs after the mean over the
     /// listened senders ([`Self::listened`]): n times fewer rows.
     pub fn hidden(&self, table: Tensor<3>) -> Tensor<4> {
-        let [rows, n, p] = table.dims();
-        let x = table.reshape([1, rows * n, p]).expand([n, rows * n, p]); // [n, rows·n, P]
-        let u = relu(self.l1.forward(x)); // [n, rows·n, h]
+        let [rows, n, _] = table.dims();
+        let u = self.per_receiver(table, |x| relu(self.l1.forward(x))); // [n, rows·n, h]
         let h = u.dims()[2];
         u.reshape([n, rows, n, h])
     }
@@ -209,7 +265,8 @@ pub struct Combined {
 
 impl QNet {
     fn new(init: &mut Init, dims: &NetDims, device: &Device) -> Self {
-        let (n, h, a, p) = (dims.n_agents, dims.hidden, dims.n_actions, dims.msg_dim());
+        // n weight slots per part, or 1 shared (`share = all`).
+        let (n, h, a, p) = (dims.q_slots(), dims.hidden, dims.n_actions, dims.msg_dim());
         let fe = FeatureExtractor::new(init, dims, device);
         let gru = StackedGruCell::new(init, n, h, h, device);
         let ln = dims.layer_norm.then(|| StackedLayerNorm::new(n, h, device));
@@ -257,8 +314,18 @@ impl QNet {
     }
 
     /// Shared features for every agent of every row: `obs [rows, n, d]` → `x [n, rows, h]`.
+    /// With `share = all` the FE reads `[obs_i, onehot_n(i)]` (`NetDims::fe_input`).
     pub fn features(&self, obs: Tensor<3>) -> Tensor<3> {
         let [rows, n, d] = obs.dims();
+        let obs = if self.fe.layers[0].weight.val().dims()[0] == d + n {
+            let ids = Tensor::<2>::eye(n, &obs.device())
+                .reshape([1, n, n])
+                .expand([rows, n, n]);
+            Tensor::cat(vec![obs, ids], 2)
+        } else {
+            obs
+        };
+        let d = obs.dims()[2];
         let x = self.fe.forward(obs.reshape([rows * n, d])); // [rows·n, h]
         let h = x.dims()[1];
         x.reshape([rows, n, h]).swap_dims(0, 1)
@@ -361,9 +428,9 @@ impl QNet {
         } else if let Some(g) = &self.gated {
             // F_i's first layer on [h', ū] is h'·W_h + ū·W_u + b.
             let hd = h.dims()[2];
-            let w = g.f1.weight.val(); // [n, 2h, h]
-            let from_h = repeat(h.matmul(w.clone().narrow(1, 0, hd))); // [n, rows·k, h]
-            let pre = from_h + mean_intent.matmul(w.narrow(1, hd, hd)) + g.f1.bias.val();
+            let w = g.f1.weight.val(); // [g, 2h, h]
+            let from_h = repeat(grouped_matmul(h, w.clone().narrow(1, 0, hd))); // [n, rows·k, h]
+            let pre = from_h + grouped_affine(mean_intent, w.narrow(1, hd, hd), g.f1.bias.val());
             let gate = fast_sigmoid(g.f2.forward(relu(pre)));
             let q_self = repeat(q_self);
             q_self.clone() + q_self * gate * any
@@ -425,7 +492,8 @@ pub struct Coordinator {
 
 impl Coordinator {
     fn new(init: &mut Init, dims: &NetDims, device: &Device) -> Self {
-        let (n, hc, p) = (dims.n_agents, dims.coord_hidden, dims.msg_dim());
+        // n receivers with their own weights, or 1 shared (`share = coord | all`).
+        let (n, hc, p) = (dims.coord_slots(), dims.coord_hidden, dims.msg_dim());
         let g = 3 * hc;
         // Each slot's W_ih is orthogonal over its whole [3hc, 2P] matrix (PyTorch layout),
         // then split into the own (first P inputs) and peer (last P inputs) parts.
@@ -579,6 +647,7 @@ pub(crate) mod tests {
             layer_norm,
             combine,
             comm,
+            share: crate::config::Share::None,
         }
     }
 
