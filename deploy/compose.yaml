@@ -16,9 +16,9 @@
 #                      is the default preset, which reaches the Switch target in 450 k env steps)
 #   COMIX_RUN          run name (the bus namespace and runs/<name>; same for every service)
 #                                                             switch-compose
-#   COMIX_LISTEN       the learner's listen endpoint         tcp/0.0.0.0:7447
+#   COMIX_LISTEN       the learner's listen endpoint         tls/0.0.0.0:7447
 #   COMIX_LEARNER      the endpoint actors (and health checks) connect to
-#                                                             tcp/learner:7447
+#                                                             tls/learner:7447
 #   COMIX_ENV_STEPS    training budget in env steps           20000 (the learner stops the run)
 #   COMIX_ENVS         envs per actor                         4
 #   COMIX_WARMUP       env steps in the replay before updates 500
@@ -27,6 +27,11 @@
 #   COMIX_WEIGHTS_EVERY     updates between weight broadcasts 2
 #   COMIX_EVAL_EPISODES     greedy episodes of the final evaluation  20
 #   RUST_LOG           passed through when set (default: info for the comix crates)
+#
+# Security: the `secrets` service makes the run's CA, certificates and passwords once, into the
+# `secrets` volume (`comix secrets --if-missing`); the learner listens on TLS, checks every
+# client's certificate and password, and filters what each may send by its access-control list,
+# and each process mounts the volume read-only (ARCHITECTURE.md "Security").
 #
 # Restarts: `restart: on-failure` brings a crashed process back (a run that finished, or a
 # container stopped or killed by hand, stays down); the learner always runs with
@@ -64,6 +69,8 @@ x-actor: &actor
   environment:
     - RUST_LOG
   networks: [bus]
+  volumes:
+    - secrets:/secrets:ro
   depends_on:
     learner:
       condition: service_healthy
@@ -73,29 +80,40 @@ x-actor: &actor
   stop_signal: SIGINT
   stop_grace_period: 20s
   healthcheck:
-    test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "${COMIX_LEARNER:-tcp/learner:7447}", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "4"]
+    test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "${COMIX_LEARNER:-tls/learner:7447}", "--secrets", "/secrets", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "4"]
     interval: 10s
     timeout: 8s
     retries: 3
     start_period: 10s
 
 services:
+  secrets:
+    image: ${COMIX_IMAGE:-comix:local}
+    entrypoint: ["/usr/local/bin/comix", "secrets", "--out", "/secrets", "--actors", "2", "--host", "learner", "--if-missing"]
+    volumes:
+      - secrets:/secrets
+    network_mode: none
+
   learner:
     image: ${COMIX_IMAGE:-comix:local}
     hostname: learner
-    entrypoint: ["/usr/local/bin/comix", "learner", "--listen", "${COMIX_LISTEN:-tcp/0.0.0.0:7447}", "--runs", "/runs", "--auto-resume"]
+    entrypoint: ["/usr/local/bin/comix", "learner", "--listen", "${COMIX_LISTEN:-tls/0.0.0.0:7447}", "--secrets", "/secrets", "--runs", "/runs", "--auto-resume"]
     command: *config
     environment:
       - RUST_LOG
     volumes:
       - runs:/runs
+      - secrets:/secrets:ro
+    depends_on:
+      secrets:
+        condition: service_completed_successfully
     networks: [bus]
     restart: on-failure
     # SIGINT: the learner stops the actors, checkpoints, evaluates and writes summary.json.
     stop_signal: SIGINT
     stop_grace_period: 60s
     healthcheck:
-      test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "tcp/127.0.0.1:7447", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "3"]
+      test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "tls/127.0.0.1:7447", "--secrets", "/secrets", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "3"]
       interval: 5s
       timeout: 6s
       retries: 3
@@ -104,12 +122,12 @@ services:
   actor0:
     <<: *actor
     hostname: actor0
-    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "0", "--learner", "${COMIX_LEARNER:-tcp/learner:7447}"]
+    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "0", "--learner", "${COMIX_LEARNER:-tls/learner:7447}", "--secrets", "/secrets"]
 
   actor1:
     <<: *actor
     hostname: actor1
-    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "1", "--learner", "${COMIX_LEARNER:-tcp/learner:7447}"]
+    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "1", "--learner", "${COMIX_LEARNER:-tls/learner:7447}", "--secrets", "/secrets"]
 
 networks:
   # Private to the project (<project>_bus): the three hosts reach each other by service name
@@ -120,3 +138,4 @@ networks:
 
 volumes:
   runs: {}
+  secrets: {}

@@ -31,6 +31,9 @@ pub struct ActorOptions {
     pub n_envs: Option<usize>,
     /// Give up if no learner answers for this long (None = wait forever).
     pub join_timeout: Option<Duration>,
+    /// The credentials (and TLS files) this actor presents (`bus::Secrets::client`);
+    /// `Security::open()` on a bus without secrets.
+    pub security: proto::security::Security,
 }
 
 /// What an actor did, returned when it stops.
@@ -117,10 +120,12 @@ impl Links {
         id: u32,
         learner: &str,
         join_timeout: Option<Duration>,
+        security: &proto::security::Security,
     ) -> Result<Option<Self>, Error> {
+        let settings = SessionSettings::member(learner).with_security(security.clone());
         let session = match join_timeout {
-            None => Session::open(&SessionSettings::member(learner))?,
-            Some(t) => match Session::open_bounded(learner, t) {
+            None => Session::open(&settings)?,
+            Some(t) => match Session::open_bounded(&settings, t) {
                 Ok(s) => s,
                 Err(e) => {
                     warn!(actor = id, %learner, error = %e, "could not reach the learner");
@@ -335,7 +340,14 @@ impl<'a> ActorNode<'a> {
             lost_learner: true,
             ..ActorSummary::default()
         };
-        let Some(mut links) = Links::open(&run, opts.id, &opts.learner, opts.join_timeout)? else {
+        let Some(mut links) = Links::open(
+            &run,
+            opts.id,
+            &opts.learner,
+            opts.join_timeout,
+            &opts.security,
+        )?
+        else {
             return Ok(Err(no_learner()));
         };
         let agents: Vec<Agent> = (0..info.n_agents)

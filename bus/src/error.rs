@@ -11,6 +11,12 @@ pub enum BusError {
         /// Zenoh's own message.
         message: String,
     },
+    /// A secrets directory could not be made or read (the message names the file).
+    #[error("secrets: {message}")]
+    Secrets {
+        /// What failed, with the file.
+        message: String,
+    },
     /// A message could not be encoded (or a key could not be built).
     #[error(transparent)]
     Proto(#[from] proto::ProtoError),

@@ -31,10 +31,11 @@ impl Session {
         Self::open_pairs(settings.json5_pairs())
     }
 
-    /// A client session of `connect` that gives up connecting after `timeout` (an actor waits
-    /// for its learner forever; a health check must not).
-    pub fn open_bounded(connect: &str, timeout: Duration) -> Result<Self, BusError> {
-        let mut pairs = SessionSettings::member(connect).json5_pairs();
+    /// A client session (`settings` of [`SessionSettings::member`]) that gives up connecting
+    /// after `timeout` (an actor waits for its learner forever; a health check must not). A
+    /// learner that refuses the credentials is a failure to connect too.
+    pub fn open_bounded(settings: &SessionSettings, timeout: Duration) -> Result<Self, BusError> {
+        let mut pairs = settings.json5_pairs();
         pairs.retain(|(k, _)| {
             !k.starts_with("connect/timeout_ms") && !k.starts_with("connect/exit_on_failure")
         });

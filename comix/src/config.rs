@@ -513,8 +513,12 @@ pub struct ClusterConfig {
     pub max_policy_lag: u64,
     /// Publish weights every this many updates.
     pub weights_every: u64,
-    /// Learner listen endpoint for the local cluster.
+    /// Learner listen endpoint for the local cluster (`tcp/HOST:PORT`, or `tls/HOST:PORT`
+    /// with secrets).
     pub learner_endpoint: String,
+    /// A secrets directory (`comix secrets`) every process of the run authenticates with;
+    /// `""`: none (the local cluster then makes its own per launch). Flag: `--secrets`.
+    pub secrets: String,
     /// The learner writes a `system` metrics record (lag, drops, per-actor steps) this often.
     pub system_log_ms: u64,
     /// Actors keep at most their share of `pace_slack · weights_every / train.replay.ratio` env
@@ -537,6 +541,7 @@ impl Default for ClusterConfig {
             max_policy_lag: 50,
             weights_every: 10,
             learner_endpoint: "tcp/127.0.0.1:7447".into(),
+            secrets: String::new(),
             system_log_ms: 5_000,
             pace: true,
             pace_slack: 2.0,
@@ -1113,9 +1118,9 @@ impl ClusterConfig {
         r.at_least_one("cluster.weights_every", self.weights_every);
         r.at_least_one("cluster.max_policy_lag", self.max_policy_lag);
         r.check(
-            self.learner_endpoint.starts_with("tcp/"),
+            self.learner_endpoint.starts_with("tcp/") || self.learner_endpoint.starts_with("tls/"),
             format!(
-                "cluster.learner_endpoint: must be a Zenoh TCP endpoint like tcp/127.0.0.1:7447, got {:?}",
+                "cluster.learner_endpoint: must be a Zenoh TCP or TLS endpoint like tcp/127.0.0.1:7447, got {:?}",
                 self.learner_endpoint
             ),
         );

@@ -54,6 +54,37 @@ pub enum Command {
     /// The seeds table: each run's final and best policy re-evaluated on one env seed apart
     /// from training's, first time at the target, grouped by config with a 95 % CI.
     Summarize(SummarizeArgs),
+    /// Make a secrets directory for a cluster: a CA, certificates and passwords for the
+    /// learner, N actors and the read-only tools (ARCHITECTURE.md "Security").
+    Secrets(SecretsArgs),
+}
+
+/// `comix secrets`: what a protected cluster's processes present and check.
+#[derive(Debug, Args)]
+pub struct SecretsArgs {
+    /// The directory to write (created; files of the same names are replaced).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Actors to make credentials for: ids 0..N.
+    #[arg(long)]
+    pub actors: u32,
+    /// A name or address actors reach the learner by (repeatable); 127.0.0.1 and localhost
+    /// are always in its certificate.
+    #[arg(long, value_name = "HOST")]
+    pub host: Vec<String>,
+    /// Keep a directory that already holds secrets (`ca.pem`) as it is (for a container that
+    /// makes them on first start).
+    #[arg(long)]
+    pub if_missing: bool,
+}
+
+/// Who may use the bus: a secrets directory, or the explicit choice of none off loopback.
+#[derive(Debug, Args, Clone, Default)]
+pub struct SecurityArgs {
+    /// The secrets directory (`comix secrets`) to authenticate with, and with tls/ endpoints
+    /// to encrypt with (default: the config's cluster.secrets).
+    #[arg(long, value_name = "DIR")]
+    pub secrets: Option<PathBuf>,
 }
 
 /// `comix train`: one process (`--local`), a local cluster (`--actors N`) or a resume.
@@ -69,7 +100,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub actors: Option<usize>,
     /// Learner endpoint of the local cluster (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
     pub listen: Option<String>,
     /// Seed (overrides the config's `seed`).
     #[arg(long)]
@@ -86,6 +117,13 @@ pub struct TrainArgs {
     /// No progress line.
     #[arg(long, short = 'q')]
     pub quiet: bool,
+    /// Secrets for the local cluster (default: fresh ones per launch in <run>/secrets).
+    #[command(flatten)]
+    pub security: SecurityArgs,
+    /// Listen off loopback without TLS and authentication (anyone who reaches the port can
+    /// then stop the run or feed it data).
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 /// `comix learner`: the learner process alone, a Zenoh router.
@@ -95,7 +133,7 @@ pub struct LearnerArgs {
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
     pub listen: Option<String>,
     /// Continue the run in <runs>/<name> from its checkpoint.
     #[arg(long)]
@@ -113,6 +151,13 @@ pub struct LearnerArgs {
     /// No progress line.
     #[arg(long, short = 'q')]
     pub quiet: bool,
+    /// The secrets the learner checks its clients against.
+    #[command(flatten)]
+    pub security: SecurityArgs,
+    /// Listen off loopback without TLS and authentication (anyone who reaches the port can
+    /// then stop the run or feed it data).
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 /// `comix actor`: one actor process, a Zenoh client of the learner.
@@ -122,7 +167,7 @@ pub struct ActorArgs {
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// The learner's endpoint, e.g. tcp/10.0.0.5:7447 (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
     pub learner: Option<String>,
     /// Actor number, unique in the run.
     #[arg(long, default_value_t = 0)]
@@ -133,6 +178,9 @@ pub struct ActorArgs {
     /// Give up after this many seconds without a learner (default: wait forever).
     #[arg(long)]
     pub join_timeout: Option<u64>,
+    /// The secrets holding this actor's credentials (`actor-<id>.*`).
+    #[command(flatten)]
+    pub security: SecurityArgs,
 }
 
 /// `comix probe`: ask the run's learner for its latest weights.
@@ -142,11 +190,14 @@ pub struct ProbeArgs {
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// The learner's endpoint (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
     pub learner: Option<String>,
     /// Give up (exit 1) after this many seconds without an answer.
     #[arg(long, default_value_t = 5)]
     pub timeout_s: u64,
+    /// The secrets holding the read-only credentials (`viewer.*`).
+    #[command(flatten)]
+    pub security: SecurityArgs,
 }
 
 /// `comix eval`: greedy episodes of a trained run's policy.

@@ -411,24 +411,43 @@ fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the
     let d = dir.path();
     std::fs::write(d.join("tiny.toml"), TINY).unwrap();
     let ep = free_endpoint();
+    // Learner and actor without secrets (a bus on loopback may run open): what the messages
+    // themselves must withstand when the access-control list is not there to stop a forger.
+    let long = "train.env_steps=100000000";
     let mut launcher = Command::new(env!("CARGO_BIN_EXE_comix"))
         .args([
-            "train",
-            "--actors",
-            "1",
+            "learner",
             "--config",
             "tiny.toml",
             "--quiet",
             "--listen",
             &ep,
             "--set",
-            "train.env_steps=100000000",
+            long,
         ])
         .current_dir(d)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
-        .expect("run the cluster");
+        .expect("run the learner");
+    let actor_out = std::fs::File::create(d.join("actor-0.out")).unwrap();
+    let mut actor = Command::new(env!("CARGO_BIN_EXE_comix"))
+        .args([
+            "actor",
+            "--config",
+            "tiny.toml",
+            "--learner",
+            &ep,
+            "--id",
+            "0",
+            "--set",
+            long,
+        ])
+        .current_dir(d)
+        .stdout(actor_out)
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("run the actor");
     let run = d.join("runs/tiny");
     let start = Instant::now();
     while std::fs::metadata(run.join("metrics.jsonl")).map_or(0, |m| m.len()) == 0 {
@@ -483,14 +502,15 @@ fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the
         libc::kill(launcher.id() as libc::pid_t, libc::SIGINT);
     }
     let start = Instant::now();
-    while launcher.try_wait().unwrap().is_none() {
+    while launcher.try_wait().unwrap().is_none() || actor.try_wait().unwrap().is_none() {
         if start.elapsed() > Duration::from_secs(60) {
             let _ = launcher.kill();
-            panic!("the cluster did not stop");
+            let _ = actor.kill();
+            panic!("the learner and its actor did not stop");
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    let log = std::fs::read_to_string(run.join("actor-0.log")).unwrap();
+    let log = std::fs::read_to_string(d.join("actor-0.out")).unwrap();
     let (version, applied, rejected) = actor_weights(&log);
     assert!(
         rejected >= 5,
@@ -505,8 +525,120 @@ fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the
         serde_json::from_str(&std::fs::read_to_string(run.join("ingest.json")).unwrap()).unwrap();
     assert_eq!(ingest["episodes_unknown"], 1000, "{ingest}");
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let forged_episodes = metrics
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|r| r["kind"] == "episode" && r["charts/team_return"] == 99.0)
+        .count();
+    assert_eq!(forged_episodes, 0, "no forged episode reached the metrics");
+}
+
+#[test]
+fn the_local_cluster_keeps_strangers_out_and_an_actors_credentials_cannot_stop_or_take_it_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("tiny.toml"), TINY).unwrap();
+    let ep = free_endpoint();
+    let mut launcher = Command::new(env!("CARGO_BIN_EXE_comix"))
+        .args([
+            "train",
+            "--actors",
+            "1",
+            "--config",
+            "tiny.toml",
+            "--quiet",
+            "--listen",
+            &ep,
+            "--set",
+            "train.env_steps=100000000",
+        ])
+        .current_dir(d)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("run the cluster");
+    let run = d.join("runs/tiny");
+    let metrics_len = || std::fs::metadata(run.join("metrics.jsonl")).map_or(0, |m| m.len());
+    let start = Instant::now();
+    while metrics_len() == 0 {
+        assert!(
+            start.elapsed() < Duration::from_secs(90),
+            "the cluster never trained"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let member = proto::bus::SessionSettings::member(&ep);
+    // A stranger cannot join the bus at all.
     assert!(
-        !metrics.contains("99.0"),
-        "no forged episode reached the metrics"
+        bus::Session::open_bounded(&member, Duration::from_secs(3)).is_err(),
+        "a client without the run's secrets joined"
+    );
+    // An insider with the run's own secrets: the viewer may fetch the weights, actor 0's
+    // credentials may not publish weights or a stop.
+    let secrets = bus::Secrets::open(&run.join("secrets")).unwrap();
+    let id = proto::keys::RunId::new("tiny".to_string()).unwrap();
+    let viewer = bus::Session::open_bounded(
+        &member
+            .clone()
+            .with_security(secrets.client("viewer", false).unwrap()),
+        Duration::from_secs(10),
+    )
+    .expect("the viewer joins");
+    let captured: proto::Weights = viewer
+        .fetch_latest(proto::keys::weights_latest(&id), Duration::from_secs(10))
+        .expect("the learner answers the viewer");
+    let insider = bus::Session::open_bounded(
+        &member.with_security(secrets.client("actor-0", false).unwrap()),
+        Duration::from_secs(10),
+    )
+    .expect("actor 0's credentials join");
+    let forged = proto::Weights::new(1 << 30, captured.updates, 0, captured.record.clone());
+    let weights = insider
+        .sender::<proto::Weights>(proto::keys::weights(&id), bus::Qos::RELIABLE)
+        .unwrap();
+    let control = insider
+        .sender::<proto::Control>(proto::keys::control(&id), bus::Qos::RELIABLE)
+        .unwrap();
+    for _ in 0..5 {
+        weights.put(&forged).unwrap();
+        control
+            .put(&proto::Control::Stop {
+                reason: "insider".into(),
+            })
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // The run goes on: the launcher is up and the learner keeps writing metrics.
+    let before = metrics_len();
+    let start = Instant::now();
+    while metrics_len() == before {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "training stopped after the insider's stop"
+        );
+        assert!(
+            launcher.try_wait().unwrap().is_none(),
+            "the cluster ended on a stop only the learner may send"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // SAFETY: kill(2) on the child we spawned and have not reaped.
+    unsafe {
+        libc::kill(launcher.id() as libc::pid_t, libc::SIGINT);
+    }
+    let start = Instant::now();
+    while launcher.try_wait().unwrap().is_none() {
+        if start.elapsed() > Duration::from_secs(60) {
+            let _ = launcher.kill();
+            panic!("the cluster did not stop");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let log = std::fs::read_to_string(run.join("actor-0.log")).unwrap();
+    let (version, applied, rejected) = actor_weights(&log);
+    assert_eq!(rejected, 0, "the forged weights never reached the actor");
+    assert!(
+        version < 1 << 30 && applied > 1,
+        "the actor applied the learner's weights only: v{version}, {applied} applied"
     );
 }

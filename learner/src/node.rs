@@ -34,6 +34,9 @@ pub struct NodeOptions {
     pub resume: bool,
     /// Print a progress line to stderr.
     pub progress: bool,
+    /// TLS, the user dictionary and the ACL the router enforces (`bus::Secrets::learner`);
+    /// `Security::open()` on a loopback bus without secrets.
+    pub security: proto::security::Security,
 }
 
 /// Counters of the ingest path (all also written as `system` metrics).
@@ -94,8 +97,13 @@ struct Links {
 }
 
 impl Links {
-    fn open(run: &RunId, listen: &str) -> Result<Self, Error> {
-        let session = Session::open(&SessionSettings::learner(listen))?;
+    fn open(
+        run: &RunId,
+        listen: &str,
+        security: &proto::security::Security,
+    ) -> Result<Self, Error> {
+        let settings = SessionSettings::learner(listen).with_security(security.clone());
+        let session = Session::open(&settings)?;
         Ok(Self {
             transitions: session.receiver(keys::transitions_all(run), Queue::Fifo(256))?,
             episodes: session.receiver(keys::episodes_all(run), Queue::Fifo(1024))?,
@@ -319,7 +327,7 @@ impl<'a> LearnerNode<'a> {
             reason: e.to_string(),
         })?;
         let core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
-        let links = Links::open(&run, &opts.listen)?;
+        let links = Links::open(&run, &opts.listen, &opts.security)?;
         let dims = core.learner.dims();
         let shape = ChunkShape {
             n_agents: dims.n_agents,

@@ -6,6 +6,34 @@
 //! are **clients** that connect to it and keep retrying when it is gone. Multicast and
 //! gossip scouting are off: only explicit endpoints connect, so two runs on one LAN never mix.
 
+use crate::security::Security;
+
+/// Whether `endpoint` (`tcp/…` or `tls/…`) is TLS.
+pub fn is_tls(endpoint: &str) -> bool {
+    endpoint.starts_with("tls/")
+}
+
+/// Whether `endpoint`'s host is this machine only (`127.0.0.1`, `localhost`, `::1`, `[::1]`):
+/// nobody else can reach a listener there.
+pub fn is_loopback(endpoint: &str) -> bool {
+    let rest = endpoint.split_once('/').map_or(endpoint, |(_, r)| r);
+    let host = rest.rsplit_once(':').map_or(rest, |(h, _)| h);
+    matches!(host, "localhost" | "::1" | "[::1]") || host.starts_with("127.")
+}
+
+/// Why a learner listening on `listen` with `security` must not start (ARCHITECTURE.md
+/// "Security"): off loopback, a bus without TLS and authentication is anyone's who reaches the
+/// port. `None`: it may.
+pub fn refuse_listen(listen: &str, security: &Security) -> Option<String> {
+    if is_loopback(listen) || (is_tls(listen) && security.tls.is_some() && security.authenticates())
+    {
+        return None;
+    }
+    Some(format!(
+        "listening on {listen} (not loopback) without TLS and authentication would let anyone who reaches the port stop the run, feed it data or take its actors over; make secrets with `comix secrets --out DIR --actors N --host HOST`, listen on tls/HOST:PORT with --secrets DIR, or pass --insecure to accept that"
+    ))
+}
+
 /// The Zenoh mode of a process.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mode {
@@ -45,6 +73,8 @@ pub struct SessionSettings {
     pub connect: Vec<String>,
     /// Link lease in milliseconds: how fast a frozen peer is declared gone.
     pub lease_ms: u64,
+    /// TLS, authentication and the router's ACL ([`crate::security`]); open by default.
+    pub security: Security,
 }
 
 impl SessionSettings {
@@ -55,6 +85,7 @@ impl SessionSettings {
             listen: vec![listen.to_string()],
             connect: Vec::new(),
             lease_ms: 2_000,
+            security: Security::open(),
         }
     }
 
@@ -67,7 +98,14 @@ impl SessionSettings {
             listen: Vec::new(),
             connect: vec![connect.to_string()],
             lease_ms: 2_000,
+            security: Security::open(),
         }
+    }
+
+    /// The same settings with `security`.
+    pub fn with_security(mut self, security: Security) -> Self {
+        self.security = security;
+        self
     }
 
     /// `(key, json5 value)` pairs for `zenoh::Config::insert_json5`.
@@ -109,15 +147,17 @@ impl SessionSettings {
         if self.mode == Mode::Router {
             out.push(("timestamping/enabled", "true".to_string()));
         }
+        out.extend(self.security.json5_pairs());
         out
     }
 }
 
-/// Check an endpoint string of the form `tcp/HOST:PORT`.
+/// Check an endpoint string of the form `tcp/HOST:PORT` or `tls/HOST:PORT`.
 pub fn validate_endpoint(endpoint: &str) -> Result<(), String> {
     let rest = endpoint
         .strip_prefix("tcp/")
-        .ok_or_else(|| format!("endpoint {endpoint:?}: expected tcp/HOST:PORT"))?;
+        .or_else(|| endpoint.strip_prefix("tls/"))
+        .ok_or_else(|| format!("endpoint {endpoint:?}: expected tcp/HOST:PORT or tls/HOST:PORT"))?;
     let (host, port) = rest
         .rsplit_once(':')
         .ok_or_else(|| format!("endpoint {endpoint:?}: missing :PORT"))?;
@@ -132,6 +172,38 @@ pub fn validate_endpoint(endpoint: &str) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn off_loopback_a_learner_needs_tls_and_authentication() {
+        use crate::security::{Credentials, TlsFiles};
+        let secure = Security {
+            tls: Some(TlsFiles {
+                ca: "ca.pem".into(),
+                cert: "learner.pem".into(),
+                key: "learner.key".into(),
+            }),
+            auth: Some(Credentials::Dictionary("users.txt".into())),
+            acl: None,
+        };
+        for open in ["tcp/127.0.0.1:7447", "tcp/localhost:1", "tcp/[::1]:7447"] {
+            assert!(is_loopback(open), "{open}");
+            assert_eq!(refuse_listen(open, &Security::open()), None, "{open}");
+        }
+        for far in ["tcp/0.0.0.0:7447", "tcp/10.0.0.2:7447", "tls/0.0.0.0:7447"] {
+            assert!(!is_loopback(far), "{far}");
+            assert!(refuse_listen(far, &Security::open()).is_some(), "{far}");
+        }
+        // TLS needs the TLS endpoint, the certificates and the password check together.
+        assert_eq!(refuse_listen("tls/0.0.0.0:7447", &secure), None);
+        assert!(refuse_listen("tcp/0.0.0.0:7447", &secure).is_some());
+        let no_auth = Security {
+            auth: None,
+            ..secure.clone()
+        };
+        assert!(refuse_listen("tls/0.0.0.0:7447", &no_auth).is_some());
+        assert!(validate_endpoint("tls/learner:7447").is_ok());
+        assert!(validate_endpoint("udp/learner:7447").is_err());
+    }
 
     #[test]
     fn pairs_quote_endpoints_and_turn_scouting_off() {

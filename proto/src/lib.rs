@@ -51,6 +51,7 @@ pub mod codec;
 mod error;
 pub mod keys;
 pub mod messages;
+pub mod security;
 mod wire;
 
 pub use codec::{HEADER_LEN, MAGIC, decode, encode, peek_header};

@@ -109,7 +109,7 @@ enum PeerInputs {
     /// Per-receiver W_peer: per position k, the messages every slot read. // [2n, rows, P] each
     PerSlot(Vec<Tensor<3>>),
     /// One W_peer per direction (`agent.share`): the message table. // [rows, n, P]
-    Table(Tensor<3>),
+    Table(Box<Tensor<3>>),
 }
 
 /// Input projections of every position k and row: `gi[k] = m_i·W_own + b + m_j·W_peer[s]`,
@@ -146,7 +146,7 @@ fn input_projections(
         let gi = (0..lay.k_len)
             .map(|k| own_proj.clone() + proj.clone().select(0, lay.peer_rows[k].clone()))
             .collect();
-        return (gi, PeerInputs::Table(table.clone()));
+        return (gi, PeerInputs::Table(Box::new(table.clone())));
     }
     // W_peer per slot, a strided view (gemm reads it in place). // [2n, P, 3hc]
     let w_peer = peer_w.reshape([p, w_slots, g]).swap_dims(0, 1);
@@ -438,7 +438,7 @@ impl SeqTape {
                     .reshape([2, n, rows, g])
                     .permute([0, 2, 1, 3])
                     .reshape([2, rows * n, g]);
-                let t = table.reshape([rows * n, p]).transpose(); // [P, rows·n]
+                let t = (*table).reshape([rows * n, p]).transpose(); // [P, rows·n]
                 let cols: Vec<Tensor<2>> = (0..2)
                     .map(|dir| {
                         t.clone()

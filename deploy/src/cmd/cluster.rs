@@ -12,6 +12,7 @@ use tracing::{info, warn};
 
 use crate::cli::{ActorArgs, LearnerArgs, TrainArgs};
 use crate::cmd::common::{print_run_report, stop_flag};
+use crate::cmd::security;
 
 fn endpoint_or(cfg_endpoint: &str, given: Option<&String>) -> anyhow::Result<String> {
     let e = given.cloned().unwrap_or_else(|| cfg_endpoint.to_string());
@@ -39,11 +40,15 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
         );
         learner::core::clear_run_outputs(&run_dir);
     }
+    let run = proto::RunId::new(config.name.clone())?;
+    let dir = security::secrets_dir(&args.security, &config.cluster.secrets);
+    let security = security::learner(dir.as_deref(), &run, &listen, args.insecure)?;
     let opts = NodeOptions {
         run_dir: run_dir.clone(),
         listen,
         resume,
         progress: !args.quiet,
+        security,
     };
     let summary = learner::node::run(&config, &opts, &stop)?;
     println!(
@@ -70,12 +75,15 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
             "--envs {e}: must be in 1..={max}, like train.n_envs"
         );
     }
+    let dir = security::secrets_dir(&args.security, &config.cluster.secrets);
+    let security = security::actor(dir.as_deref(), args.id, &learner)?;
     let stop = stop_flag()?;
     let opts = ActorOptions {
         id: args.id,
         learner,
         n_envs: args.envs,
         join_timeout: args.join_timeout.map(Duration::from_secs),
+        security,
     };
     let s = actor::node::run(&config, &opts, &stop)?;
     println!(
@@ -216,6 +224,14 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
     let cfg_arg = launch.to_string_lossy().into_owned();
     let runs_arg = runs_root.to_string_lossy().into_owned();
 
+    // Secrets: the ones given, else fresh ones for this launch, so that even on loopback a
+    // process without them can neither join, hear nor stop the run.
+    let secrets = match security::secrets_dir(&args.security, &config.cluster.secrets) {
+        Some(dir) => bus::Secrets::open(&dir)?,
+        None => bus::Secrets::generate(&run_dir.join("secrets"), n_actors as u32, &[])
+            .context("making the run's secrets")?,
+    };
+    let secrets_arg = secrets.dir().to_string_lossy().into_owned();
     let stop = stop_flag()?;
     let mut learner_args = vec![
         "learner".into(),
@@ -225,9 +241,14 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
         listen.clone(),
         "--runs".into(),
         runs_arg,
+        "--secrets".into(),
+        secrets_arg.clone(),
     ];
     if args.quiet {
         learner_args.push("--quiet".into());
+    }
+    if args.insecure {
+        learner_args.push("--insecure".into());
     }
     if resume {
         learner_args.push("--resume".into());
@@ -244,6 +265,8 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
             connect.clone(),
             "--id".into(),
             k.to_string(),
+            "--secrets".into(),
+            secrets_arg.clone(),
         ];
         actors.push(spawn(&exe, &a, Some(&log))?);
     }

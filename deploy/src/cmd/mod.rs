@@ -8,6 +8,7 @@ mod config;
 mod env;
 mod plot;
 mod probe;
+mod security;
 mod summarize;
 mod train;
 mod watch;
@@ -29,5 +30,6 @@ pub(crate) fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(c) => bench::run(c),
         Command::Probe(a) => probe::run(a),
         Command::Summarize(a) => summarize::run(a),
+        Command::Secrets(a) => security::run(a),
     }
 }

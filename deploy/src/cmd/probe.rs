@@ -19,7 +19,10 @@ pub(crate) fn run(args: ProbeArgs) -> anyhow::Result<()> {
         .context("bad endpoint")?;
     let run = RunId::new(config.name.clone())?;
     let deadline = Instant::now() + Duration::from_secs(args.timeout_s.max(1));
-    let session = open(&learner, args.timeout_s.max(1))?;
+    let dir = crate::cmd::security::secrets_dir(&args.security, &config.cluster.secrets);
+    let security = crate::cmd::security::viewer(dir.as_deref(), &learner)?;
+    let settings = proto::bus::SessionSettings::member(&learner).with_security(security);
+    let session = open(&settings, &learner, args.timeout_s.max(1))?;
     let found = loop {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
@@ -50,8 +53,12 @@ pub(crate) fn run(args: ProbeArgs) -> anyhow::Result<()> {
 
 /// A client session of the actors' settings, except that connecting gives up after `timeout_s`
 /// (an actor waits for its learner forever; a health check must not).
-fn open(learner: &str, timeout_s: u64) -> anyhow::Result<Session> {
-    Session::open_bounded(learner, Duration::from_secs(timeout_s))
+fn open(
+    settings: &proto::bus::SessionSettings,
+    learner: &str,
+    timeout_s: u64,
+) -> anyhow::Result<Session> {
+    Session::open_bounded(settings, Duration::from_secs(timeout_s))
         .map_err(|e| anyhow::anyhow!("no connection to the learner at {learner}: {e}"))
 }
 
