@@ -19,7 +19,7 @@
 //! | `comix/<run>/episodes/<actor>` ([`keys::episodes`]; [`keys::episodes_all`]) | actor → learner | [`EpisodeStats`] |
 //! | `comix/<run>/alive/<role>/<id>` ([`keys::alive`]; [`keys::alive_all`]), liveliness | every process | — (presence) |
 //! | `comix/<run>/status` ([`keys::status`]) | learner → launcher | [`Status`] |
-//! | `comix/<run>/control` ([`keys::control`]) | launcher or learner → every process | [`Control`] |
+//! | `comix/<run>/control` ([`keys::control`]) | learner → every process (the only one the ACL lets publish it) | [`Control`] |
 //!
 //! # Frames
 //!
@@ -32,7 +32,8 @@
 //! # Where to start
 //!
 //! [`Message`] and the message types in [`messages`] (shapes are documented on every field),
-//! then [`encode`] / [`decode`], then [`keys`].
+//! then [`encode`] / [`decode`], then [`keys`]; who may send what on a protected bus:
+//! [`security`].
 //!
 //! ```
 //! use proto::{Control, RunId, decode, encode, keys};
