@@ -17,6 +17,19 @@ pub enum Error {
     /// The algorithm library refused (a config it cannot run).
     #[error(transparent)]
     Comix(#[from] comix::Error),
+    /// Another process already acts as this actor number in the run.
+    #[error(
+        "actor {id} is already in the run (epoch {epoch} still up after {waited_s} s): give every \
+         actor its own --id"
+    )]
+    DuplicateId {
+        /// The actor number asked for.
+        id: u32,
+        /// The epoch of the process holding it.
+        epoch: u64,
+        /// How long this actor waited for it to go (a killed predecessor's token expires).
+        waited_s: u64,
+    },
     /// A key or message could not be built.
     #[error(transparent)]
     Proto(#[from] proto::ProtoError),

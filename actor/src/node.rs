@@ -3,7 +3,7 @@
 //! summaries to the learner, until `Control::Stop` or Ctrl-C.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use bus::topic::Next;
 use bus::wire::{Origin, chunk_to_wire, episode_stats};
@@ -55,8 +55,13 @@ pub struct ActorSummary {
     /// Weights broadcasts that failed to decode or did not fit the network (the current weights
     /// kept).
     pub weights_rejected: u64,
+    /// Weights broadcasts of another learner than the one joined (a record of an earlier
+    /// learner replayed, or a learner replaced before its presence said so): not applied.
+    pub weights_foreign: u64,
     /// Control messages that failed to decode.
     pub control_decode_errors: u64,
+    /// Control messages of another learner than the one joined: ignored.
+    pub control_foreign: u64,
     /// Times this actor had sent its share of a weights version and waited (see [`Pacer`]).
     pub pace_waits: u64,
     /// Of those, waits that ran out (`cluster.pace_wait_ms`) before newer weights came.
@@ -86,16 +91,17 @@ pub fn believable_step(current: u64, offered: u64) -> bool {
 
 /// A fresh epoch id: differs between restarts of the same actor number.
 fn new_epoch(id: u32) -> u64 {
-    let nanos = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0) as u64;
-    let mut x = nanos ^ (u64::from(std::process::id()) << 32) ^ u64::from(id).rotate_left(17);
-    // splitmix64 finaliser, so consecutive starts give unrelated ids.
-    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    (x ^ (x >> 31)) & 0x000f_ffff_ffff_ffff
+    keys::fresh_epoch(u64::from(id))
 }
+
+/// How long a joining actor waits for another process up as its actor number to go before it
+/// refuses to start: a killed predecessor's token lasts until the router's lease on its session
+/// runs out (`transport/link/tx/lease`, 2 s; `proto::bus`).
+const CLAIM_WAIT: Duration = Duration::from_secs(10);
+
+/// How often at most a broadcast of another learner makes the actor ask the queryable which
+/// learner serves the run now.
+const FOREIGN_CHECK: Duration = Duration::from_secs(5);
 
 /// The actor's topics on the bus (the A2A ones belong to its [`Agent`]s and [`Inbox`]).
 struct Links {
@@ -156,6 +162,46 @@ impl Links {
         self.token = None;
         let key = keys::alive(&self.run, Role::Actor, format!("{}-{epoch}", self.id))?;
         self.token = Some(self.session.announce(key)?);
+        Ok(())
+    }
+
+    /// Epochs of other processes up as this actor number now, besides `epoch`.
+    fn others_as_me(&self, epoch: u64) -> Vec<u64> {
+        self.session
+            .alive_now(keys::alive_all(&self.run), Duration::from_secs(2))
+            .into_iter()
+            .filter(|(role, _)| *role == Role::Actor)
+            .filter_map(|(_, id)| keys::parse_actor_token(&id))
+            .filter(|&(a, e)| a == self.id && e != epoch)
+            .map(|(_, e)| e)
+            .collect()
+    }
+
+    /// Make sure no other process acts as this actor number (a second `--id 0` would feed the
+    /// learner a second stream under one name): wait up to [`CLAIM_WAIT`] for one that is up
+    /// to go (a killed predecessor), then refuse.
+    fn claim(&self, epoch: u64, stop: &AtomicBool) -> Result<(), Error> {
+        let start = Instant::now();
+        for round in 0.. {
+            let others = self.others_as_me(epoch);
+            let Some(&other) = others.first() else {
+                return Ok(());
+            };
+            if start.elapsed() >= CLAIM_WAIT || stop.load(Ordering::Relaxed) {
+                return Err(Error::DuplicateId {
+                    id: self.id,
+                    epoch: other,
+                    waited_s: start.elapsed().as_secs(),
+                });
+            }
+            if round == 0 {
+                info!(
+                    actor = self.id,
+                    other, "another process is up as this actor; waiting for it to go"
+                );
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
         Ok(())
     }
 
@@ -274,6 +320,11 @@ struct ActorNode<'a> {
     runner: Runner,
     /// The actor's epoch: new on every (re)join, so sequences never splice across one.
     epoch: u64,
+    /// The epoch of the learner joined: only its weights and control are taken.
+    learner: u64,
+    /// A broadcast of another learner came since the last look (see [`FOREIGN_CHECK`]).
+    foreign_seen: bool,
+    last_foreign_check: Option<Instant>,
     /// Version of the weights acting now, and the learner's env steps when they were made.
     version: u64,
     learner_env_steps: u64,
@@ -355,10 +406,12 @@ impl<'a> ActorNode<'a> {
             .collect::<Result<_, _>>()?;
         let inbox = Inbox::new(&links.session, &run, opts.id)?;
         let epoch = new_epoch(opts.id);
-        links.announce(epoch)?;
+        // The learner's answer shows the routes are up, so the claim's query sees every token.
         let Some(first) = links.wait_for_weights(opts.join_timeout, stop) else {
             return Ok(Err(no_learner()));
         };
+        links.claim(epoch, stop)?;
+        links.announce(epoch)?;
         let policy =
             Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(|e| Error::Weights {
                 version: first.version,
@@ -368,6 +421,7 @@ impl<'a> ActorNode<'a> {
             actor = opts.id,
             epoch,
             version = first.version,
+            learner = first.learner,
             "joined the learner"
         );
         let mut cfg_env = cfg.clone();
@@ -390,6 +444,9 @@ impl<'a> ActorNode<'a> {
             policy,
             runner,
             epoch,
+            learner: first.learner,
+            foreign_seen: false,
+            last_foreign_check: None,
             version: first.version,
             learner_env_steps: first.env_steps,
             seq: 0,
@@ -409,11 +466,24 @@ impl<'a> ActorNode<'a> {
         }))
     }
 
-    /// A `Control::Stop`, if one came (other control messages are for other processes).
+    /// A `Control::Stop` of the learner joined, if one came (other control messages are for
+    /// other processes; those of another learner, replayed or forged, are counted and ignored).
     fn poll_control(&mut self) -> Option<String> {
         let mut reason = None;
         while let Some(d) = self.links.control.try_next() {
-            if let Control::Stop { reason: r } = d.msg {
+            if d.msg.learner() != self.learner {
+                self.summary.control_foreign += 1;
+                if self.summary.control_foreign.is_power_of_two() {
+                    warn!(
+                        learner = d.msg.learner(),
+                        joined = self.learner,
+                        count = self.summary.control_foreign,
+                        "ignored a control message of another learner"
+                    );
+                }
+                continue;
+            }
+            if let Control::Stop { reason: r, .. } = d.msg {
                 reason = Some(format!("stop: {r}"));
                 break;
             }
@@ -429,6 +499,21 @@ impl<'a> ActorNode<'a> {
                 self.summary.weights_rejected += 1;
                 continue;
             };
+            if w.learner != self.learner {
+                // Not the learner joined: an earlier learner's record replayed, or a new
+                // learner whose presence has not reached this actor yet (`learner_lost` asks).
+                self.summary.weights_foreign += 1;
+                self.foreign_seen = true;
+                if self.summary.weights_foreign.is_power_of_two() {
+                    warn!(
+                        learner = w.learner,
+                        joined = self.learner,
+                        count = self.summary.weights_foreign,
+                        "weights of another learner; kept the current ones"
+                    );
+                }
+                continue;
+            }
             if w.version <= self.version {
                 continue;
             }
@@ -462,10 +547,30 @@ impl<'a> ActorNode<'a> {
         }
     }
 
-    /// Whether the learner's presence went away since the last look.
+    /// Whether the learner's presence went away since the last look, or the run's weights
+    /// queryable answers for another learner than the one joined (asked after a broadcast of
+    /// another learner, at most every [`FOREIGN_CHECK`]).
     fn learner_lost(&mut self) -> bool {
         self.watch.poll(&self.links.presence);
-        std::mem::take(&mut self.watch.lost)
+        std::mem::take(&mut self.watch.lost) || self.learner_replaced()
+    }
+
+    fn learner_replaced(&mut self) -> bool {
+        if !self.foreign_seen
+            || self
+                .last_foreign_check
+                .is_some_and(|t| t.elapsed() < FOREIGN_CHECK)
+        {
+            return false;
+        }
+        self.foreign_seen = false;
+        self.last_foreign_check = Some(Instant::now());
+        let key = keys::weights_latest(&self.links.run);
+        let serving = self
+            .links
+            .session
+            .fetch_latest::<Weights>(key, Duration::from_millis(1000));
+        serving.is_some_and(|w| w.learner != self.learner)
     }
 
     /// The learner went away: stop streaming, rejoin with a new epoch and the latest
@@ -500,6 +605,7 @@ impl<'a> ActorNode<'a> {
                 message: e.to_string(),
             })?;
         self.version = w.version;
+        self.learner = w.learner;
         self.learner_env_steps = w.env_steps;
         self.pacer.learner_ingested(w.env_steps, self.view.actors);
         self.pacer.reopen();
@@ -507,6 +613,7 @@ impl<'a> ActorNode<'a> {
             actor = self.opts.id,
             epoch = self.epoch,
             version = self.version,
+            learner = self.learner,
             "rejoined the learner"
         );
         Ok(None)

@@ -30,8 +30,7 @@ impl PresenceEvent {
         if self.role != Role::Actor {
             return None;
         }
-        let (a, e) = self.id.split_once('-')?;
-        Some((a.parse().ok()?, e.parse().ok()?))
+        keys::parse_actor_token(&self.id)
     }
 }
 

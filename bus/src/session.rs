@@ -127,6 +127,24 @@ impl Session {
         Ok(Presence { sub })
     }
 
+    /// The liveliness tokens up under `key` now, as `(role, id)` (a liveliness query: complete
+    /// when the router has answered, unlike a [`Presence`], whose history has no end marker);
+    /// empty when the query fails or nothing answers within `timeout`.
+    pub fn alive_now(&self, key: String, timeout: Duration) -> Vec<(proto::Role, String)> {
+        let Ok(replies) = self.inner.liveliness().get(key).timeout(timeout).wait() else {
+            return Vec::new();
+        };
+        let mut up = Vec::new();
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result()
+                && let Some(token) = proto::keys::parse_alive(sample.key_expr().as_str())
+            {
+                up.push(token);
+            }
+        }
+        up
+    }
+
     /// Declare this process present under `key` until the token is dropped.
     pub fn announce(&self, key: String) -> Result<Token, BusError> {
         let token = self

@@ -22,6 +22,7 @@ const JOIN: Duration = Duration::from_secs(3);
 
 fn stop() -> Control {
     Control::Stop {
+        learner: 0,
         reason: "a stranger".into(),
     }
 }

@@ -55,7 +55,7 @@ fn a_frame_of_another_type_is_counted_and_skipped_and_the_next_one_delivered() {
         .sender::<Status>(keys::status(&run), Qos::RELIABLE)
         .unwrap();
     std::thread::sleep(Duration::from_millis(100));
-    wrong.put(&Control::Pause).unwrap();
+    wrong.put(&Control::Pause { learner: 0 }).unwrap();
     right.put(&status(3)).unwrap();
     let got = match rx.next_timeout(Duration::from_secs(10)) {
         Next::Msg(d) => d,
@@ -84,4 +84,44 @@ fn the_latest_weights_are_served_to_a_query_and_an_unset_server_answers_nothing(
         within(|| s.fetch_latest::<Weights>(keys::weights_latest(&run), Duration::from_secs(1)));
     assert_eq!(got, w);
     s.close();
+}
+
+#[test]
+fn a_liveliness_query_lists_the_tokens_up_now() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let router = Session::open(&proto::bus::SessionSettings::learner(&ep)).unwrap();
+    let run = RunId::new("bus-test").unwrap();
+    let _learner = router
+        .announce(keys::alive(&run, proto::Role::Learner, 9).unwrap())
+        .unwrap();
+    let client = Session::open(&proto::bus::SessionSettings::member(&ep)).unwrap();
+    let token = client
+        .announce(keys::alive(&run, proto::Role::Actor, "0-77").unwrap())
+        .unwrap();
+    let other = Session::open(&proto::bus::SessionSettings::member(&ep)).unwrap();
+    let mut up = within(|| {
+        let up = other.alive_now(keys::alive_all(&run), Duration::from_secs(2));
+        (up.len() == 2).then_some(up)
+    });
+    up.sort_by_key(|(_, id)| id.clone());
+    assert_eq!(
+        up,
+        vec![
+            (proto::Role::Actor, "0-77".to_string()),
+            (proto::Role::Learner, "9".to_string())
+        ]
+    );
+    drop(token);
+    within(|| {
+        let up = other.alive_now(keys::alive_all(&run), Duration::from_secs(2));
+        (up.len() == 1).then_some(())
+    });
+    other.close();
+    client.close();
+    router.close();
 }

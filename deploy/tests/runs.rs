@@ -404,6 +404,22 @@ fn actor_weights(log: &str) -> (u64, u64, u64) {
     (version, applied, rejected.parse().unwrap())
 }
 
+/// The number just before `label` in an actor's closing line (`… 5 of another learner …`).
+fn count_before(line: &str, label: &str) -> u64 {
+    let before = line
+        .split(label)
+        .next()
+        .filter(|b| b.len() < line.len())
+        .unwrap_or_else(|| panic!("no {label:?} in {line}"));
+    before
+        .trim_end()
+        .rsplit(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
 #[test]
 fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the_learner_episodes()
 {
@@ -457,19 +473,71 @@ fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the
         );
         std::thread::sleep(Duration::from_millis(100));
     }
+    // A second process asking to be actor 0 is refused (after waiting out a predecessor).
+    let twin = Command::new(env!("CARGO_BIN_EXE_comix"))
+        .args([
+            "actor",
+            "--config",
+            "tiny.toml",
+            "--learner",
+            &ep,
+            "--id",
+            "0",
+            "--join-timeout",
+            "30",
+            "--set",
+            long,
+        ])
+        .current_dir(d)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run a second actor 0");
     // A stranger on the bus captures the latest weights and re-publishes them as version 2^62.
     let stranger = bus::Session::open(&proto::bus::SessionSettings::member(&ep)).unwrap();
     let id = proto::keys::RunId::new("tiny".to_string()).unwrap();
     let captured: proto::Weights = stranger
         .fetch_latest(proto::keys::weights_latest(&id), Duration::from_secs(10))
         .expect("the learner answers");
-    let forged = proto::Weights::new(1 << 62, captured.updates, 0, captured.record.clone());
+    // With the learner's own epoch: the version bound is what refuses it.
+    let forged = proto::Weights::new(1 << 62, captured.updates, 0, captured.record.clone())
+        .by(captured.learner);
     let out = stranger
         .sender::<proto::Weights>(proto::keys::weights(&id), bus::Qos::RELIABLE)
         .unwrap();
     for _ in 0..5 {
         out.put(&forged).unwrap();
         std::thread::sleep(Duration::from_millis(100));
+    }
+    // A record one version ahead, as another learner of the run would have published it, and
+    // that learner's stop: neither is the learner the actor joined.
+    let other = captured.learner ^ 1;
+    let replayed = proto::Weights::new(
+        captured.version + 1,
+        captured.updates,
+        0,
+        captured.record.clone(),
+    )
+    .by(other);
+    let control = stranger
+        .sender::<proto::Control>(proto::keys::control(&id), bus::Qos::RELIABLE)
+        .unwrap();
+    for _ in 0..5 {
+        out.put(&replayed).unwrap();
+        control
+            .put(&proto::Control::Stop {
+                learner: other,
+                reason: "replayed".into(),
+            })
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // 10 000 junk frames on the learner's transitions topic, as fast as they go out.
+    let junk = stranger
+        .sender::<proto::Control>(proto::keys::transitions(&id, 0), bus::Qos::RELIABLE)
+        .unwrap();
+    for _ in 0..10_000 {
+        junk.put(&proto::Control::Pause { learner: other }).unwrap();
     }
     // And 1 000 episode summaries of a made-up actor epoch under actor 0's key.
     let episodes = stranger
@@ -496,7 +564,24 @@ fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the
             .unwrap();
     }
     // Training goes on for a while, then a clean stop.
+    let metrics_len = || std::fs::metadata(run.join("metrics.jsonl")).map_or(0, |m| m.len());
+    let before = metrics_len();
     std::thread::sleep(Duration::from_secs(2));
+    let start = Instant::now();
+    while metrics_len() == before {
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "the learner stopped writing metrics after the stranger's messages"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let twin = twin.wait_with_output().unwrap();
+    let said = String::from_utf8_lossy(&twin.stderr);
+    assert!(
+        !twin.status.success() && said.contains("actor 0 is already in the run"),
+        "a second actor 0 was let in: {:?} {said}",
+        twin.status
+    );
     // SAFETY: kill(2) on the child we spawned and have not reaped.
     unsafe {
         libc::kill(launcher.id() as libc::pid_t, libc::SIGINT);
@@ -521,9 +606,26 @@ fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the
         "the actor kept the learner's versions: v{version}"
     );
     assert!(applied > 1, "and went on applying them: {applied}");
+    let closing = log.lines().find(|l| l.starts_with("actor 0:")).unwrap();
+    assert!(
+        count_before(closing, "of another learner)") >= 5,
+        "another learner's weights were taken: {closing}"
+    );
+    assert!(
+        count_before(closing, "control of another learner") >= 5
+            && !closing.contains("stop: replayed"),
+        "another learner's stop was obeyed: {closing}"
+    );
     let ingest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("ingest.json")).unwrap()).unwrap();
     assert_eq!(ingest["episodes_unknown"], 1000, "{ingest}");
+    assert!(ingest["control_foreign"].as_u64().unwrap() >= 5, "{ingest}");
+    let junk_seen =
+        ingest["decode_errors"].as_u64().unwrap() + ingest["arrivals_dropped"].as_u64().unwrap();
+    assert!(
+        junk_seen >= 10_000,
+        "every junk frame was counted, as bad or as dropped: {ingest}"
+    );
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let forged_episodes = metrics
         .lines()
@@ -592,7 +694,9 @@ fn the_local_cluster_keeps_strangers_out_and_an_actors_credentials_cannot_stop_o
         Duration::from_secs(10),
     )
     .expect("actor 0's credentials join");
-    let forged = proto::Weights::new(1 << 30, captured.updates, 0, captured.record.clone());
+    // With the learner's own epoch: only the access-control list can refuse these.
+    let forged = proto::Weights::new(1 << 30, captured.updates, 0, captured.record.clone())
+        .by(captured.learner);
     let weights = insider
         .sender::<proto::Weights>(proto::keys::weights(&id), bus::Qos::RELIABLE)
         .unwrap();
@@ -603,6 +707,7 @@ fn the_local_cluster_keeps_strangers_out_and_an_actors_credentials_cannot_stop_o
         weights.put(&forged).unwrap();
         control
             .put(&proto::Control::Stop {
+                learner: captured.learner,
                 reason: "insider".into(),
             })
             .unwrap();

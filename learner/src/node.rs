@@ -71,12 +71,28 @@ pub struct IngestCounters {
     /// Episode summaries from an actor epoch never seen on presence, or under another actor's
     /// key: dropped.
     pub episodes_unknown: u64,
+    /// Times an actor number joined with a new epoch while another epoch of it was still up:
+    /// a restart seen before the old token expired, or a second process with the same `--id`.
+    pub epochs_superseded: u64,
+    /// Chunks and episodes from an actor epoch that a newer epoch of the same actor number
+    /// replaced while both were up: dropped (one process per actor number feeds the replay).
+    pub superseded: u64,
+    /// Transition frames the subscription dropped because the learner had not read the
+    /// earlier ones yet (a flood, or a learner far behind): dropped, never queued without end.
+    pub arrivals_dropped: u64,
+    /// Episode frames dropped the same way.
+    pub episode_arrivals_dropped: u64,
+    /// Control messages naming another learner (a replayed or forged stop): ignored.
+    pub control_foreign: u64,
 }
 
 /// Per-actor bookkeeping.
 #[derive(Clone, Debug, Default)]
 struct ActorInfo {
     epochs: HashSet<u64>,
+    /// Epochs that were still up when a newer epoch of this actor number joined: they feed
+    /// nothing from then on.
+    replaced: HashSet<u64>,
     next_seq: HashMap<u64, u64>,
     env_steps: u64,
     chunks: u64,
@@ -93,8 +109,16 @@ struct Links {
     control: Sender<Control>,
     status: Sender<Status>,
     latest: LatestServer<Weights>,
+    /// This learner's epoch: its liveliness id, and the `learner` of its weights and control.
+    epoch: u64,
     _token: Token,
 }
+
+/// Bounds of the learner's subscriptions, in frames: past them, arrivals are dropped and
+/// counted ([`Queue::Dropping`]), so a flood never holds up the router's transport. Pacing keeps
+/// honest actors far below them (a few chunks per env row and weights version).
+const TRANSITIONS_QUEUE: usize = 4096;
+const EPISODES_QUEUE: usize = 4096;
 
 impl Links {
     fn open(
@@ -104,16 +128,21 @@ impl Links {
     ) -> Result<Self, Error> {
         let settings = SessionSettings::learner(listen).with_security(security.clone());
         let session = Session::open(&settings)?;
+        let epoch = keys::fresh_epoch(0);
         Ok(Self {
-            transitions: session.receiver(keys::transitions_all(run), Queue::Fifo(256))?,
-            episodes: session.receiver(keys::episodes_all(run), Queue::Fifo(1024))?,
+            transitions: session.receiver(
+                keys::transitions_all(run),
+                Queue::Dropping(TRANSITIONS_QUEUE),
+            )?,
+            episodes: session.receiver(keys::episodes_all(run), Queue::Dropping(EPISODES_QUEUE))?,
             presence: session.presence(keys::alive_all(run), 1024)?,
-            control_in: session.receiver(keys::control(run), Queue::Fifo(64))?,
+            control_in: session.receiver(keys::control(run), Queue::Dropping(64))?,
             weights: session.sender(keys::weights(run), Qos::RELIABLE)?,
             control: session.sender(keys::control(run), Qos::RELIABLE)?,
             status: session.sender(keys::status(run), Qos::DROPPABLE)?,
             latest: session.serve_latest(keys::weights_latest(run))?,
-            _token: session.announce(keys::alive(run, Role::Learner, "0")?)?,
+            _token: session.announce(keys::alive(run, Role::Learner, epoch)?)?,
+            epoch,
             session,
         })
     }
@@ -176,8 +205,27 @@ impl Intake {
     fn presence(&mut self, actor: u32, epoch: u64, joined: bool) {
         if joined {
             info!(actor, epoch, "actor joined");
+            let others: Vec<u64> = self
+                .live
+                .iter()
+                .filter(|&&(a, e)| a == actor && e != epoch)
+                .map(|&(_, e)| e)
+                .collect();
+            if !others.is_empty() {
+                self.counters.epochs_superseded += 1;
+                warn!(
+                    actor,
+                    epoch,
+                    up = ?others,
+                    "actor joined again while an earlier epoch of it is still up: a restart \
+                     (the old token not expired yet) or a second process with the same --id; \
+                     only the newest epoch feeds the replay"
+                );
+            }
             self.live.insert((actor, epoch));
-            self.actors.entry(actor).or_default().epochs.insert(epoch);
+            let info = self.actors.entry(actor).or_default();
+            info.epochs.insert(epoch);
+            info.replaced.extend(others);
         } else {
             info!(actor, epoch, "actor left");
             self.live.remove(&(actor, epoch));
@@ -191,6 +239,34 @@ impl Intake {
                 .actors
                 .get(&actor)
                 .is_some_and(|a| a.epochs.contains(&epoch))
+    }
+
+    /// Whether a newer epoch of `actor` joined while `epoch` was still up: one process per
+    /// actor number feeds the run (the newest), whatever else holds its credentials or `--id`.
+    /// An actor that rejoins drops its old token first, so its late chunks still count.
+    fn superseded(&self, actor: u32, epoch: u64) -> bool {
+        self.actors
+            .get(&actor)
+            .is_some_and(|a| a.replaced.contains(&epoch))
+    }
+
+    /// Actor numbers with an epoch up (what the pacing share divides by).
+    fn live_actors(&self) -> usize {
+        let ids: HashSet<u32> = self.live.iter().map(|&(a, _)| a).collect();
+        ids.len()
+    }
+
+    /// Count a dropped chunk or episode of a superseded epoch (logged at powers of two).
+    fn drop_superseded(&mut self, actor: u32, epoch: u64) {
+        self.counters.superseded += 1;
+        if self.counters.superseded.is_power_of_two() {
+            warn!(
+                actor,
+                epoch,
+                count = self.counters.superseded,
+                "dropped data of an actor epoch replaced by a newer one"
+            );
+        }
     }
 
     /// Check one staged chunk against the run at weights `version`: the replay stream and
@@ -210,18 +286,29 @@ impl Intake {
         let c = &mut self.counters;
         if keys::parse_actor_from_transitions(frame.key()) != Some(m.actor) {
             c.shape_errors += 1;
-            warn!(key = %frame.key(), actor = m.actor, "chunk published under another actor's key");
+            if c.shape_errors.is_power_of_two() {
+                warn!(key = %frame.key(), actor = m.actor, count = c.shape_errors,
+                    "chunk published under another actor's key");
+            }
             return None;
         }
         if !known {
             c.unknown_epoch += 1;
-            warn!(
-                actor = m.actor,
-                epoch = m.epoch,
-                "dropped a chunk from an unknown actor epoch"
-            );
+            if c.unknown_epoch.is_power_of_two() {
+                warn!(
+                    actor = m.actor,
+                    epoch = m.epoch,
+                    count = c.unknown_epoch,
+                    "dropped a chunk from an unknown actor epoch"
+                );
+            }
             return None;
         }
+        if self.superseded(m.actor, m.epoch) {
+            self.drop_superseded(m.actor, m.epoch);
+            return None;
+        }
+        let c = &mut self.counters;
         if m.policy_version > version {
             c.future_version += 1;
             if c.future_version.is_power_of_two() {
@@ -244,7 +331,10 @@ impl Intake {
             Ok(chunk) => chunk,
             Err(reason) => {
                 c.shape_errors += 1;
-                warn!(actor = m.actor, %reason, "dropped a chunk that does not fit");
+                if c.shape_errors.is_power_of_two() {
+                    warn!(actor = m.actor, %reason, count = c.shape_errors,
+                        "dropped a chunk that does not fit");
+                }
                 return None;
             }
         };
@@ -278,7 +368,12 @@ impl Intake {
     /// Chunks dropped by a check or, unread, by the staging bound (not the decode errors).
     fn dropped(&self) -> u64 {
         let c = &self.counters;
-        c.too_old + c.unknown_epoch + c.shape_errors + c.backlog_dropped
+        c.too_old
+            + c.unknown_epoch
+            + c.shape_errors
+            + c.backlog_dropped
+            + c.superseded
+            + c.arrivals_dropped
     }
 }
 
@@ -350,10 +445,24 @@ impl<'a> LearnerNode<'a> {
         Ok(node)
     }
 
-    /// A `Control::Stop`, if one came (one message per turn of the loop).
+    /// A `Control::Stop` naming this learner, if one came (one message per turn of the loop;
+    /// a stop of another learner, replayed or forged, is counted and ignored).
     fn poll_control(&mut self) -> Option<String> {
-        match self.links.control_in.try_next()?.msg {
-            Control::Stop { reason } => Some(format!("stop: {reason}")),
+        let msg = self.links.control_in.try_next()?.msg;
+        if msg.learner() != self.links.epoch {
+            let c = &mut self.intake.counters;
+            c.control_foreign += 1;
+            if c.control_foreign.is_power_of_two() {
+                warn!(
+                    learner = msg.learner(),
+                    count = c.control_foreign,
+                    "ignored a control message of another learner"
+                );
+            }
+            return None;
+        }
+        match msg {
+            Control::Stop { reason, .. } => Some(format!("stop: {reason}")),
             _ => None,
         }
     }
@@ -375,6 +484,10 @@ impl<'a> LearnerNode<'a> {
             // Like chunks: from a known actor epoch, under that actor's own key (a stranger's
             // episodes would trigger evaluations and fill the metrics).
             let own_key = keys::parse_actor_from_episodes(&d.key) == Some(m.actor);
+            if own_key && self.intake.superseded(m.actor, m.epoch) {
+                self.intake.drop_superseded(m.actor, m.epoch);
+                continue;
+            }
             if !own_key || !self.intake.known(m.actor, m.epoch) {
                 self.intake.counters.episodes_unknown += 1;
                 if self.intake.counters.episodes_unknown.is_power_of_two() {
@@ -409,6 +522,7 @@ impl<'a> LearnerNode<'a> {
             self.core.record_episode(&rec, &[("lag/episode", lag)])?;
         }
         self.intake.counters.episode_decode_errors = self.links.episodes.decode_errors();
+        self.intake.counters.episode_arrivals_dropped = self.links.episodes.dropped();
         Ok(())
     }
 
@@ -419,6 +533,7 @@ impl<'a> LearnerNode<'a> {
         while let Some(frame) = self.links.transitions.try_frame() {
             self.intake.stage(frame);
         }
+        self.intake.counters.arrivals_dropped = self.links.transitions.dropped();
     }
 
     /// Updates owed by the replay ratio come first; otherwise take in one staged chunk, or
@@ -471,7 +586,7 @@ impl<'a> LearnerNode<'a> {
             }
             let extra = format!(
                 " | actors {} | lag {}/{:.1}/{} | dropped {} | bad {}",
-                self.intake.live.len(),
+                self.intake.live_actors(),
                 status.lag_min,
                 status.lag_mean,
                 status.lag_max,
@@ -491,7 +606,7 @@ impl<'a> LearnerNode<'a> {
     fn publish_weights(&mut self) -> Result<(), Error> {
         let record = self.core.learner.policy_bytes()?;
         let st = &self.core.st;
-        let w = Weights::new(self.version, st.updates, st.env_steps, record);
+        let w = Weights::new(self.version, st.updates, st.env_steps, record).by(self.links.epoch);
         let frame = Encoded::new(&w)?;
         self.links.latest.set(&frame);
         Ok(self.links.weights.put_encoded(&frame)?)
@@ -505,7 +620,7 @@ impl<'a> LearnerNode<'a> {
             updates: core.st.updates,
             env_steps: core.st.env_steps,
             weights_version: self.version,
-            actors: self.intake.live.len() as u32,
+            actors: self.intake.live_actors() as u32,
             lag_min,
             lag_mean,
             lag_max,
@@ -541,6 +656,13 @@ impl<'a> LearnerNode<'a> {
                 c.episode_decode_errors as f64,
             ),
             ("system/backlog_dropped".into(), c.backlog_dropped as f64),
+            ("system/superseded".into(), c.superseded as f64),
+            ("system/arrivals_dropped".into(), c.arrivals_dropped as f64),
+            (
+                "system/episode_arrivals_dropped".into(),
+                c.episode_arrivals_dropped as f64,
+            ),
+            ("system/control_foreign".into(), c.control_foreign as f64),
             (
                 "system/staged_chunks".into(),
                 self.intake.staged.len() as f64,
@@ -560,7 +682,11 @@ impl<'a> LearnerNode<'a> {
     /// and leave the bus.
     fn finish(mut self, reason: String) -> Result<TrainSummary, Error> {
         info!(reason = %reason, updates = self.core.st.updates, "learner stopping");
-        if let Err(e) = self.links.control.put(&Control::Stop { reason }) {
+        let stop = Control::Stop {
+            learner: self.links.epoch,
+            reason,
+        };
+        if let Err(e) = self.links.control.put(&stop) {
             warn!(error = %e, "could not tell the actors to stop");
         }
         self.log_system()?;
@@ -579,4 +705,46 @@ impl<'a> LearnerNode<'a> {
 /// from an older checkpoint. Policy lag is therefore measured in updates.
 fn weights_version(core: &Core) -> u64 {
     (core.st.resumes << 40) + core.st.updates + 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn intake() -> Intake {
+        let shape = ChunkShape {
+            n_agents: 2,
+            obs_dim: 3,
+            msg_dim: 4,
+            hidden_len: 5,
+        };
+        Intake::new(shape, 10)
+    }
+
+    #[test]
+    fn a_newer_epoch_of_an_actor_number_replaces_the_one_still_up() {
+        let mut i = intake();
+        i.presence(0, 11, true);
+        i.presence(1, 20, true);
+        assert!(!i.superseded(0, 11) && !i.superseded(1, 20));
+        // A second process as actor 0 (or a restart seen before the old token expired).
+        i.presence(0, 12, true);
+        assert_eq!(i.counters.epochs_superseded, 1);
+        assert!(i.superseded(0, 11), "the older epoch feeds nothing now");
+        assert!(!i.superseded(0, 12));
+        assert_eq!(i.live_actors(), 2, "two actor numbers, not three processes");
+        // The old token goes, then the new one: the replaced epoch stays out, the newer one's
+        // late chunks still count.
+        i.presence(0, 11, false);
+        i.presence(0, 12, false);
+        assert!(i.superseded(0, 11));
+        assert!(!i.superseded(0, 12) && i.known(0, 12));
+        assert_eq!(i.live_actors(), 1);
+        // A rejoin drops its token first: it replaces nothing, and the old epoch's chunks still
+        // on the way are taken.
+        i.presence(1, 20, false);
+        i.presence(1, 21, true);
+        assert_eq!(i.counters.epochs_superseded, 1);
+        assert!(!i.superseded(1, 20) && !i.superseded(1, 21));
+    }
 }

@@ -166,17 +166,17 @@ mod tests {
 
     #[test]
     fn header_layout() {
-        let frame = encode(&Control::Pause).unwrap();
+        let frame = encode(&Control::Pause { learner: 3 }).unwrap();
         assert_eq!(&frame[..2], &MAGIC);
         assert_eq!(u16::from_le_bytes([frame[2], frame[3]]), PROTOCOL_VERSION);
         assert_eq!(frame[4], <Control as Message>::KIND);
-        // Enum variant index 1 as a one-byte varint.
-        assert_eq!(&frame[HEADER_LEN..], &[1]);
+        // Enum variant index 1 and the learner epoch, each a one-byte varint.
+        assert_eq!(&frame[HEADER_LEN..], &[1, 3]);
     }
 
     #[test]
     fn peek_header_reads_foreign_versions() {
-        let mut frame = encode(&Control::Resume).unwrap();
+        let mut frame = encode(&Control::Resume { learner: 1 }).unwrap();
         frame[2..4].copy_from_slice(&7u16.to_le_bytes());
         assert_eq!(
             peek_header(&frame).unwrap(),

@@ -195,6 +195,22 @@ pub fn alive(run: &RunId, role: Role, id: impl fmt::Display) -> Result<String, P
     Ok(format!("{ROOT}/{run}/alive/{role}/{id}"))
 }
 
+/// A fresh process epoch (an actor's `<epoch>` in its [`alive`] id, the learner's id and the
+/// `learner` of its [`Weights`](crate::Weights) and [`Control`](crate::Control)): it differs
+/// between restarts of the same process, so a message of an earlier incarnation is told apart.
+/// 52 bits, so it survives a round trip through an f64 in the JSON records.
+pub fn fresh_epoch(salt: u64) -> u64 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0) as u64;
+    let mut x = nanos ^ (u64::from(std::process::id()) << 32) ^ salt.rotate_left(17);
+    // splitmix64 finaliser, so consecutive starts give unrelated ids.
+    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (x ^ (x >> 31)) & 0x000f_ffff_ffff_ffff
+}
+
 /// `comix/<run>/alive/**`: every liveliness token of the run (subscription).
 pub fn alive_all(run: &RunId) -> String {
     format!("{ROOT}/{run}/alive/**")
@@ -206,6 +222,12 @@ pub fn parse_alive(key: &str) -> Option<(Role, String)> {
         ["alive", role, id] if is_valid_chunk(id) => Some((role.parse().ok()?, (*id).to_owned())),
         _ => None,
     }
+}
+
+/// Actor number and epoch of an actor's [`alive`] id `<actor>-<epoch>`.
+pub fn parse_actor_token(id: &str) -> Option<(u32, u64)> {
+    let (a, e) = id.split_once('-')?;
+    Some((parse_canonical_u32(a)?, e.parse().ok()?))
 }
 
 /// `comix/<run>/status`: learner progress ([`Status`](crate::Status)).

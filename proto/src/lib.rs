@@ -40,8 +40,8 @@
 //!
 //! let run = RunId::new("demo")?;
 //! assert_eq!(keys::control(&run), "comix/demo/control");
-//! let frame = encode(&Control::Pause)?;
-//! assert_eq!(decode::<Control>(&frame)?, Control::Pause);
+//! let frame = encode(&Control::Pause { learner: 7 })?;
+//! assert_eq!(decode::<Control>(&frame)?, Control::Pause { learner: 7 });
 //! # Ok::<(), proto::ProtoError>(())
 //! ```
 
@@ -64,4 +64,4 @@ pub use messages::{
 };
 
 /// Version of the wire format, in every frame header; [`decode`] rejects any other.
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;

@@ -260,6 +260,10 @@ impl Message for TransitionChunk {
 pub struct Weights {
     /// Weights version; increases with every publication of a run.
     pub version: u64,
+    /// The publishing learner's epoch ([`keys::fresh_epoch`](crate::keys::fresh_epoch)): an
+    /// actor applies broadcasts only from the learner it joined, so a record of an earlier
+    /// learner cannot be replayed into the run.
+    pub learner: u64,
     /// Learner updates done when the weights were taken.
     pub updates: u64,
     /// Env steps ingested when the weights were taken.
@@ -272,16 +276,22 @@ pub struct Weights {
 }
 
 impl Weights {
-    /// Wraps `record`, computing its checksum.
+    /// Wraps `record`, computing its checksum (learner epoch 0; see [`Weights::by`]).
     pub fn new(version: u64, updates: u64, env_steps: u64, record: Vec<u8>) -> Self {
         let checksum = checksum64(&record);
         Self {
             version,
+            learner: 0,
             updates,
             env_steps,
             record,
             checksum,
         }
+    }
+
+    /// The same weights, published by the learner of epoch `learner`.
+    pub fn by(self, learner: u64) -> Self {
+        Self { learner, ..self }
     }
 }
 
@@ -290,6 +300,7 @@ impl fmt::Debug for Weights {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Weights")
             .field("version", &self.version)
+            .field("learner", &self.learner)
             .field("updates", &self.updates)
             .field("env_steps", &self.env_steps)
             .field("record", &format_args!("<{} bytes>", self.record.len()))
@@ -419,21 +430,42 @@ impl Message for Status {
     }
 }
 
-/// Run-wide commands.
+/// Run-wide commands, each naming the learner that gives it.
 ///
-/// Topic: [`keys::control`](crate::keys::control), launcher or learner → every process.
+/// Topic: [`keys::control`](crate::keys::control), learner → every process. A process obeys only
+/// the learner it joined ([`Control::learner`]), so a stop captured from an earlier learner of
+/// the run cannot be replayed into it.
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq, Eq)]
 pub enum Control {
     /// Finish the current step, flush, and exit.
     Stop {
+        /// The giving learner's epoch ([`keys::fresh_epoch`](crate::keys::fresh_epoch)).
+        learner: u64,
         /// Why, for the logs.
         #[serde(with = "crate::wire::string")]
         reason: String,
     },
     /// Stop stepping until [`Control::Resume`].
-    Pause,
+    Pause {
+        /// The giving learner's epoch.
+        learner: u64,
+    },
     /// Continue after [`Control::Pause`].
-    Resume,
+    Resume {
+        /// The giving learner's epoch.
+        learner: u64,
+    },
+}
+
+impl Control {
+    /// The epoch of the learner that gave the command.
+    pub fn learner(&self) -> u64 {
+        match self {
+            Control::Stop { learner, .. }
+            | Control::Pause { learner }
+            | Control::Resume { learner } => *learner,
+        }
+    }
 }
 
 impl sealed::Sealed for Control {}

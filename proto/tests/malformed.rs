@@ -37,7 +37,7 @@ fn every_strict_prefix_is_rejected() {
 
 #[test]
 fn short_header_is_truncated() {
-    let frame = encode(&Control::Pause).unwrap();
+    let frame = encode(&Control::Pause { learner: 5 }).unwrap();
     for cut in 0..HEADER_LEN {
         match decode::<Control>(&frame[..cut]) {
             Err(ProtoError::Truncated {
@@ -102,7 +102,7 @@ fn one_byte_over_the_limit_is_too_large() {
     over_limit_is_too_large(&common::weights()[0]);
     over_limit_is_too_large(&common::episodes()[0]);
     over_limit_is_too_large(&common::statuses()[0]);
-    over_limit_is_too_large(&Control::Pause);
+    over_limit_is_too_large(&Control::Pause { learner: 5 });
 }
 
 #[test]
@@ -122,7 +122,7 @@ fn wrong_version_is_rejected() {
 
 #[test]
 fn bad_magic_is_rejected() {
-    let mut frame = encode(&Control::Resume).unwrap();
+    let mut frame = encode(&Control::Resume { learner: 5 }).unwrap();
     frame[0] ^= 0xff;
     assert!(matches!(
         decode::<Control>(&frame),
@@ -143,7 +143,7 @@ fn wrong_kind_is_rejected() {
         }
         other => panic!("{other:?}"),
     }
-    let frame = encode(&Control::Pause).unwrap();
+    let frame = encode(&Control::Pause { learner: 5 }).unwrap();
     assert!(matches!(
         decode::<Status>(&frame),
         Err(ProtoError::WrongKind { .. })
@@ -166,7 +166,10 @@ fn trailing_bytes_are_rejected() {
     trailing_byte_is_rejected(&common::weights()[0]);
     trailing_byte_is_rejected(&common::episodes()[0]);
     trailing_byte_is_rejected(&common::statuses()[0]);
-    trailing_byte_is_rejected(&Control::Stop { reason: "x".into() });
+    trailing_byte_is_rejected(&Control::Stop {
+        learner: 5,
+        reason: "x".into(),
+    });
 }
 
 /// `m` encodes, but decoding reports `Invalid` with `needle` in the reason.
@@ -334,9 +337,9 @@ fn huge_length_prefix_fails_fast() {
             (chunk_scalars, vec![0.5f32; 60]),
             claim,
         );
-        claim_rejected_fast::<Weights>("Weights.record", (1u64, 2u64, 3u64), claim);
+        claim_rejected_fast::<Weights>("Weights.record", (1u64, 9u64, 2u64, 3u64), claim);
         let stats_scalars = (1u32, 2u64, 3u64, 4u32, 5u64, 6u32, 1.5f32);
         claim_rejected_fast::<EpisodeStats>("EpisodeStats.agent_returns", stats_scalars, claim);
-        claim_rejected_fast::<Control>("Control.Stop.reason", 0u8, claim);
+        claim_rejected_fast::<Control>("Control.Stop.reason", (0u8, 9u64), claim);
     }
 }

@@ -45,6 +45,7 @@ fn extreme_scalars_round_trip() {
     common::assert_round_trips(&weights);
 
     let stop = Control::Stop {
+        learner: u64::MAX,
         reason: "ünïcödé ✓ — stop".to_owned(),
     };
     common::assert_round_trips(&stop);
@@ -66,7 +67,7 @@ fn header_carries_version_and_kind() {
     check(&common::weights()[0]);
     check(&common::episodes()[0]);
     check(&common::statuses()[0]);
-    check(&Control::Pause);
+    check(&Control::Pause { learner: 1 });
 }
 
 #[test]

@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use comix_tests::cluster::{Harness, TINY, number_after, open_session};
-use proto::{Control, RunId, TransitionChunk, keys};
+use proto::{Control, RunId, TransitionChunk, Weights, keys};
 use zenoh::Wait;
 
 const EXE: &str = env!("CARGO_BIN_EXE_comix-e2e");
@@ -17,10 +17,31 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// The epoch of the learner serving `weights/latest` (0 when none answers in time).
+fn learner_epoch(s: &zenoh::Session, run: &RunId) -> u64 {
+    let Ok(replies) = s
+        .get(keys::weights_latest(run))
+        .timeout(Duration::from_secs(5))
+        .wait()
+    else {
+        return 0;
+    };
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result()
+            && let Ok(w) = proto::decode::<Weights>(&sample.payload().to_bytes())
+        {
+            return w.learner;
+        }
+    }
+    0
+}
+
+/// Stop the run as its learner would (a stop names the learner that gives it).
 fn stop(h: &Harness) {
     let s = open_session(&h.endpoint);
     let run = RunId::new("e2e").unwrap();
     let bytes = proto::encode(&Control::Stop {
+        learner: learner_epoch(&s, &run),
         reason: "test over".into(),
     })
     .unwrap();
@@ -236,7 +257,7 @@ fn garbage_on_every_topic_is_counted_and_ignored() {
     let (_, logs) = h.wait_all(Duration::from_secs(60));
     let log = &logs[&0];
     assert!(
-        number_after(log, "rejected), intents late ").is_some(),
+        number_after(log, "of another learner), intents late ").is_some(),
         "{log}"
     );
     let rejected = number_after(log, " applied, ").unwrap_or(0);
@@ -268,7 +289,7 @@ fn a_paced_actor_keeps_to_its_window_and_goes_on_as_the_learner_takes_data_in() 
     use comix::config::Config;
     use comix::model::Policy;
     use comix_tests::cluster::open_router;
-    use proto::{Status, Weights};
+    use proto::Status;
     use std::sync::Arc;
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::time::Instant;
@@ -365,7 +386,9 @@ fn a_paced_actor_keeps_to_its_window_and_goes_on_as_the_learner_takes_data_in() 
         "after a status asking for data: {third} env steps"
     );
 
+    // This test plays the learner, whose weights name epoch 0.
     let stop_bytes = proto::encode(&Control::Stop {
+        learner: 0,
         reason: "test over".into(),
     })
     .unwrap();

@@ -87,7 +87,7 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     };
     let s = actor::node::run(&config, &opts, &stop)?;
     println!(
-        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected), intents late {} missing {} bad {} dropped {}, bad control {} status {}, paced {} times ({} ran out, {:.1} s); {}",
+        "actor {}: {} env steps, {} episodes, {} chunks, {} epochs, weights v{} ({} applied, {} rejected, {} of another learner), intents late {} missing {} bad {} dropped {}, bad control {} status {}, {} control of another learner, paced {} times ({} ran out, {:.1} s); {}",
         args.id,
         s.env_steps,
         s.episodes,
@@ -96,12 +96,14 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
         s.weights_version,
         s.weights_applied,
         s.weights_rejected,
+        s.weights_foreign,
         s.inbox.late,
         s.inbox.missing,
         s.inbox.decode_errors,
         s.inbox.dropped,
         s.control_decode_errors,
         s.status_decode_errors,
+        s.control_foreign,
         s.pace_waits,
         s.pace_timeouts,
         s.pace_wait_s,

@@ -161,13 +161,15 @@ pub fn statuses() -> Vec<Status> {
 pub fn controls() -> Vec<Control> {
     vec![
         Control::Stop {
+            learner: 0x000f_ffff_ffff_ffff,
             reason: "max_env_steps reached".to_owned(),
         },
         Control::Stop {
+            learner: 0,
             reason: String::new(),
         },
-        Control::Pause,
-        Control::Resume,
+        Control::Pause { learner: 1 },
+        Control::Resume { learner: 1 << 40 },
     ]
 }
 
