@@ -5,10 +5,10 @@
 use std::net::TcpListener;
 use std::time::Duration;
 
-use bus::{Qos, Queue, Secrets, Session};
+use bus::{Encoded, Qos, Queue, Secrets, Session};
 use proto::bus::SessionSettings;
 use proto::security::{Credentials, Security};
-use proto::{Control, RunId, keys};
+use proto::{Control, Role, RunId, Weights, keys};
 
 fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
@@ -154,6 +154,39 @@ fn over_tls_only_the_runs_actors_connect_and_an_actor_can_write_only_its_own_key
             "{k} was let through"
         );
     }
+
+    // Nor may it answer the weights query in the learner's place, or claim another's presence:
+    // the learner's token, or actor 1's. Its own token goes last on the link: once it is up,
+    // any let through before it would be too.
+    let fake = actor
+        .serve_latest::<Weights>(keys::weights_latest(&run))
+        .unwrap();
+    fake.set(&Encoded::new(&Weights::new(1 << 30, 0, 0, vec![1, 2, 3])).unwrap());
+    let _tokens = [
+        actor
+            .announce(keys::alive(&run, Role::Learner, 1).unwrap())
+            .unwrap(),
+        actor
+            .announce(keys::alive(&run, Role::Actor, "1-5").unwrap())
+            .unwrap(),
+        actor
+            .announce(keys::alive(&run, Role::Actor, "0-7").unwrap())
+            .unwrap(),
+    ];
+    let peer = client(&ep, secrets.client("actor-1", true).unwrap()).expect("actor 1 joins");
+    let start = std::time::Instant::now();
+    let mut up = Vec::new();
+    while up.is_empty() && start.elapsed() < Duration::from_secs(5) {
+        up = peer.alive_now(keys::alive_all(&run), Duration::from_secs(1));
+    }
+    assert_eq!(
+        up,
+        vec![(Role::Actor, "0-7".to_string())],
+        "only actor 0's own token"
+    );
+    let answer =
+        peer.fetch_latest::<Weights>(keys::weights_latest(&run), Duration::from_millis(500));
+    assert!(answer.is_none(), "actor 0 answered the weights query");
 }
 
 #[test]
