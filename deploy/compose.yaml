@@ -16,9 +16,9 @@
 #                      is the default preset, which reaches the Switch target in 450 k env steps)
 #   COMIX_RUN          run name (the bus namespace and runs/<name>; same for every service)
 #                                                             switch-compose
-#   COMIX_LISTEN       the learner's listen endpoint         tls/0.0.0.0:7447
+#   COMIX_LISTEN       the learner's listen endpoint         quic/0.0.0.0:7447
 #   COMIX_LEARNER      the endpoint actors (and health checks) connect to
-#                                                             tls/learner:7447
+#                                                             quic/learner:7447
 #   COMIX_ENV_STEPS    training budget in env steps           20000 (the learner stops the run)
 #   COMIX_ENVS         envs per actor                         4
 #   COMIX_WARMUP       env steps in the replay before updates 500
@@ -80,7 +80,7 @@ x-actor: &actor
   stop_signal: SIGINT
   stop_grace_period: 20s
   healthcheck:
-    test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "${COMIX_LEARNER:-tls/learner:7447}", "--secrets", "/secrets", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "4"]
+    test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "${COMIX_LEARNER:-quic/learner:7447}", "--secrets", "/secrets", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "4"]
     interval: 10s
     timeout: 8s
     retries: 3
@@ -97,7 +97,7 @@ services:
   learner:
     image: ${COMIX_IMAGE:-comix:local}
     hostname: learner
-    entrypoint: ["/usr/local/bin/comix", "learner", "--listen", "${COMIX_LISTEN:-tls/0.0.0.0:7447}", "--secrets", "/secrets", "--runs", "/runs", "--auto-resume"]
+    entrypoint: ["/usr/local/bin/comix", "learner", "--listen", "${COMIX_LISTEN:-quic/0.0.0.0:7447}", "--secrets", "/secrets", "--runs", "/runs", "--auto-resume"]
     command: *config
     environment:
       - RUST_LOG
@@ -113,7 +113,7 @@ services:
     stop_signal: SIGINT
     stop_grace_period: 60s
     healthcheck:
-      test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "tls/127.0.0.1:7447", "--secrets", "/secrets", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "3"]
+      test: ["CMD", "/usr/local/bin/comix", "probe", "--learner", "quic/127.0.0.1:7447", "--secrets", "/secrets", "--set", "name=${COMIX_RUN:-switch-compose}", "--timeout-s", "3"]
       interval: 5s
       timeout: 6s
       retries: 3
@@ -122,12 +122,12 @@ services:
   actor0:
     <<: *actor
     hostname: actor0
-    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "0", "--learner", "${COMIX_LEARNER:-tls/learner:7447}", "--secrets", "/secrets"]
+    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "0", "--learner", "${COMIX_LEARNER:-quic/learner:7447}", "--secrets", "/secrets"]
 
   actor1:
     <<: *actor
     hostname: actor1
-    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "1", "--learner", "${COMIX_LEARNER:-tls/learner:7447}", "--secrets", "/secrets"]
+    entrypoint: ["/usr/local/bin/comix", "actor", "--id", "1", "--learner", "${COMIX_LEARNER:-quic/learner:7447}", "--secrets", "/secrets"]
 
 networks:
   # Private to the project (<project>_bus): the three hosts reach each other by service name

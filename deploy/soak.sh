@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Soak: a cluster run over the secured bus (mutual TLS, passwords, the learner's ACL) whose
+# Soak: a cluster run over the secured bus (QUIC with mutual TLS, passwords, the learner's ACL) whose
 # actors are SIGKILLed in turn every KILL_EVERY seconds and restarted, and whose learner is
 # SIGKILLed once and restarted with --resume (ARCHITECTURE.md, "Reliability"). Prints, and
 # writes to <run>/soak.tsv, when each process was started and when it was back in the run.
@@ -20,7 +20,7 @@ KILL_EVERY=${KILL_EVERY:-120}
 LEARNER_KILL_AT=${LEARNER_KILL_AT:-900}
 RUNS=${RUNS:-runs}
 PORT=${PORT:-$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])' 2>/dev/null || echo 17447)}
-EP="tls/127.0.0.1:$PORT"
+EP="quic/127.0.0.1:$PORT"
 RUN="$RUNS/$NAME"
 cfg=(--set "name=$NAME")
 [[ -n "${CONFIG:-}" ]] && cfg=(--config "$CONFIG" "${cfg[@]}")

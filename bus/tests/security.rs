@@ -88,13 +88,13 @@ fn client(endpoint: &str, security: Security) -> Result<Session, bus::BusError> 
 }
 
 #[test]
-fn over_tls_only_the_runs_actors_connect_and_an_actor_can_write_only_its_own_keys() {
+fn over_quic_only_the_runs_actors_connect_and_an_actor_can_write_only_its_own_keys() {
     let dir = tempfile::tempdir().unwrap();
     let secrets = Secrets::generate(dir.path(), 2, &[]).unwrap();
     let other = tempfile::tempdir().unwrap();
     let foreign = Secrets::generate(other.path(), 2, &[]).unwrap();
     let run = RunId::new("sec").unwrap();
-    let ep = format!("tls/127.0.0.1:{}", free_port());
+    let ep = format!("quic/127.0.0.1:{}", free_port());
     let own = keys::transitions(&run, 0);
     let others = keys::transitions(&run, 1);
     let weights = keys::weights(&run);

@@ -513,7 +513,7 @@ pub struct ClusterConfig {
     pub max_policy_lag: u64,
     /// Publish weights every this many updates.
     pub weights_every: u64,
-    /// Learner listen endpoint for the local cluster (`tcp/HOST:PORT`, or `tls/HOST:PORT`
+    /// Learner listen endpoint for the local cluster (`tcp/HOST:PORT`, or `quic/HOST:PORT`
     /// with secrets).
     pub learner_endpoint: String,
     /// A secrets directory (`comix secrets`) every process of the run authenticates with;
@@ -1118,9 +1118,9 @@ impl ClusterConfig {
         r.at_least_one("cluster.weights_every", self.weights_every);
         r.at_least_one("cluster.max_policy_lag", self.max_policy_lag);
         r.check(
-            self.learner_endpoint.starts_with("tcp/") || self.learner_endpoint.starts_with("tls/"),
+            self.learner_endpoint.starts_with("tcp/") || self.learner_endpoint.starts_with("quic/"),
             format!(
-                "cluster.learner_endpoint: must be a Zenoh TCP or TLS endpoint like tcp/127.0.0.1:7447, got {:?}",
+                "cluster.learner_endpoint: must be a Zenoh TCP or QUIC endpoint like tcp/127.0.0.1:7447, got {:?}",
                 self.learner_endpoint
             ),
         );

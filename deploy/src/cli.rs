@@ -81,7 +81,7 @@ pub struct SecretsArgs {
 /// Who may use the bus: a secrets directory, or the explicit choice of none off loopback.
 #[derive(Debug, Args, Clone, Default)]
 pub struct SecurityArgs {
-    /// The secrets directory (`comix secrets`) to authenticate with, and with tls/ endpoints
+    /// The secrets directory (`comix secrets`) to authenticate with, and with quic/ endpoints
     /// to encrypt with (default: the config's cluster.secrets).
     #[arg(long, value_name = "DIR")]
     pub secrets: Option<PathBuf>,
@@ -100,7 +100,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub actors: Option<usize>,
     /// Learner endpoint of the local cluster (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | quic/HOST:PORT")]
     pub listen: Option<String>,
     /// Seed (overrides the config's `seed`).
     #[arg(long)]
@@ -133,7 +133,7 @@ pub struct LearnerArgs {
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// Endpoint to listen on, e.g. tcp/0.0.0.0:7447 (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | quic/HOST:PORT")]
     pub listen: Option<String>,
     /// Continue the run in <runs>/<name> from its checkpoint.
     #[arg(long)]
@@ -167,7 +167,7 @@ pub struct ActorArgs {
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// The learner's endpoint, e.g. tcp/10.0.0.5:7447 (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | quic/HOST:PORT")]
     pub learner: Option<String>,
     /// Actor number, unique in the run.
     #[arg(long, default_value_t = 0)]
@@ -190,7 +190,7 @@ pub struct ProbeArgs {
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// The learner's endpoint (default: the config's cluster.learner_endpoint).
-    #[arg(long, value_name = "tcp/HOST:PORT | tls/HOST:PORT")]
+    #[arg(long, value_name = "tcp/HOST:PORT | quic/HOST:PORT")]
     pub learner: Option<String>,
     /// Give up (exit 1) after this many seconds without an answer.
     #[arg(long, default_value_t = 5)]

@@ -8,9 +8,16 @@
 
 use crate::security::Security;
 
-/// Whether `endpoint` (`tcp/…` or `tls/…`) is TLS.
-pub fn is_tls(endpoint: &str) -> bool {
-    endpoint.starts_with("tls/")
+/// Whether `endpoint` is encrypted: `quic/…` (QUIC, TLS 1.3 over UDP, with the run's
+/// certificates); `tcp/…` is not.
+///
+/// Zenoh's `tls/` link is not offered: in Zenoh 1.10 it reads and writes one rustls stream
+/// from two tasks at once through an `UnsafeCell` (eclipse-zenoh/zenoh issue 2557), and here
+/// that showed as actors aborting on an impossible allocation inside rustls, frames delivered
+/// under the wrong key and links torn down under load. The QUIC link keeps its send and
+/// receive streams apart.
+pub fn is_encrypted(endpoint: &str) -> bool {
+    endpoint.starts_with("quic/")
 }
 
 /// Whether `endpoint`'s host is this machine only (`127.0.0.1`, `localhost`, `::1`, `[::1]`):
@@ -25,12 +32,13 @@ pub fn is_loopback(endpoint: &str) -> bool {
 /// "Security"): off loopback, a bus without TLS and authentication is anyone's who reaches the
 /// port. `None`: it may.
 pub fn refuse_listen(listen: &str, security: &Security) -> Option<String> {
-    if is_loopback(listen) || (is_tls(listen) && security.tls.is_some() && security.authenticates())
+    if is_loopback(listen)
+        || (is_encrypted(listen) && security.tls.is_some() && security.authenticates())
     {
         return None;
     }
     Some(format!(
-        "listening on {listen} (not loopback) without TLS and authentication would let anyone who reaches the port stop the run, feed it data or take its actors over; make secrets with `comix secrets --out DIR --actors N --host HOST`, listen on tls/HOST:PORT with --secrets DIR, or pass --insecure to accept that"
+        "listening on {listen} (not loopback) without TLS and authentication would let anyone who reaches the port stop the run, feed it data or take its actors over; make secrets with `comix secrets --out DIR --actors N --host HOST`, listen on quic/HOST:PORT with --secrets DIR, or pass --insecure to accept that"
     ))
 }
 
@@ -152,12 +160,20 @@ impl SessionSettings {
     }
 }
 
-/// Check an endpoint string of the form `tcp/HOST:PORT` or `tls/HOST:PORT`.
+/// Check an endpoint string of the form `tcp/HOST:PORT` or `quic/HOST:PORT` (`tls/` is refused
+/// with the reason, see [`is_encrypted`]).
 pub fn validate_endpoint(endpoint: &str) -> Result<(), String> {
+    if endpoint.starts_with("tls/") {
+        return Err(format!(
+            "endpoint {endpoint:?}: Zenoh's tls/ link is unsound in Zenoh 1.10 (eclipse-zenoh/zenoh issue 2557); use quic/HOST:PORT, which is TLS 1.3 with the same certificates"
+        ));
+    }
     let rest = endpoint
         .strip_prefix("tcp/")
-        .or_else(|| endpoint.strip_prefix("tls/"))
-        .ok_or_else(|| format!("endpoint {endpoint:?}: expected tcp/HOST:PORT or tls/HOST:PORT"))?;
+        .or_else(|| endpoint.strip_prefix("quic/"))
+        .ok_or_else(|| {
+            format!("endpoint {endpoint:?}: expected tcp/HOST:PORT or quic/HOST:PORT")
+        })?;
     let (host, port) = rest
         .rsplit_once(':')
         .ok_or_else(|| format!("endpoint {endpoint:?}: missing :PORT"))?;
@@ -174,7 +190,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn off_loopback_a_learner_needs_tls_and_authentication() {
+    fn off_loopback_a_learner_needs_encryption_and_authentication() {
         use crate::security::{Credentials, TlsFiles};
         let secure = Security {
             tls: Some(TlsFiles {
@@ -189,19 +205,21 @@ mod tests {
             assert!(is_loopback(open), "{open}");
             assert_eq!(refuse_listen(open, &Security::open()), None, "{open}");
         }
-        for far in ["tcp/0.0.0.0:7447", "tcp/10.0.0.2:7447", "tls/0.0.0.0:7447"] {
+        for far in ["tcp/0.0.0.0:7447", "tcp/10.0.0.2:7447", "quic/0.0.0.0:7447"] {
             assert!(!is_loopback(far), "{far}");
             assert!(refuse_listen(far, &Security::open()).is_some(), "{far}");
         }
-        // TLS needs the TLS endpoint, the certificates and the password check together.
-        assert_eq!(refuse_listen("tls/0.0.0.0:7447", &secure), None);
+        // Encryption needs the QUIC endpoint, the certificates and the password check together.
+        assert_eq!(refuse_listen("quic/0.0.0.0:7447", &secure), None);
         assert!(refuse_listen("tcp/0.0.0.0:7447", &secure).is_some());
         let no_auth = Security {
             auth: None,
             ..secure.clone()
         };
-        assert!(refuse_listen("tls/0.0.0.0:7447", &no_auth).is_some());
-        assert!(validate_endpoint("tls/learner:7447").is_ok());
+        assert!(refuse_listen("quic/0.0.0.0:7447", &no_auth).is_some());
+        assert!(validate_endpoint("quic/learner:7447").is_ok());
+        let tls = validate_endpoint("tls/learner:7447").unwrap_err();
+        assert!(tls.contains("quic/") && tls.contains("2557"), "{tls}");
         assert!(validate_endpoint("udp/learner:7447").is_err());
     }
 

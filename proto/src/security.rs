@@ -49,7 +49,8 @@ pub enum Credentials {
 /// What a process adds to its session settings to join a protected bus.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Security {
-    /// Mutual TLS (`tls/HOST:PORT` endpoints); `None`: TCP.
+    /// Mutual TLS (`quic/HOST:PORT` endpoints: Zenoh's QUIC link reads its certificates from
+    /// `transport/link/tls/*`); `None`: TCP.
     pub tls: Option<TlsFiles>,
     /// User/password authentication; `None`: anyone who reaches the port may connect.
     pub auth: Option<Credentials>,

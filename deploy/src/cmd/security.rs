@@ -1,13 +1,13 @@
 //! `comix secrets`, and what every bus command does with `--secrets` (ARCHITECTURE.md
 //! "Security"): the learner checks clients with the directory's dictionary and ACL, actors and
-//! tools present their own credentials, and `tls/` endpoints add mutual TLS.
+//! tools present their own credentials, and `quic/` endpoints add mutual TLS (QUIC is TLS 1.3 over UDP).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use bus::Secrets;
 use proto::RunId;
-use proto::bus::{is_tls, refuse_listen};
+use proto::bus::{is_encrypted, refuse_listen};
 use proto::security::{Security, VIEWER_USER, actor_user};
 use tracing::warn;
 
@@ -29,9 +29,9 @@ pub(crate) fn run(args: SecretsArgs) -> anyhow::Result<()> {
         args.actors,
         s.dir().display()
     );
-    println!("  learner:  comix learner --secrets DIR --listen tls/0.0.0.0:PORT");
+    println!("  learner:  comix learner --secrets DIR --listen quic/0.0.0.0:PORT");
     println!(
-        "  actor K:  comix actor --secrets DIR --id K --learner tls/HOST:PORT  (needs ca.pem and actor-K.*)"
+        "  actor K:  comix actor --secrets DIR --id K --learner quic/HOST:PORT  (needs ca.pem and actor-K.*)"
     );
     println!("  tools:    comix probe --secrets DIR …  (viewer.*)");
     Ok(())
@@ -49,7 +49,7 @@ fn open(dir: Option<&Path>, endpoint: &str) -> anyhow::Result<Option<Secrets>> {
         Some(d) => Ok(Some(Secrets::open(d)?)),
         None => {
             anyhow::ensure!(
-                !is_tls(endpoint),
+                !is_encrypted(endpoint),
                 "{endpoint}: a TLS endpoint needs --secrets DIR (make one with `comix secrets`)"
             );
             Ok(None)
@@ -67,7 +67,7 @@ pub(crate) fn learner(
 ) -> anyhow::Result<Security> {
     let security = match open(dir, listen)? {
         Some(s) => s
-            .learner(run, is_tls(listen))
+            .learner(run, is_encrypted(listen))
             .context("reading the secrets")?,
         None => Security::open(),
     };
@@ -91,7 +91,7 @@ pub(crate) fn viewer(dir: Option<&Path>, learner: &str) -> anyhow::Result<Securi
 fn client(dir: Option<&Path>, user: &str, learner: &str) -> anyhow::Result<Security> {
     Ok(match open(dir, learner)? {
         Some(s) => s
-            .client(user, is_tls(learner))
+            .client(user, is_encrypted(learner))
             .with_context(|| format!("reading {user}'s credentials"))?,
         None => Security::open(),
     })
