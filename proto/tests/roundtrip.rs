@@ -74,9 +74,10 @@ fn header_carries_version_and_kind() {
 fn weights_record_is_one_byte_block() {
     let record: Vec<u8> = (0..100_000u32).map(|i| (i % 253) as u8).collect();
     let frame = encode(&Weights::new(1, 2, 3, record.clone())).unwrap();
-    // Header, three one-byte varints, a 5-byte length prefix, the record, a 9-byte checksum.
-    assert_eq!(frame.len(), HEADER_LEN + 3 + 5 + record.len() + 9);
-    assert_eq!(&frame[HEADER_LEN + 3 + 5..frame.len() - 9], &record[..]);
+    // Header, four one-byte varints (version, learner, updates, env steps), a 5-byte length
+    // prefix, the record, a 9-byte checksum.
+    assert_eq!(frame.len(), HEADER_LEN + 4 + 5 + record.len() + 9);
+    assert_eq!(&frame[HEADER_LEN + 4 + 5..frame.len() - 9], &record[..]);
 }
 
 #[test]
