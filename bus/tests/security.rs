@@ -136,13 +136,18 @@ fn over_quic_only_the_runs_actors_connect_and_an_actor_can_write_only_its_own_ke
             s.put(&stop()).unwrap();
         }
     };
-    for k in [&weights, &control, &others] {
-        put(k);
+    // A client's publisher sends only toward the subscribers it has been told of, which takes a
+    // moment after joining: repeat the round (bounded) until actor 0's own chunks arrive. Sent
+    // last on one reliable link, so anything let through before them would be in too.
+    let start = std::time::Instant::now();
+    let mut chunks = Vec::new();
+    while chunks.is_empty() && start.elapsed() < Duration::from_secs(20) {
+        for k in [&weights, &control, &others] {
+            put(k);
+        }
+        put(&own);
+        chunks = router.keys_heard(&all_chunks, Duration::from_secs(1));
     }
-    put(&own);
-    // Sent last on one reliable link: once actor 0's own chunks are in, anything let through
-    // before them would be too.
-    let chunks = router.keys_heard(&all_chunks, Duration::from_secs(5));
     assert!(!chunks.is_empty(), "actor 0's own chunk key");
     assert!(
         chunks.iter().all(|k| *k == own),
@@ -221,10 +226,15 @@ fn over_tcp_a_password_is_needed_and_the_viewer_may_only_listen() {
     let a = actor
         .sender::<Control>(episodes.clone(), Qos::RELIABLE)
         .unwrap();
-    for _ in 0..3 {
+    // Repeated until heard (bounded): the publisher learns of the router's subscriber a moment
+    // after joining.
+    let start = std::time::Instant::now();
+    let mut heard = false;
+    while !heard && start.elapsed() < Duration::from_secs(20) {
         a.put(&stop()).unwrap();
+        heard = router.hears(&episodes, Duration::from_millis(500));
     }
-    assert!(router.hears(&episodes, Duration::from_secs(5)));
+    assert!(heard, "actor 0's episodes");
 }
 
 #[test]
