@@ -230,6 +230,8 @@ w0=$(j .wall) u0=$(j .updates) a0_c=$(j .a0) a1_c=$(j .a1)
 vanished0=$(count "$ACTOR0" "learner vanished")
 rejoined0=$(count "$ACTOR0" "rejoined the learner actor=0")
 left0=$(count "$LEARNER" "actor left actor=0 ")
+joined0=$(count "$LEARNER" "actor joined actor=0 ")
+epoch_cut=$(field "$(logs "$ACTOR0" | grep -- "joined the learner actor=0" | tail -1)" epoch)
 t_cut=$(now)
 timeout 30 docker network disconnect "$NET" "$ACTOR0" || die "network disconnect"
 end=$(($(date +%s) + CUT_S))
@@ -240,12 +242,15 @@ t_reconnect=$(now)
 timeout 30 docker network connect --alias actor0 "$NET" "$ACTOR0" || die "network connect"
 t_connected=$(now)
 log "   reconnected (docker network connect took $(secs "$t_reconnect" "$t_connected") s); during the cut: updates $u0 -> $u_cut, actor 1 $a1_c -> $a1_cut env steps"
+# Back in the run when the learner sees actor 0's token again: with a new epoch when the actor
+# noticed the learner's loss and rejoined, or with the same one when its QUIC session survived
+# the cut and Zenoh re-declared the token.
 end=$(($(date +%s) + 120))
-until [ "$(count "$ACTOR0" "rejoined the learner actor=0")" -gt "$rejoined0" ]; do
+until [ "$(count "$LEARNER" "actor joined actor=0 ")" -gt "$joined0" ]; do
   [ "$(date +%s)" -lt "$end" ] || die "actor 0 did not rejoin after the cut"
   sleep 0.2
 done
-rj=$(nth "$ACTOR0" "rejoined the learner actor=0" "$rejoined0")
+rj=$(nth "$LEARNER" "actor joined actor=0 " "$joined0")
 t_rejoin_cut=$(secs "$t_reconnect" "$(ts "$rj")")
 vl=$(nth "$ACTOR0" "learner vanished" "$vanished0")
 [ -n "$vl" ] && t_vanish=$(secs "$t_cut" "$(ts "$vl")") || t_vanish="?"
@@ -261,8 +266,8 @@ d() { echo $(($(jq -r ".$1" <<<"$S") - $(jq -r ".$1" <<<"$before"))); }
 counters="too old +$(d too_old), unknown epoch +$(d unknown_epoch), decode errors +$(d decode_errors), shape errors +$(d shape_errors), seq gaps +$(d seq_gaps), backlog dropped +$(d backlog_dropped)"
 log "   counters over the cut: $counters"
 log "   actor 0 saw the learner vanish ${t_vanish} s after the cut; the learner saw actor 0 leave after ${t_left} s"
-[ -n "$vl" ] && running "$ACTOR0" && ok=1 || ok=0
-check $ok "3: actor 0 rejoined ${t_rejoin_cut} s after the reconnect (epoch $(field "$rj" epoch), v$(field "$rj" version)); its data at the learner after ${t_stream_cut} s"
+running "$ACTOR0" && ok=1 || ok=0
+check $ok "3: actor 0 back in the run ${t_rejoin_cut} s after the reconnect (epoch $epoch_cut -> $(field "$rj" epoch)); its data at the learner after ${t_stream_cut} s"
 awk -v g="$gap" 'BEGIN { exit !(g <= 5.0) }' && [ "$u_cut" -ge $((u0 + 3)) ] && running "$LEARNER" && ok=1 || ok=0
 check $ok "3: the learner went on during the cut: updates $u0 -> $u_cut in ${CUT_S} s, longest pause between its system records ${gap} s (bound 5 s)"
 [ "$(d decode_errors)" = 0 ] && [ "$(docker inspect -f '{{.RestartCount}}' "$LEARNER" "$ACTOR0" "$ACTOR1" | sort -u)" = 0 ] && ok=1 || ok=0
