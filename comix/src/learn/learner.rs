@@ -802,8 +802,7 @@ impl Learner {
                 let c4 = chosen.reshape([n, rows, 1, n]);
                 let flipped = c4.clone() + flips.clone() - c4 * flips.mul_scalar(2.0); // XOR
                 let alt = flipped * present.reshape([n, rows, 1, n]); // [n, R, n−1, n]
-                let (mean, any) = e.listened_alternatives(u, alt); // [n, R·(n−1), h]
-                let alt_q = qnet.combine_alternatives(q_self, h, mean, any, n - 1);
+                let alt_q = qnet.combine_listen_alternatives(q_self, h, u, alt); // [n, R·(n−1), A]
                 let alt_max = alt_q.max_dim(2).reshape([n, rows, n - 1]);
                 to_sender_positions(relu((alt_max - max_q) * w_bar)) // [n, R, n]
             }

@@ -100,17 +100,23 @@ pub fn update_costs(dims: &NetDims, train: &TrainConfig) -> Vec<(Part, f64)> {
     // on the mean, the combination; `alternative` is what the gains pay per flipped mask
     // (mean, last layer, the ū-dependent part of the combination), `once` per row.
     let (intents, mean, combine, alternative, once) = if dims.comm {
-        let (combine, depends_on_u, once) = match dims.combine {
-            crate::config::Combine::Additive => (gru + head, h * 3.0 * h + head, h * 3.0 * h),
-            crate::config::Combine::Gated => (2.0 * h * h + h * a, h * h + h * a, h * h),
+        // ū's map M into the combination (width m, cost m_u), what follows it (post), and
+        // what does not depend on ū.
+        let (combine, m, post, once) = match dims.combine {
+            crate::config::Combine::Additive => (gru + head, 3.0 * h, head, h * 3.0 * h),
+            crate::config::Combine::Gated => (2.0 * h * h + h * a, h, h * a, h * h),
         };
-        let alternative = n * h + h * h + depends_on_u;
-        // One shared E (`share = all`) runs its first layer once per sender, not per receiver.
-        let first = if dims.q_slots() == 1 {
-            p * h
+        let m_u = h * m;
+        let shared = dims.q_slots() == 1;
+        // A shared Q side projects every sender once (l2 then M) and an alternative is a
+        // mean of n projected rows (`QNet::combine_listen_alternatives`).
+        let (alternative, once) = if shared {
+            (n * m + post, once + h * h + m_u)
         } else {
-            n * p * h
+            (n * h + h * h + m_u + post, once)
         };
+        // One shared E (`share = all`) runs its first layer once per sender, not per receiver.
+        let first = if shared { p * h } else { n * p * h };
         (first + h * h, n * h, combine, alternative, once)
     } else {
         (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -317,6 +323,17 @@ mod tests {
         // The gains: L_C's 2·3 rows × 3 receivers × (2 flips × (mean 12 + last layer 16 + GRU2's
         // input projection 48 + head 20) + GRU2's hidden projection 48 once).
         assert_eq!(cost(&costs, Part::Gains), 6.0 * 3.0 * (2.0 * 96.0 + 48.0));
+        // Shared (`share = all`): per flip a mean of 3 projected senders (3·12) + head 20; per
+        // row GRU2's hidden projection 48 and each sender's l2 (16) and input projection (48).
+        let shared = NetDims {
+            share: crate::config::Share::All,
+            ..d
+        };
+        let costs = update_costs(&shared, &train(4, 3, 2));
+        assert_eq!(
+            cost(&costs, Part::Gains),
+            6.0 * 3.0 * (2.0 * 56.0 + 48.0 + 64.0)
+        );
     }
 
     #[test]

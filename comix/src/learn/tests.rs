@@ -972,9 +972,14 @@ fn random_pairs(n: usize, rows: usize, seed: u64, p: f64) -> Vec<f32> {
 
 #[test]
 fn the_gains_equal_flipping_each_pair_alone_and_rerunning_the_combination() {
-    for combine in [Combine::Additive, Combine::Gated] {
+    // `share = all` takes the per-sender projection (`QNet::combine_listen_alternatives`).
+    let cases = [Combine::Additive, Combine::Gated]
+        .into_iter()
+        .flat_map(|c| [(c, Share::None), (c, Share::All)]);
+    for (combine, share) in cases {
         let (n, rows) = (4, 5);
-        let cfg = config(true, combine);
+        let mut cfg = config(true, combine);
+        cfg.agent.share = share;
         let learner = Learner::new(&cfg, &info(n));
         let net = learner.online().valid();
         let q_net = &net.q;

@@ -413,32 +413,109 @@ impl QNet {
         any: Tensor<3>,
         k: usize,
     ) -> Tensor<3> {
-        let [n, rows, a] = q_self.dims();
-        let repeat = |t: Tensor<3>| {
-            let w = t.dims()[2];
-            t.reshape([n, rows, 1, w])
-                .expand([n, rows, k, w])
-                .reshape([n, rows * k, w])
-        };
-        if let Some(add) = &self.additive {
-            let gi = add.gru.ih.forward(mean_intent); // [n, rows·k, 3h]
-            let gh = repeat(add.gru.hh.forward(h.clone())); // [n, rows·k, 3h]
-            let h2 = crate::fast::gru_gates(gi, gh, repeat(h));
-            repeat(q_self) + add.head.forward(h2) * any
-        } else if let Some(g) = &self.gated {
-            // F_i's first layer on [h', ū] is h'·W_h + ū·W_u + b.
-            let hd = h.dims()[2];
-            let w = g.f1.weight.val(); // [g, 2h, h]
-            let from_h = repeat(grouped_matmul(h, w.clone().narrow(1, 0, hd))); // [n, rows·k, h]
-            let pre = from_h + grouped_affine(mean_intent, w.narrow(1, hd, hd), g.f1.bias.val());
-            let gate = fast_sigmoid(g.f2.forward(relu(pre)));
-            let q_self = repeat(q_self);
-            q_self.clone() + q_self * gate * any
-        } else {
-            let _ = a;
-            repeat(q_self)
+        match self.intent_map() {
+            Some((w, b)) => {
+                let proj = grouped_affine(mean_intent, w, b);
+                self.combine_projected(q_self, h, proj, any, k)
+            }
+            None => repeat_rows(q_self, k),
         }
     }
+
+    /// Q_i of `k` alternative masks per receiver and row, `listen [n, rows, k, n]`, from E's
+    /// first layer `u [n, rows, n, h]` ([`IntentNet::hidden`]): [`IntentNet::listened_alternatives`]
+    /// then [`Self::combine_alternatives`], the same numbers. With one shared Q side (`share =
+    /// all`) every map between the listened mean and the combination is linear and the same
+    /// for every receiver, so it runs once per *sender*, before the mean:
+    /// `M(l2(mean_j u_j)) = mean_j (M·l2_w·u_j) + M·b2` (docs/design.md "Speed"). An
+    /// alternative then costs a mean of n projected rows instead of two products.
+    pub fn combine_listen_alternatives(
+        &self,
+        q_self: Tensor<3>,
+        h: Tensor<3>,
+        u: Tensor<4>,
+        listen: Tensor<4>,
+    ) -> Tensor<3> {
+        let k = listen.dims()[2];
+        let (Some(e), Some((w, b))) = (&self.intents, self.intent_map()) else {
+            return repeat_rows(q_self, k);
+        };
+        if e.l2.slots() > 1 || w.dims()[0] > 1 {
+            let (mean, any) = e.listened_alternatives(u, listen);
+            return self.combine_alternatives(q_self, h, mean, any, k);
+        }
+        let [n, rows, senders, hd] = u.dims();
+        let l2_w = e.l2.weight.val(); // [1, h, h]
+        // Every sender's hidden once (the receivers' copies are equal): [1, rows·n, h].
+        let u1 = u.narrow(0, 0, 1).reshape([1, rows * senders, hd]);
+        let z = grouped_matmul(grouped_matmul(u1, l2_w), w.clone()); // [1, rows·n, m]
+        let m = z.dims()[2];
+        let z = z.reshape([rows, senders, m]);
+        let from_bias = grouped_matmul(e.l2.bias.val(), w); // M·b2: [1, 1, m]
+        // Σ over the listened senders of every receiver's alternatives: [n, rows·k, m].
+        let sum = listen
+            .clone()
+            .swap_dims(0, 1) // [rows, n, k, n]
+            .reshape([rows, n * k, senders])
+            .matmul(z) // [rows, n·k, m]
+            .reshape([rows, n, k, m])
+            .swap_dims(0, 1)
+            .reshape([n, rows * k, m]);
+        let count = listen.sum_dim(3).reshape([n, rows * k, 1]);
+        let any = count.clone().clamp_max(1.0);
+        let proj = (sum / count.clamp_min(1.0) + from_bias) * any.clone() + b;
+        self.combine_projected(q_self, h, proj, any, k)
+    }
+
+    /// The linear map M from ū into the combination, `(weight [g, h, m], bias [g, 1, m])`:
+    /// GRU2's input projection (additive), the ū half of F_i's first layer with its bias
+    /// (gated); `None` without communication.
+    fn intent_map(&self) -> Option<(Tensor<3>, Tensor<3>)> {
+        if let Some(add) = &self.additive {
+            Some((add.gru.ih.weight.val(), add.gru.ih.bias.val()))
+        } else if let Some(g) = &self.gated {
+            let w = g.f1.weight.val(); // [g, 2h, h]
+            let hd = w.dims()[1] / 2;
+            Some((w.narrow(1, hd, hd), g.f1.bias.val()))
+        } else {
+            None
+        }
+    }
+
+    /// The combination of `k` alternatives per row from `proj = M(ū)` ([`Self::intent_map`],
+    /// `[n, rows·k, m]`) and `any [n, rows·k, 1]`.
+    fn combine_projected(
+        &self,
+        q_self: Tensor<3>,
+        h: Tensor<3>,
+        proj: Tensor<3>,
+        any: Tensor<3>,
+        k: usize,
+    ) -> Tensor<3> {
+        if let Some(add) = &self.additive {
+            let gh = repeat_rows(add.gru.hh.forward(h.clone()), k); // [n, rows·k, 3h]
+            let h2 = crate::fast::gru_gates(proj, gh, repeat_rows(h, k));
+            repeat_rows(q_self, k) + add.head.forward(h2) * any
+        } else if let Some(g) = &self.gated {
+            // F_i's first layer on [h', ū] is h'·W_h + ū·W_u + b; `proj` holds ū·W_u + b.
+            let hd = h.dims()[2];
+            let w_h = g.f1.weight.val().narrow(1, 0, hd);
+            let pre = repeat_rows(grouped_matmul(h, w_h), k) + proj; // [n, rows·k, h]
+            let gate = fast_sigmoid(g.f2.forward(relu(pre)));
+            let q_self = repeat_rows(q_self, k);
+            q_self.clone() + q_self * gate * any
+        } else {
+            repeat_rows(q_self, k)
+        }
+    }
+}
+
+/// Every row of `t [n, rows, w]` k times in a row: `[n, rows·k, w]` (alternative-minor).
+fn repeat_rows(t: Tensor<3>, k: usize) -> Tensor<3> {
+    let [n, rows, w] = t.dims();
+    t.reshape([n, rows, 1, w])
+        .expand([n, rows, k, w])
+        .reshape([n, rows * k, w])
 }
 
 /// Mean of the listened intents: `u [n, rows, n, h]`, `listen [n, rows, n]` (0/1) →
