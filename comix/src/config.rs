@@ -492,6 +492,10 @@ pub struct EvalConfig {
     /// measures; `all` and `none` override the Coordinator's decisions, as a diagnostic of what
     /// those decisions are worth (`comix eval --checkpoint runs/<name> --set eval.listen=all`).
     pub listen: EvalListen,
+    /// Keep every evaluation's policy in `runs/<name>/evals/<env steps>/` (as `best/`: config,
+    /// policy, the evaluation), so that a dip can be traced after the run (`comix eval
+    /// --checkpoint runs/<name>/evals/<env steps> --trace …`); off by default.
+    pub keep_policies: bool,
 }
 
 /// Whom agents listen to in evaluation ([`EvalConfig::listen`]).
@@ -516,6 +520,7 @@ impl Default for EvalConfig {
             epsilon: 0.0,
             seed_offset: 1_000_003,
             listen: EvalListen::Coordinator,
+            keep_policies: false,
         }
     }
 }

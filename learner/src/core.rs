@@ -19,7 +19,7 @@ use crate::Error;
 use crate::checkpoint::{Checkpoint, TrainerState};
 use crate::eval::evaluate;
 use crate::record::Recorder;
-use crate::record::{BEST_DIR, EpisodeRecord};
+use crate::record::{BEST_DIR, EVALS_DIR, EpisodeRecord};
 use comix::play::PlaySummary;
 
 /// How a training run ended.
@@ -114,6 +114,7 @@ pub fn clear_run_outputs(run_dir: &Path) {
     let _ = std::fs::remove_file(run_dir.join("metrics.jsonl"));
     let _ = std::fs::remove_file(run_dir.join("summary.json"));
     let _ = std::fs::remove_dir_all(run_dir.join(BEST_DIR));
+    let _ = std::fs::remove_dir_all(run_dir.join(EVALS_DIR));
     crate::tfevents::remove_event_files(run_dir);
 }
 
@@ -313,7 +314,12 @@ impl Core {
             eval_seed(&self.cfg),
             None,
         )?;
-        if self.rec.evaluation(&ev, &self.st)? {
+        let best = self.rec.evaluation(&ev, &self.st)?;
+        if self.cfg.eval.keep_policies {
+            let policy = self.learner.policy_bytes()?;
+            self.rec.save_evaluated(&self.cfg, &policy, &ev, &self.st)?;
+        }
+        if best {
             let policy = self.learner.policy_bytes()?;
             self.rec.save_best(&self.cfg, &policy, &ev, &self.st)?;
             crate::checkpoint::write_policy_safetensors(

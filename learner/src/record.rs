@@ -274,8 +274,32 @@ impl Recorder {
         ev: &PlaySummary,
         st: &TrainerState,
     ) -> Result<(), Error> {
-        let dir = self.run_dir.join(BEST_DIR);
-        std::fs::create_dir_all(&dir).map_err(|e| Error::io("creating", &dir, e))?;
+        self.save_policy_in(&self.run_dir.join(BEST_DIR), cfg, policy, ev, st)
+    }
+
+    /// Keep the policy of the evaluation `ev` in `evals/<env steps>/` (`eval.keep_policies`),
+    /// laid out as `best/`.
+    pub fn save_evaluated(
+        &self,
+        cfg: &Config,
+        policy: &[u8],
+        ev: &PlaySummary,
+        st: &TrainerState,
+    ) -> Result<(), Error> {
+        let dir = self.run_dir.join(EVALS_DIR).join(st.env_steps.to_string());
+        self.save_policy_in(&dir, cfg, policy, ev, st)
+    }
+
+    /// `dir/config.toml`, `dir/policy.bin` and `dir/best.json` (where and what was evaluated).
+    fn save_policy_in(
+        &self,
+        dir: &std::path::Path,
+        cfg: &Config,
+        policy: &[u8],
+        ev: &PlaySummary,
+        st: &TrainerState,
+    ) -> Result<(), Error> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io("creating", dir, e))?;
         crate::checkpoint::write_atomic(&dir.join("config.toml"), cfg.to_toml().as_bytes())?;
         crate::checkpoint::write_atomic(&dir.join(crate::checkpoint::POLICY_FILE), policy)?;
         let record = BestRecord {
@@ -435,6 +459,8 @@ impl Recorder {
 
 /// Sub-directory of a run holding the best-evaluated policy.
 pub const BEST_DIR: &str = "best";
+/// Every evaluation's policy, by env steps (`eval.keep_policies`).
+pub const EVALS_DIR: &str = "evals";
 const BEST_FILE: &str = "best.json";
 
 /// `best/best.json`: the evaluation that made a policy the run's best.

@@ -161,6 +161,68 @@ fn the_best_evaluated_policy_is_kept_and_reproduces_its_score() {
     assert_eq!(again.mean_team_return, best);
 }
 
+#[test]
+fn with_keep_policies_every_evaluation_is_kept_and_reproduces_its_score() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("evals");
+    let mut cfg = tiny(1500);
+    cfg.eval.every_episodes = 10;
+    cfg.eval.episodes = 3;
+    cfg.eval.keep_policies = true;
+    let stop = AtomicBool::new(false);
+    let opts = LocalOptions {
+        run_dir: run_dir.clone(),
+        resume: false,
+        progress: false,
+    };
+    train(&cfg, &opts, &stop).unwrap();
+
+    // Every evaluation of the run, from its metrics: (env steps, team return).
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let evals: Vec<(u64, f64)> = metrics
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|r| r["kind"] == "eval")
+        .map(|r| {
+            (
+                r["env_steps"].as_u64().unwrap(),
+                r["eval/team_return"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert!(evals.len() >= 3, "{evals:?}");
+    let kept = std::fs::read_dir(run_dir.join(learner::record::EVALS_DIR))
+        .unwrap()
+        .count();
+    assert_eq!(kept, evals.len(), "one directory per evaluation");
+    for (steps, score) in evals {
+        let at = run_dir
+            .join(learner::record::EVALS_DIR)
+            .join(steps.to_string());
+        let kept_cfg = Config::from_toml_str(
+            &std::fs::read_to_string(at.join("config.toml")).unwrap(),
+            &at.join("config.toml"),
+            &[],
+        )
+        .unwrap();
+        let info = kept_cfg.env.info();
+        let bytes = learner::checkpoint::load_policy(&at).unwrap();
+        let policy = comix::model::Policy::from_bytes(&kept_cfg.agent, &info, &bytes).unwrap();
+        let again = learner::eval::evaluate(
+            &kept_cfg,
+            &policy,
+            cfg.eval.episodes,
+            learner::core::eval_seed(&cfg),
+            None,
+        )
+        .unwrap();
+        assert_eq!(
+            again.mean_team_return, score,
+            "evaluation at {steps} env steps"
+        );
+    }
+}
+
 /// Acting and updates overlap in the trainer's loop; the updates it owes are still made, all
 /// of them, by the end: one per 1 / replay_ratio env steps after warm-up (2 envs × 0.05 = 0.1
 /// update earned per vectorised step).
