@@ -735,7 +735,7 @@ impl Learner {
             serial(move || {
                 let rest_end = match (&coord, rest_inputs) {
                     (Some(coord), Some((own, table, present, hc0))) => {
-                        Some(coord.forward_seq(own, table, present, hc0, b - k).1) // [n, B − k, 2hc]
+                        Some(coord.end_state_seq(own, table, present, hc0, b - k)) // [n, B − k, 2hc]
                     }
                     _ => None,
                 };

@@ -122,6 +122,11 @@ pub fn update_costs(dims: &NetDims, train: &TrainConfig) -> Vec<(Part, f64)> {
         (0.0, 0.0, 0.0, 0.0, 0.0)
     };
     // Per (row): every receiver's BiGRU over its n − 1 peers (2n slots), then the heads.
+    let coord_heads = if dims.comm && dims.n_agents > 1 {
+        n * (n - 1.0) * (2.0 * hc * hc + hc * 2.0)
+    } else {
+        0.0
+    };
     let coord = if dims.comm && dims.n_agents > 1 {
         let g = 3.0 * hc;
         // m_j·W_peer per slot and position, or once per sender and direction when one
@@ -133,7 +138,7 @@ pub fn update_costs(dims: &NetDims, train: &TrainConfig) -> Vec<(Part, f64)> {
         };
         peer + 2.0 * n * (n - 1.0) * hc * g // h·W_hh
             + n * 2.0 * p * g // m_i·W_own, both directions
-            + n * (n - 1.0) * (2.0 * hc * hc + hc * 2.0)
+            + coord_heads
     } else {
         0.0
     };
@@ -142,8 +147,9 @@ pub fn update_costs(dims: &NetDims, train: &TrainConfig) -> Vec<(Part, f64)> {
     let steps_total = b * (c + 1.0);
     let flips = if dims.comm { n - 1.0 } else { 0.0 };
     let target = steps_total * n * fe + q_side(steps_total) + steps_total * coord;
+    // Only the end state of the chunks outside L_C: no heads (`Coordinator::end_state_seq`).
     let rest = if train.td.double_q && k < b {
-        (b - k) * c * coord
+        (b - k) * c * (coord - coord_heads)
     } else {
         0.0
     };
@@ -314,10 +320,11 @@ mod tests {
         let costs = update_costs(&d, &train(4, 3, 2));
         assert_eq!(cost(&costs, Part::CoordReplay), 2.0 * 3.0 * 1512.0);
         assert_eq!(cost(&costs, Part::CoordBackward), 2.0 * 2.0 * 3.0 * 1512.0);
-        // The target pass runs it on all 4·(3 + 1) rows, double Q's rest on 2·3 more.
+        // The target pass runs it on all 4·(3 + 1) rows, double Q's rest on 2·3 more without
+        // the heads.
         let fe = 6.0 * 8.0 + 8.0 * 4.0; // 80
         let q_row = 96.0 + 20.0 + (3.0 * 12.0 * 4.0 + 16.0) + 12.0 + 96.0 + 20.0; // 404
-        let target = 16.0 * 3.0 * (fe + q_row) + 16.0 * 1512.0 + 6.0 * 1512.0;
+        let target = 16.0 * 3.0 * (fe + q_row) + 16.0 * 1512.0 + 6.0 * (1512.0 - 72.0);
         assert_eq!(cost(&costs, Part::TargetPass), target);
         assert_eq!(cost(&costs, Part::Steps), 0.0);
         // The gains: L_C's 2·3 rows × 3 receivers × (2 flips × (mean 12 + last layer 16 + GRU2's

@@ -187,18 +187,64 @@ impl Coordinator {
             own,
             &table,
         );
-        let mut h = split_directions(h0, hc); // [2n, b, hc]
-        let mut outs = Vec::with_capacity(rows / b * lay.k_len);
-        for t in 0..rows / b {
+        let (outs, h) = self.recur(&lay, &gi, split_directions(h0, hc), rows / b, b, true);
+        self.heads(&lay, outs, h)
+    }
+
+    /// The state after [`Coordinator::forward_seq`]'s last step, `[n, b, 2hc]`, and nothing
+    /// else: the recurrence does not read the heads, so they are skipped (the learner's end
+    /// state of the chunks outside L_C, docs/design.md "Speed"). The same numbers as
+    /// `forward_seq(…).1`.
+    pub fn end_state_seq(
+        &self,
+        own: Tensor<3>,
+        table: Tensor<3>,
+        present: Tensor<3>,
+        h0: Tensor<3>,
+        b: usize,
+    ) -> Tensor<3> {
+        let [n, rows, _] = own.dims();
+        let hc = self.hidden;
+        if n < 2 {
+            return h0;
+        }
+        let lay = Layout::new(present, &own.device());
+        let (gi, _) = input_projections(
+            &lay,
+            (self.own.weight.val(), self.own.bias.val()),
+            self.peer.val(),
+            own,
+            &table,
+        );
+        let (_, h) = self.recur(&lay, &gi, split_directions(h0, hc), rows / b, b, false);
+        Tensor::cat(vec![h.clone().narrow(0, 0, n), h.narrow(0, n, n)], 2)
+    }
+
+    /// The recurrence over `steps` steps × (n − 1) positions from `h [2n, b, hc]`, the input
+    /// projections `gi` given: (every position's output if `keep_outs`, the last state).
+    fn recur(
+        &self,
+        lay: &Layout,
+        gi: &[Tensor<3>],
+        mut h: Tensor<3>,
+        steps: usize,
+        b: usize,
+        keep_outs: bool,
+    ) -> (Vec<Tensor<3>>, Tensor<3>) {
+        let hc = self.hidden;
+        let mut outs = Vec::with_capacity(if keep_outs { steps * lay.k_len } else { 0 });
+        for t in 0..steps {
             for (k, gi_k) in gi.iter().enumerate() {
                 let m_k = lay.mask_at(k, t * b, b);
                 let h_new = gru_update(gi_k.clone().narrow(1, t * b, b), &self.hh, h.clone(), hc);
                 // Present: take the step; absent: skip it (state unchanged, output 0).
                 h = h.clone() + (h_new - h) * m_k.clone();
-                outs.push(h.clone() * m_k);
+                if keep_outs {
+                    outs.push(h.clone() * m_k);
+                }
             }
         }
-        self.heads(&lay, outs, h)
+        (outs, h)
     }
 
     /// [`Coordinator::forward_seq`] with gradient, for the learner's replay: the same numbers,
@@ -592,6 +638,7 @@ mod tests {
             let (b, steps) = (2, 3);
             let (logits, h_end) =
                 coord.forward_seq(own.clone(), table.clone(), present.clone(), h0.clone(), b);
+            let h0_start = h0.clone();
             let mut h = h0;
             let mut want = Vec::new();
             for t in 0..steps {
@@ -606,7 +653,10 @@ mod tests {
             }
             let want = Tensor::cat(want, 1);
             assert_close(&data(logits), &data(want), 1e-5, "logits");
-            assert_close(&data(h_end), &data(h), 1e-5, "final state");
+            assert_close(&data(h_end.clone()), &data(h), 1e-5, "final state");
+            // The end state alone is the same state, to the bit (the same recurrence).
+            let alone = coord.end_state_seq(own, table, present, h0_start, b);
+            assert_eq!(data(alone), data(h_end), "end state without the heads");
         }
     }
 
