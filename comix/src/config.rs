@@ -227,6 +227,18 @@ pub enum WeightDecayMode {
     Decoupled,
 }
 
+/// What the Polyak average of `train.optim.ema_tau` is used for (docs/design.md "Action gap").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EmaFor {
+    /// Acting, the weights broadcast, evaluation and the saved policies all use θ̄.
+    #[default]
+    Acting,
+    /// Acting and the weights broadcast use the online θ (the data are those of a run without
+    /// an average); evaluation, checkpoints' `policy.bin`, `best/` and the final policy use θ̄.
+    Evaluation,
+}
+
 /// Coordinator loss variants (thesis eq. 3.8 and docs/design.md "The update").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -384,6 +396,9 @@ pub struct OptimConfig {
     /// acting, evaluation, checkpoints' `policy.bin`, `best/` and the weights broadcast use θ̄
     /// (the online weights keep training). 0 = off: they use θ.
     pub ema_tau: f32,
+    /// What θ̄ is used for: `acting` (default: everything above) or `evaluation` (acting keeps
+    /// the online weights; only the evaluated and saved policies are the average).
+    pub ema_for: EmaFor,
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
 }
@@ -399,6 +414,7 @@ impl Default for OptimConfig {
             weight_decay_mode: WeightDecayMode::L2,
             adam_eps: 1e-8,
             ema_tau: 0.0,
+            ema_for: EmaFor::Acting,
             grad_clip: 10.0,
         }
     }

@@ -53,8 +53,8 @@ pub struct Checkpoint {
     /// `Learner::state_bytes`: online and target networks, mixers, both optimisers and the
     /// learner's update counter.
     pub learner: Vec<u8>,
-    /// `Learner::policy_bytes`: the acting weights (the EMA copy when `train.optim.ema_tau > 0`), also
-    /// written alone as `policy.bin`.
+    /// `Learner::policy_bytes`: the delivered weights (the EMA copy when `train.optim.ema_tau >
+    /// 0`), also written alone as `policy.bin`.
     pub policy: Vec<u8>,
 }
 

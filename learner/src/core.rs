@@ -132,8 +132,11 @@ pub struct Core {
     pub run_dir: PathBuf,
     /// The training side: online and target networks, mixer and optimisers.
     pub learner: Learner,
-    /// Plain-device copy of the online policy for evaluation (and local acting).
+    /// Plain-device copy of the acting policy: local acting, and evaluation unless `eval_policy`.
     pub policy: Policy,
+    /// The evaluated policy where it differs from the acting one (a Polyak average for
+    /// evaluation only, `train.optim.ema_for = "evaluation"`); `None`: evaluation uses `policy`.
+    pub eval_policy: Option<Policy>,
     /// The replay buffer of chunks (not checkpointed: it refills on resume).
     pub replay: Replay,
     /// Counters, replay-ratio credit and sampling RNG: what a checkpoint saves beside the learner.
@@ -174,13 +177,22 @@ impl Core {
                 "resumed from checkpoint"
             );
         }
-        let policy = Policy::from_bytes(&cfg.agent, &info, &learner.policy_bytes()?)?;
+        let policy = Policy::from_bytes(&cfg.agent, &info, &learner.acting_bytes()?)?;
+        let eval_policy = match learner.acts_apart() {
+            true => Some(Policy::from_bytes(
+                &cfg.agent,
+                &info,
+                &learner.policy_bytes()?,
+            )?),
+            false => None,
+        };
         let rec = Recorder::new(cfg, run_dir, &st, resume, progress)?;
         Ok(Self {
             cfg: cfg.clone(),
             run_dir: run_dir.to_path_buf(),
             learner,
             policy,
+            eval_policy,
             replay: Replay::new(cfg.train.replay.capacity),
             st,
             rec,
@@ -284,9 +296,13 @@ impl Core {
         Ok(updated)
     }
 
-    /// Copy the learner's online weights into the evaluation/acting policy.
+    /// Copy the learner's acting weights into the acting policy, and the delivered ones into the
+    /// evaluated policy where that is apart.
     pub fn sync_policy(&mut self) -> Result<(), Error> {
-        self.policy.set_net(self.learner.online_net())?;
+        self.policy.set_net(self.learner.acting_net())?;
+        if let Some(eval) = self.eval_policy.as_mut() {
+            eval.set_net(self.learner.online_net())?;
+        }
         Ok(())
     }
 
@@ -309,12 +325,23 @@ impl Core {
     pub fn evaluate_now(&mut self) -> Result<PlaySummary, Error> {
         let ev = evaluate(
             &self.cfg,
-            &self.policy,
+            self.eval_policy.as_ref().unwrap_or(&self.policy),
             self.cfg.eval.episodes,
             eval_seed(&self.cfg),
             None,
         )?;
-        let best = self.rec.evaluation(&ev, &self.st)?;
+        // The online weights too, on the same episodes, where the evaluated policy is an average.
+        let online = match &self.eval_policy {
+            Some(_) => Some(evaluate(
+                &self.cfg,
+                &self.policy,
+                self.cfg.eval.episodes,
+                eval_seed(&self.cfg),
+                None,
+            )?),
+            None => None,
+        };
+        let best = self.rec.evaluation(&ev, online.as_ref(), &self.st)?;
         if self.cfg.eval.keep_policies {
             let policy = self.learner.policy_bytes()?;
             self.rec.save_evaluated(&self.cfg, &policy, &ev, &self.st)?;

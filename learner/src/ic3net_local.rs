@@ -132,7 +132,7 @@ fn evaluate_now(
         eval_seed(cfg),
         out,
     )?;
-    if rec.evaluation(&ev, st)? {
+    if rec.evaluation(&ev, None, st)? {
         let bytes = learner.policy().to_bytes(dims)?;
         rec.save_best(cfg, &bytes, &ev, st)?;
     }

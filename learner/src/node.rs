@@ -602,9 +602,9 @@ impl<'a> LearnerNode<'a> {
         Ok(())
     }
 
-    /// Encode the online policy once; publish it and serve it to joining actors.
+    /// Encode the acting policy once; publish it and serve it to joining actors.
     fn publish_weights(&mut self) -> Result<(), Error> {
-        let record = self.core.learner.policy_bytes()?;
+        let record = self.core.learner.acting_bytes()?;
         let st = &self.core.st;
         let w = Weights::new(self.version, st.updates, st.env_steps, record).by(self.links.epoch);
         let frame = Encoded::new(&w)?;

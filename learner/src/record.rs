@@ -239,7 +239,14 @@ impl Recorder {
 
     /// Log an evaluation as an `eval` record; whether it is the run's best so far (the
     /// caller then keeps its policy with [`Self::save_best`]).
-    pub fn evaluation(&mut self, ev: &PlaySummary, st: &TrainerState) -> Result<bool, Error> {
+    /// `online`: the acting (online) policy's evaluation beside it, where the evaluated policy is
+    /// an average (`train.optim.ema_for = "evaluation"`), logged as `eval/online_*`.
+    pub fn evaluation(
+        &mut self,
+        ev: &PlaySummary,
+        online: Option<&PlaySummary>,
+        st: &TrainerState,
+    ) -> Result<bool, Error> {
         self.last_eval = Some(ev.mean_team_return);
         let mut vals = vec![
             ("eval/team_return", ev.mean_team_return),
@@ -252,6 +259,15 @@ impl Recorder {
         }
         if let Some(c) = ev.mean_captures {
             vals.push(("eval/captures", c));
+        }
+        if let Some(on) = online {
+            vals.push(("eval/online_team_return", on.mean_team_return));
+            if let Some(s) = on.success_rate {
+                vals.push(("eval/online_success_rate", s));
+            }
+            if let Some(c) = on.mean_captures {
+                vals.push(("eval/online_captures", c));
+            }
         }
         info!(env_steps = st.env_steps, updates = st.updates, team_return = ev.mean_team_return, success = ?ev.success_rate, captures = ?ev.mean_captures, "evaluation");
         let at = self.stamp(st);

@@ -17,7 +17,7 @@ use super::optim::{
     q_optimizer, with_values,
 };
 use crate::Error;
-use crate::config::{Config, CoordLoss, TargetUpdate, TdLoss, TrainConfig};
+use crate::config::{Config, CoordLoss, EmaFor, TargetUpdate, TdLoss, TrainConfig};
 use crate::env::EnvInfo;
 use crate::fast::serial;
 use crate::model::{
@@ -177,9 +177,9 @@ impl Learner {
         self.updates as f64 / planned
     }
 
-    /// The acting agent network on the plain device, sharing the learner's weight buffers (no
-    /// copy): what an in-process [`crate::model::Policy`] acts with (`Policy::set_net`). The
-    /// online weights, or their Polyak average with `train.optim.ema_tau > 0`.
+    /// The delivered agent network on the plain device, sharing the learner's weight buffers (no
+    /// copy): what evaluation, checkpoints and `best/` use. The online weights, or their Polyak
+    /// average with `train.optim.ema_tau > 0`.
     pub fn online_net(&self) -> CoMixNet {
         match &self.ema {
             Some(ema) => ema.clone(),
@@ -187,10 +187,37 @@ impl Learner {
         }
     }
 
-    /// The acting agent network's weights ([`Self::online_net`]), loadable by
-    /// `Policy::from_bytes`: what checkpoints, `best/` and the weights broadcast carry.
+    /// The delivered network's weights ([`Self::online_net`]), loadable by
+    /// `Policy::from_bytes`: what checkpoints' `policy.bin` and `best/` carry.
     pub fn policy_bytes(&self) -> Result<Vec<u8>, Error> {
         model::encode_net(self.ema.as_ref().unwrap_or(&self.online))
+    }
+
+    /// The Polyak average also acts (`train.optim.ema_for = "acting"`).
+    fn ema_acts(&self) -> bool {
+        self.train.optim.ema_for == EmaFor::Acting
+    }
+
+    /// The network the envs act with (the in-process acting policy): [`Self::online_net`], except
+    /// with `train.optim.ema_for = "evaluation"`, where acting keeps the online weights.
+    pub fn acting_net(&self) -> CoMixNet {
+        match &self.ema {
+            Some(ema) if self.ema_acts() => ema.clone(),
+            _ => self.online.valid(),
+        }
+    }
+
+    /// The acting network's weights ([`Self::acting_net`]): what the weights broadcast carries.
+    pub fn acting_bytes(&self) -> Result<Vec<u8>, Error> {
+        match &self.ema {
+            Some(ema) if self.ema_acts() => model::encode_net(ema),
+            _ => model::encode_net(&self.online),
+        }
+    }
+
+    /// Acting and evaluation use different weights (an average for evaluation only).
+    pub fn acts_apart(&self) -> bool {
+        self.ema.is_some() && !self.ema_acts()
     }
 
     /// One update on `batch` (docs/design.md, "The update"; thesis §3.2, eq. 3.7–3.8). Steps:

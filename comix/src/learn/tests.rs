@@ -871,6 +871,44 @@ fn module_norms_cover_every_module_and_steps_are_measured_on_log_updates() {
 }
 
 #[test]
+fn an_average_for_evaluation_only_leaves_acting_on_the_online_weights() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.optim.ema_tau = 0.25;
+    cfg.train.optim.ema_for = crate::config::EmaFor::Evaluation;
+    let batch = acted_batch(&cfg, &info(3), 4, 2, 21);
+    let mut learner = Learner::new(&cfg, &info(3));
+    assert!(learner.acts_apart());
+    let before = crate::learn::optim::host_values(&learner.online_net()).concat();
+    learner.update(&batch).unwrap();
+    let online = crate::learn::optim::host_values(&learner.online().valid()).concat();
+    let acting = crate::learn::optim::host_values(&learner.acting_net()).concat();
+    let delivered = crate::learn::optim::host_values(&learner.online_net()).concat();
+    assert_eq!(acting, online, "acting keeps the online weights");
+    assert_ne!(delivered, online, "the delivered policy is the average");
+    for ((b, o), d) in before.iter().zip(&online).zip(&delivered) {
+        assert!(
+            (d - (0.75 * b + 0.25 * o)).abs() < 1e-6,
+            "θ̄ = 0.75 θ̄₀ + 0.25 θ"
+        );
+    }
+    // The broadcast carries the online weights; the saved policy carries the average.
+    let decode = |bytes: Vec<u8>| {
+        let p = Policy::from_bytes(&cfg.agent, &info(3), &bytes).unwrap();
+        crate::learn::optim::host_values(p.net()).concat()
+    };
+    assert_eq!(decode(learner.acting_bytes().unwrap()), online);
+    assert_eq!(decode(learner.policy_bytes().unwrap()), delivered);
+    // The online trajectory is that of a run without an average.
+    let mut plain = Learner::new(&config(true, Combine::Additive), &info(3));
+    assert!(!plain.acts_apart());
+    plain.update(&batch).unwrap();
+    assert_eq!(
+        crate::learn::optim::host_values(&plain.acting_net()).concat(),
+        online
+    );
+}
+
+#[test]
 fn the_polyak_average_is_what_acts_and_what_resumes() {
     let mut cfg = config(true, Combine::Additive);
     cfg.train.optim.ema_tau = 0.25;

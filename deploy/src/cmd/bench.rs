@@ -106,7 +106,7 @@ fn bench_train(
     let t = &config.train.replay;
     let info = config.env.info();
     let mut learner = Learner::new(config, &info);
-    let mut policy = Policy::from_bytes(&config.agent, &info, &learner.policy_bytes()?)?;
+    let mut policy = Policy::from_bytes(&config.agent, &info, &learner.acting_bytes()?)?;
     let mut runner = Runner::for_training(config, &policy, config.seed);
     let mut replay = Replay::new(t.capacity);
     let how = ActionSelection::EpsilonGreedy(0.3);
@@ -153,12 +153,12 @@ fn bench_train(
     }
     let start = Instant::now();
     for _ in 0..n_updates {
-        policy.load_bytes(&learner.policy_bytes()?)?;
+        policy.load_bytes(&learner.acting_bytes()?)?;
     }
     let bytes_s = start.elapsed().as_secs_f64() / n_updates as f64;
     let start = Instant::now();
     for _ in 0..n_updates {
-        policy.set_net(learner.online_net())?;
+        policy.set_net(learner.acting_net())?;
     }
     let sync_s = start.elapsed().as_secs_f64() / n_updates as f64;
 
@@ -304,7 +304,7 @@ fn measured_loop(
             (reports, updated)
         });
         if updated? {
-            policy.set_net(learner.online_net())?;
+            policy.set_net(learner.acting_net())?;
         }
         for report in reports {
             for (_, c) in report.chunks {

@@ -84,12 +84,12 @@ pub(crate) fn bench_bus(config: &Config, rounds: usize, broadcasts: usize) -> an
     let publisher = router.sender::<Weights>(keys::weights(&run), Qos::RELIABLE)?;
     let mut sub = client.receiver::<Weights>(keys::weights(&run), Queue::Fifo(4))?;
     std::thread::sleep(Duration::from_millis(300));
-    let record = learner.policy_bytes()?;
+    let record = learner.acting_bytes()?;
     let size = record.len();
     let (mut wire, mut total) = (Vec::new(), Vec::new());
     for v in 0..broadcasts as u64 {
         let t0 = Instant::now();
-        publisher.put(&Weights::new(v + 1, v, 0, learner.policy_bytes()?))?;
+        publisher.put(&Weights::new(v + 1, v, 0, learner.acting_bytes()?))?;
         let frame = sub
             .frame_timeout(Duration::from_secs(10))?
             .ok_or_else(|| anyhow::anyhow!("weights broadcast {v} not received"))?;
