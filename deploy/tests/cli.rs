@@ -92,6 +92,8 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
         "train.optim.weight_decay=0.0",
         "train.coord.mask_flip=0.1",
         "agent.eps_floor=0.05",
+        "train.optim.ema_tau=0.005",
+        "train.optim.ema_for=evaluation",
         "name=switch",
     ];
     let mut args = vec!["config", "show", "--config", "configs/switch-thesis.toml"];
