@@ -12,7 +12,8 @@
 //! * [`fast`] — the speed layer: vectorised loops, the fused GRU gates, serial kernels;
 //! * [`replay`], [`explore`], [`runner`] — sequence replay, exploration, the acting loop;
 //! * [`play`] — whole episodes of one env: greedy evaluation and the uniform-random floor;
-//! * [`baseline`] — the thesis's baselines (IC3Net's network and loss so far).
+//! * [`baseline`] — the thesis's baselines: IC3Net and ATOC, each its network, acting and
+//!   training loop.
 //!
 //! The `actor` and `learner` crates are I/O shells around these functions.
 //!

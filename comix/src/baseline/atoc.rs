@@ -14,12 +14,20 @@
 //! agents.
 
 use burn::module::Module;
+use burn::store::ModuleRecord;
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
 
 use super::atoc_channel::{Channel, GroupSlot};
+use crate::Error;
+use crate::env::EnvInfo;
 use crate::model::init::{Init, WeightInit};
 use crate::model::layers::{Dense, StackedGruCell, fast_sigmoid};
+use crate::model::{bytes_to_words, decode_sections, encode_sections, section, words_to_bytes};
+
+/// The policy file's magic and version (`policy.bin` of an ATOC run).
+const MAGIC: &[u8; 4] = b"ATCP";
+const VERSION: u32 = 1;
 
 /// ATOC's sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -32,6 +40,24 @@ pub struct AtocDims {
     pub n_actions: usize,
     /// H: the thought's width (even: the channel's two directions are H/2 each).
     pub thought: usize,
+}
+
+impl AtocDims {
+    /// The sizes of ATOC with thought width `thought` on an env.
+    pub fn of(info: &EnvInfo, thought: usize) -> Self {
+        Self {
+            n_agents: info.n_agents,
+            obs_dim: info.obs_dim,
+            n_actions: info.n_actions,
+            thought,
+        }
+    }
+
+    fn to_words(self) -> Vec<u64> {
+        [self.n_agents, self.obs_dim, self.n_actions, self.thought]
+            .map(|v| v as u64)
+            .to_vec()
+    }
 }
 
 /// The network.
@@ -79,6 +105,43 @@ impl AtocNet {
             q_2,
             n_agents: dims.n_agents,
         }
+    }
+
+    /// The weights as a policy file: the sizes, then burn's record (a checked container, as
+    /// CoMix's `Policy::to_bytes`).
+    pub fn to_bytes(&self, dims: AtocDims) -> Result<Vec<u8>, Error> {
+        let record = self
+            .clone()
+            .into_record()
+            .into_bytes()
+            .map_err(|e| Error::Weights {
+                message: e.to_string(),
+            })?;
+        let words = words_to_bytes(&dims.to_words());
+        Ok(encode_sections(
+            MAGIC,
+            VERSION,
+            &[("dims", &words), ("net", &record)],
+        ))
+    }
+
+    /// A network of `dims` on `device` with the weights of a policy file.
+    pub fn from_bytes(dims: AtocDims, bytes: &[u8], device: &Device) -> Result<Self, Error> {
+        let err = |message: String| Error::Weights { message };
+        let sections = decode_sections(bytes, MAGIC, VERSION).map_err(err)?;
+        let words = bytes_to_words(section(&sections, "dims").map_err(err)?).map_err(err)?;
+        if words != dims.to_words() {
+            return Err(err(format!(
+                "ATOC sizes differ: the file has {words:?}, the config {:?}",
+                dims.to_words()
+            )));
+        }
+        let payload = section(&sections, "net").map_err(err)?;
+        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(payload.to_vec()))
+            .map_err(|e| err(e.to_string()))?;
+        Self::new(dims, 0, device)
+            .try_load_record(record)
+            .map_err(|e| err(e.to_string()))
     }
 
     /// One step of the thought: `obs [R, n, d]`, `h [R, n, H]` → `h' [R, n, H]`.
@@ -184,6 +247,26 @@ mod tests {
         for i in 0..3 {
             assert_eq!(agent(&q_comm, 1, i), agent(&q_alone, 1, i));
         }
+    }
+
+    #[test]
+    fn a_policy_file_round_trips_and_refuses_other_sizes() {
+        let dev = default_device();
+        let net = AtocNet::new(DIMS, 4, &dev);
+        let bytes = net.to_bytes(DIMS).unwrap();
+        let back = AtocNet::from_bytes(DIMS, &bytes, &dev).unwrap();
+        let obs = Tensor::<3>::ones([1, 3, 5], &dev);
+        let h0 = Tensor::zeros([1, 3, 8], &dev);
+        assert_eq!(
+            host(net.thought(obs.clone(), h0.clone())),
+            host(back.thought(obs, h0))
+        );
+        let wider = AtocDims {
+            thought: 10,
+            ..DIMS
+        };
+        assert!(AtocNet::from_bytes(wider, &bytes, &dev).is_err());
+        assert!(AtocNet::from_bytes(DIMS, &bytes[..bytes.len() - 3], &dev).is_err());
     }
 
     #[test]

@@ -103,6 +103,19 @@ pub(crate) fn rms_prop(eps: f32) -> HostOptimizer {
     }
 }
 
+/// Plain Adam (β 0.9, 0.999; ε 1e-8; no decay): ATOC's two optimisers, the Q side's and the
+/// attention unit's (docs/design.md "Baselines").
+pub(crate) fn adam() -> HostOptimizer {
+    HostOptimizer {
+        rule: Rule::Adam,
+        weight_decay: 0.0,
+        decoupled: false,
+        eps: EPSILON,
+        rms_eps: EPSILON,
+        slots: Vec::new(),
+    }
+}
+
 impl HostOptimizer {
     /// One step: `params[k] ← step(params[k], scale · grads[k])` for every parameter with a
     /// gradient (the others and their state stay as they are).

@@ -28,6 +28,14 @@ pub trait Chooser {
     /// Every agent's action `[n]` for the env's current observations `[n · obs_dim]` and done
     /// flags `[n]`; what this step's listening was.
     fn choose(&mut self, obs: &[f32], done: &[bool], actions: &mut [usize]) -> Listening;
+    /// Whether [`Self::choose`] wants the agents' cells first ([`Self::see_cells`]): ATOC's
+    /// initiators pick their partners by distance (docs/design.md "Baselines").
+    fn needs_cells(&self) -> bool {
+        false
+    }
+    /// The agents' current cells `[n]`, given before [`Self::choose`] when
+    /// [`Self::needs_cells`].
+    fn see_cells(&mut self, _cells: &[(usize, usize)]) {}
     /// The last step's listening decisions `[n · n]`, row i = receiver (c_ik = 1: agent i took in
     /// agent k's intent); `None` for a chooser without a Coordinator.
     fn listen_matrix(&self) -> Option<&[bool]> {
@@ -120,6 +128,9 @@ pub fn play<E: MultiAgentEnv>(
         chooser.start_episode();
         out.reset(env, ep)?;
         loop {
+            if chooser.needs_cells() {
+                chooser.see_cells(&env.scene().agents);
+            }
             tally.listening(chooser.choose(env.obs(), env.done(), &mut actions));
             let step = env.step(&actions);
             let over = step.episode_over();
