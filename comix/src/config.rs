@@ -32,6 +32,8 @@ pub struct Config {
     pub cluster: ClusterConfig,
     /// IC3Net's values (`[ic3net]`), read when `agent.algo = "ic3net"`.
     pub ic3net: crate::baseline::ic3net_train::Ic3Settings,
+    /// ATOC's values (`[atoc]`), read when `agent.algo = "atoc"`.
+    pub atoc: crate::baseline::atoc_train::AtocSettings,
 }
 
 impl Default for Config {
@@ -45,6 +47,7 @@ impl Default for Config {
             eval: EvalConfig::default(),
             cluster: ClusterConfig::default(),
             ic3net: Default::default(),
+            atoc: Default::default(),
         }
     }
 }
@@ -58,6 +61,21 @@ pub enum Algo {
     /// IC3Net (Singh et al. 2019; docs/design.md "Baselines"): `[ic3net]`, `train.env_steps`,
     /// `train.n_envs` (episodes per update), `[eval]`; one process only so far.
     Ic3net,
+    /// ATOC (Jiang & Lu 2018, discrete; docs/design.md "Baselines"): `[atoc]`,
+    /// `train.env_steps`, `train.n_envs`, `[agent]`'s ε schedule, `[eval]`; one process only
+    /// so far.
+    Atoc,
+}
+
+impl Algo {
+    /// The name the config writes (`agent.algo`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Comix => "comix",
+            Self::Ic3net => "ic3net",
+            Self::Atoc => "atoc",
+        }
+    }
 }
 
 /// How an agent's self value and coordinated value are combined (docs/design.md "The agent network").
@@ -111,7 +129,7 @@ pub enum Exploration {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AgentConfig {
-    /// The method: `comix` (default) or the baseline `ic3net`.
+    /// The method: `comix` (default) or a baseline, `ic3net` or `atoc`.
     pub algo: Algo,
     /// h: feature size = GRU size = intent size (Switch 128, Predator-Prey 256).
     pub hidden: usize,
@@ -718,6 +736,39 @@ impl Config {
             ("ic3net.gamma", ic.gamma, "(0, 1]"),
             ("ic3net.value_coef", ic.value_coef, "≥ 0"),
             ("ic3net.entropy_coef", ic.entropy_coef, "≥ 0"),
+        ] {
+            r.real(key, f64::from(v), &v, allowed);
+        }
+        let at = &self.atoc;
+        r.count("atoc.thought", at.thought, 2, 4096);
+        r.check(
+            at.thought.is_multiple_of(2),
+            format!(
+                "atoc.thought: must be even (the channel's two directions are half each), got {}",
+                at.thought
+            ),
+        );
+        r.count("atoc.max_collaborators", at.max_collaborators, 1, 63);
+        r.count("atoc.group_every", at.group_every, 1, 100_000);
+        r.count("atoc.batch_size", at.batch_size, 1, 4096);
+        r.count("atoc.chunk_len", at.chunk_len, 1, 1000);
+        r.count("atoc.capacity", at.capacity, 1, 100_000_000);
+        r.count("atoc.attention_batch", at.attention_batch, 1, 65_536);
+        r.count(
+            "atoc.attention_capacity",
+            at.attention_capacity,
+            1,
+            10_000_000,
+        );
+        for (key, v, allowed) in [
+            ("atoc.threshold", at.threshold, "[0, 1)"),
+            ("atoc.lr", at.lr, "> 0"),
+            ("atoc.attention_lr", at.attention_lr, "≥ 0"),
+            ("atoc.grad_clip", at.grad_clip, "> 0"),
+            ("atoc.gamma", at.gamma, "[0, 1]"),
+            ("atoc.tau", at.tau, "(0, 1]"),
+            ("atoc.ratio", at.ratio, "> 0"),
+            ("atoc.force_initiate", at.force_initiate, "[0, 1]"),
         ] {
             r.real(key, f64::from(v), &v, allowed);
         }
@@ -1350,6 +1401,40 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("extends: expected the path"), "{err}");
+    }
+
+    /// `agent.algo = "atoc"` reads `[atoc]`; its problems are reported together, each naming
+    /// its key, and an unknown key there fails at load.
+    #[test]
+    fn the_atoc_section_is_validated_once_naming_each_key() {
+        let cfg = Config::from_toml_str(
+            "[agent]\nalgo = \"atoc\"\n[atoc]\nthought = 16\nforce_initiate = 0.1\n",
+            Path::new("a.toml"),
+            &[],
+        )
+        .unwrap();
+        assert_eq!(cfg.agent.algo, Algo::Atoc);
+        assert_eq!(cfg.agent.algo.name(), "atoc");
+        assert_eq!((cfg.atoc.thought, cfg.atoc.force_initiate), (16, 0.1));
+        let err = Config::from_toml_str(
+            "[atoc]\nthought = 7\nthreshold = 1.0\ntau = 0.0\nforce_initiate = 2.0\n",
+            Path::new("b.toml"),
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
+        for key in [
+            "atoc.thought",
+            "atoc.threshold",
+            "atoc.tau",
+            "atoc.force_initiate",
+        ] {
+            assert!(err.contains(key), "{key}: {err}");
+        }
+        let err = Config::from_toml_str("[atoc]\nthougth = 8\n", Path::new("c.toml"), &[])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("atoc.thougth"), "{err}");
     }
 
     #[test]

@@ -35,6 +35,9 @@ const PRESETS: &[&str] = &[
     "configs/baselines/smoke-ic3net.toml",
     "configs/baselines/switch-ic3net.toml",
     "configs/baselines/predator_prey_4-ic3net.toml",
+    "configs/baselines/smoke-atoc.toml",
+    "configs/baselines/switch-atoc.toml",
+    "configs/baselines/predator_prey_4-atoc.toml",
 ];
 
 #[test]

@@ -6,6 +6,8 @@ use std::io::Write;
 
 use std::path::Path;
 
+use comix::baseline::atoc::{AtocDims, AtocNet};
+use comix::baseline::atoc_act::{AtocChooser, GroupRule};
 use comix::baseline::ic3net::{Ic3Chooser, Ic3Dims, Ic3Net};
 use comix::config::{Algo, Config};
 use comix::env::{MultiAgentEnv, make_env};
@@ -21,6 +23,8 @@ pub enum RunPolicy {
     Comix(Box<Policy>),
     /// IC3Net: moves and gates sampled, as its authors act (docs/design.md "Baselines").
     Ic3net(Box<Ic3Net>),
+    /// ATOC: greedy moves and the attention unit's thresholded decisions.
+    Atoc(Box<AtocNet>),
 }
 
 impl RunPolicy {
@@ -33,6 +37,14 @@ impl RunPolicy {
             Algo::Ic3net => {
                 let dims = Ic3Dims::of(&info, cfg.ic3net.hidden, cfg.ic3net.comm_passes);
                 Self::Ic3net(Box::new(Ic3Net::from_bytes(
+                    dims,
+                    &bytes,
+                    &default_device(),
+                )?))
+            }
+            Algo::Atoc => {
+                let dims = AtocDims::of(&info, cfg.atoc.thought);
+                Self::Atoc(Box::new(AtocNet::from_bytes(
                     dims,
                     &bytes,
                     &default_device(),
@@ -53,7 +65,38 @@ pub fn evaluate_run_to(
     match policy {
         RunPolicy::Comix(p) => evaluate_to(cfg, p, episodes, seed, out),
         RunPolicy::Ic3net(net) => evaluate_ic3net_to(cfg, net, episodes, seed, out),
+        RunPolicy::Atoc(net) => evaluate_atoc_to(cfg, net, episodes, seed, out),
     }
+}
+
+/// ATOC's evaluation: `episodes` episodes on env seed `seed`, greedy moves (ε-greedy with
+/// `eval.epsilon > 0`) and the attention unit's decisions by its threshold, the groups formed
+/// as in training (docs/design.md "Baselines").
+pub fn evaluate_atoc_to(
+    cfg: &Config,
+    net: &AtocNet,
+    episodes: usize,
+    seed: u64,
+    out: Outputs<'_>,
+) -> Result<PlaySummary, Error> {
+    let mut env = make_env(&cfg.env, seed);
+    let dims = AtocDims::of(&env.info(), cfg.atoc.thought);
+    let rule = GroupRule::new(&cfg.atoc, &cfg.env);
+    let mut chooser = AtocChooser::new(
+        net.clone(),
+        dims,
+        rule,
+        cfg.eval.epsilon,
+        seed,
+        &default_device(),
+    );
+    play(&mut env, &mut chooser, episodes, seed, out).map_err(|e| {
+        Error::io(
+            "writing the episodes' output",
+            std::path::Path::new("<eval>"),
+            e,
+        )
+    })
 }
 
 /// IC3Net's evaluation: `episodes` episodes on env seed `seed`, moves and gates sampled with

@@ -32,8 +32,10 @@ const MAX_STEPS_AHEAD: u64 = 64;
 /// Train until the budget `cfg.train.env_steps` is spent or `stop` is raised (Ctrl-C); leaves
 /// a checkpoint either way.
 pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<TrainSummary, Error> {
-    if cfg.agent.algo == Algo::Ic3net {
-        return crate::ic3net_local::train(cfg, opts, stop);
+    match cfg.agent.algo {
+        Algo::Ic3net => return crate::ic3net_local::train(cfg, opts, stop),
+        Algo::Atoc => return crate::atoc_local::train(cfg, opts, stop),
+        Algo::Comix => {}
     }
     let mut core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
     let env_seed = cfg

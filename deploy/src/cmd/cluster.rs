@@ -129,7 +129,8 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
 fn comix_only(cfg: &comix::config::Config) -> anyhow::Result<()> {
     anyhow::ensure!(
         cfg.agent.algo == comix::config::Algo::Comix,
-        "agent.algo = ic3net: the baselines train in one process only so far (`comix train --local`); the cluster runs CoMix"
+        "agent.algo = {}: the baselines train in one process only so far (`comix train --local`); the cluster runs CoMix",
+        cfg.agent.algo.name()
     );
     Ok(())
 }

@@ -132,8 +132,9 @@ pub(crate) fn load_run_policy(dir: &Path, set: &[String]) -> anyhow::Result<(Con
     let config = crate::load_config(Some(&dir.join("config.toml")), set)?;
     anyhow::ensure!(
         config.agent.algo == comix::config::Algo::Comix,
-        "{} is an IC3Net run: `comix eval --checkpoint {}` plays it (with --render, --gif, --trace); this command takes CoMix runs",
+        "{} is a run of agent.algo = {}: `comix eval --checkpoint {}` plays it (with --render, --gif, --trace); this command takes CoMix runs",
         dir.display(),
+        config.agent.algo.name(),
         dir.display()
     );
     let info = config.env.info();
