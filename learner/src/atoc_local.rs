@@ -125,14 +125,16 @@ impl<'a> Trainer<'a> {
         ));
         for ep in episodes {
             self.st.episodes += 1;
+            let s = ep.summary;
             let record = EpisodeRecord {
-                team_return: ep.team_return,
-                length: ep.length,
-                agent_returns: ep.agent_returns,
-                success: ep.success,
-                captures: ep.captures,
-                listened_pairs: 0,
-                alive_pairs: 0,
+                team_return: s.team_return,
+                length: s.length,
+                agent_returns: s.agent_returns,
+                success: s.success,
+                captures: s.captures,
+                // Pairs in a common group (`coord/episode_rate`, as eval/coord_rate).
+                listened_pairs: ep.listened_pairs,
+                alive_pairs: ep.alive_pairs,
                 actor: None,
                 intents_missing: 0,
                 intents_late: 0,

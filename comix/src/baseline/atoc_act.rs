@@ -271,6 +271,25 @@ pub fn shared_group(groups: &[Group], n: usize) -> Vec<bool> {
     heard
 }
 
+/// The listening figures of one row: pairs i ≠ k, both alive, in a common group ([`shared_group`]
+/// `heard [n·n]`), of all ordered pairs of distinct alive agents.
+pub fn listening(heard: &[bool], alive: &[bool]) -> Listening {
+    let n = alive.len();
+    let (mut listened, mut alive_pairs) = (0u64, 0u64);
+    for i in 0..n {
+        for k in 0..n {
+            if i != k && alive[i] && alive[k] {
+                alive_pairs += 1;
+                listened += u64::from(heard[i * n + k]);
+            }
+        }
+    }
+    Listening {
+        listened,
+        alive_pairs,
+    }
+}
+
 /// ATOC playing one env for evaluation (`comix eval`, the run's evaluations): greedy moves on
 /// Q (ε-greedy with `eval.epsilon > 0`) and the attention unit's thresholded decisions, the
 /// same step as training's ([`Acting`]).
@@ -362,19 +381,7 @@ impl Chooser for AtocChooser {
         self.before = h;
         self.t += 1;
         self.heard = shared_group(&self.groups, n);
-        let (mut listened, mut pairs) = (0u64, 0u64);
-        for i in 0..n {
-            for k in 0..n {
-                if i != k && alive[i] && alive[k] {
-                    pairs += 1;
-                    listened += u64::from(self.heard[i * n + k]);
-                }
-            }
-        }
-        Listening {
-            listened,
-            alive_pairs: pairs,
-        }
+        listening(&self.heard, &alive)
     }
 
     fn listen_matrix(&self) -> Option<&[bool]> {
@@ -501,6 +508,9 @@ mod tests {
         );
         let heard = shared_group(&kept, 4);
         assert!(heard[2] && heard[2 * 4] && !heard[1] && !heard[0]);
+        // Of the alive agents 0, 2 (and 3, in no group): 2 of 6 ordered pairs listen.
+        let l = listening(&heard, &[true, false, true, true]);
+        assert_eq!((l.listened, l.alive_pairs), (2, 6));
     }
 
     #[test]

@@ -17,7 +17,9 @@ use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::atoc::{AtocDims, AtocNet};
-use super::atoc_act::{Acting, GroupRule, Regrouped, agent_cells, delta_q};
+use super::atoc_act::{
+    Acting, GroupRule, Regrouped, agent_cells, delta_q, listening, shared_group,
+};
 use super::atoc_channel::{attention_labels, group_slots};
 use super::atoc_groups::Group;
 use super::atoc_replay::{AtocChunk, AtocChunkBuilder, AtocStep};
@@ -67,8 +69,8 @@ pub struct AtocSettings {
     pub ratio: f32,
     /// Labelled thoughts per attention step (choice).
     pub attention_batch: usize,
-    /// Labelled thoughts kept, newest first (choice: a few episodes' queues, so the thoughts
-    /// are from a network close to the current one).
+    /// Labelled thoughts kept, the newest (choice: a few episodes' queues, so the thoughts are
+    /// from a network close to the current one).
     pub attention_capacity: usize,
     /// Bootstrap from the last state of an episode cut by the time limit (off where the
     /// observation holds t/T, as Switch's: the limit is then a true terminal).
@@ -142,13 +144,24 @@ impl AtocActStats {
     }
 }
 
+/// An episode acting finished, with who heard whom over it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AtocEpisode {
+    /// Its totals.
+    pub summary: EpisodeSummary,
+    /// Ordered pairs of alive agents in a common group, summed over its steps.
+    pub listened_pairs: u64,
+    /// Ordered pairs of distinct alive agents, summed over its steps.
+    pub alive_pairs: u64,
+}
+
 /// One acting step of all E envs.
 #[derive(Clone, Debug, Default)]
 pub struct AtocActReport {
     /// Chunks closed at this step.
     pub chunks: Vec<AtocChunk>,
     /// Episodes that ended.
-    pub episodes: Vec<EpisodeSummary>,
+    pub episodes: Vec<AtocEpisode>,
     /// The ended episodes' queues as labelled thoughts `(h [H], ΔQ̂)`.
     pub labelled: Vec<(Vec<f32>, f32)>,
 }
@@ -170,6 +183,8 @@ pub struct AtocActing {
     builders: Vec<AtocChunkBuilder>,
     /// Each slot's queue D of the running episode: an initiator's h and its ΔQ.
     queues: Vec<Vec<(Vec<f32>, f32)>>,
+    /// Each slot's listened and alive pairs in the running episode.
+    pairs: Vec<(u64, u64)>,
     rng: Xoshiro256PlusPlus,
     /// [`AtocSettings::force_initiate`].
     force: f32,
@@ -204,6 +219,7 @@ impl AtocActing {
                 .map(|_| AtocChunkBuilder::new(settings.chunk_len, n, d, h))
                 .collect(),
             queues: vec![Vec::new(); n_envs],
+            pairs: vec![(0, 0); n_envs],
             rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0xA70C_AC75),
             force: settings.force_initiate,
             stats: AtocActStats::default(),
@@ -244,6 +260,11 @@ impl AtocActing {
         let (obs, alive) = self.observe();
         if let Some(alone) = &v.q_alone {
             self.queue_delta_q(&v.q, alone, &alive);
+        }
+        for (e, (listened, pairs)) in self.pairs.iter_mut().enumerate() {
+            let heard = shared_group(&self.now.groups[e], n);
+            let l = listening(&heard, &alive[e * n..(e + 1) * n]);
+            (*listened, *pairs) = (*listened + l.listened, *pairs + l.alive_pairs);
         }
         // 2. ε-greedy moves, one step of every env.
         let mut moves = vec![0usize; e_count * n];
@@ -296,7 +317,12 @@ impl AtocActing {
             .filter(|&e| terminated[e] || truncated[e])
             .collect();
         for &e in &ended {
-            report.episodes.push(self.envs[e].episode_summary());
+            let (listened_pairs, alive_pairs) = std::mem::take(&mut self.pairs[e]);
+            report.episodes.push(AtocEpisode {
+                summary: self.envs[e].episode_summary(),
+                listened_pairs,
+                alive_pairs,
+            });
             let queue = std::mem::take(&mut self.queues[e]);
             let dq: Vec<f32> = queue.iter().map(|(_, q)| *q).collect();
             let labels = attention_labels(&dq);
@@ -830,6 +856,47 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// An ended episode's initiators become labelled thoughts, min–max normalised over its
+    /// queue, and its listening is counted over its steps.
+    #[test]
+    fn an_ended_episode_labels_its_queue_and_reports_its_listening() {
+        let env = smoke();
+        let s = settings();
+        let net = AtocNet::new(AtocDims::of(&env.info(), s.thought), 2, &default_device());
+        let mut acting = AtocActing::new(&env, &s, 2, 3, &net);
+        let mut report = AtocActReport::default();
+        // Horizon 20 and ε = 1: both episodes end by step 20.
+        while report.episodes.len() < 2 {
+            let r = acting.step(&net, ActionSelection::EpsilonGreedy(1.0));
+            report.episodes.extend(r.episodes);
+            report.labelled.extend(r.labelled);
+        }
+        let stats = acting.take_stats();
+        // Threshold 0: every alive agent initiates at t = 0, 3, …, 18.
+        assert_eq!(stats.initiator_rate(), 1.0);
+        assert!(stats.initiators >= 2 * 2 && report.labelled.len() as u64 == stats.initiators);
+        assert!(
+            report
+                .labelled
+                .iter()
+                .all(|(h, y)| h.len() == 8 && (0.0..=1.0).contains(y))
+        );
+        let (lo, hi) = report
+            .labelled
+            .iter()
+            .fold((1.0f32, 0.0f32), |(lo, hi), (_, y)| {
+                (lo.min(*y), hi.max(*y))
+            });
+        assert_eq!((lo, hi), (0.0, 1.0), "each queue spans [0, 1]");
+        for ep in &report.episodes {
+            assert!(
+                ep.listened_pairs > 0 && ep.listened_pairs <= ep.alive_pairs,
+                "{ep:?}"
+            );
+        }
+        assert_eq!(acting.take_stats(), AtocActStats::default(), "taken");
     }
 
     /// Repeated updates with one labelled thought move p towards its label.
