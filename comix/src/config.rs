@@ -417,6 +417,10 @@ pub struct OptimConfig {
     /// What θ̄ is used for: `acting` (default: everything above) or `evaluation` (acting keeps
     /// the online weights; only the evaluated and saved policies are the average).
     pub ema_for: EmaFor,
+    /// Fraction of the planned updates before which θ̄ follows θ exactly (θ̄ ← θ); the average
+    /// runs from there on (0 = from the first update). An average across the updates in which θ
+    /// changes solutions is neither solution (docs/design.md "Optimiser options").
+    pub ema_start: f64,
     /// Global L2 norm clip of the Q-network and mixer gradients (each group separately).
     pub grad_clip: f32,
 }
@@ -433,6 +437,7 @@ impl Default for OptimConfig {
             adam_eps: 1e-8,
             ema_tau: 0.0,
             ema_for: EmaFor::Acting,
+            ema_start: 0.0,
             grad_clip: 10.0,
         }
     }
@@ -1216,6 +1221,7 @@ impl OptimConfig {
             ("train.optim.lr_decay_start", self.lr_decay_start, "[0, 1)"),
             ("train.optim.weight_decay", self.weight_decay, "≥ 0"),
             ("train.optim.ema_tau", self.ema_tau, "[0, 1]"),
+            ("train.optim.ema_start", self.ema_start, "[0, 1)"),
             ("train.optim.adam_eps", self.adam_eps, "(0, 1)"),
             ("train.optim.grad_clip", self.grad_clip, "> 0"),
         );

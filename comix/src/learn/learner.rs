@@ -588,14 +588,20 @@ impl Learner {
     }
 
     /// Step 5b: the hard target copy on its period, and the Polyak average of the acting
-    /// weights θ̄ ← (1 − τ)θ̄ + τθ (the soft target update runs with the optimiser step).
+    /// weights θ̄ ← (1 − τ)θ̄ + τθ (the soft target update runs with the optimiser step); before
+    /// `train.optim.ema_start` of the planned updates θ̄ ← θ.
     pub(super) fn update_targets(&mut self) {
         let hard = self.train.target.update == TargetUpdate::Hard;
         if hard && self.updates.is_multiple_of(self.train.target.hard_every) {
             self.target_q = self.online.q.valid();
             self.target_mixer = self.mixer.valid();
         }
+        let follow = self.progress() < self.train.optim.ema_start;
         if let Some(ema) = self.ema.as_mut() {
+            if follow {
+                *ema = self.online.valid();
+                return;
+            }
             let mut avg = host_values(&*ema);
             blend(
                 &mut avg,

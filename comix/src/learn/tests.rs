@@ -909,6 +909,40 @@ fn an_average_for_evaluation_only_leaves_acting_on_the_online_weights() {
 }
 
 #[test]
+fn before_its_start_the_average_follows_the_online_weights() {
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.optim.ema_tau = 0.25;
+    cfg.train.optim.ema_for = crate::config::EmaFor::Evaluation;
+    cfg.train.optim.ema_start = 0.5;
+    // 4 planned updates: the first ends at 1/4 (θ̄ ← θ), the second at 2/4 (averaged).
+    cfg.train.env_steps = 200;
+    cfg.train.replay.ratio = 0.02;
+    let batch = acted_batch(&cfg, &info(3), 4, 2, 21);
+    let mut learner = Learner::new(&cfg, &info(3));
+    let values = |net: &crate::model::CoMixNet| crate::learn::optim::host_values(net).concat();
+    learner.update(&batch).unwrap();
+    let first = values(&learner.online().valid());
+    assert_eq!(
+        values(&learner.online_net()),
+        first,
+        "θ̄ = θ before the start"
+    );
+    learner.update(&batch).unwrap();
+    let second = values(&learner.online().valid());
+    assert_ne!(second, first);
+    for ((a, b), d) in first
+        .iter()
+        .zip(&second)
+        .zip(&values(&learner.online_net()))
+    {
+        assert!(
+            (d - (0.75 * a + 0.25 * b)).abs() < 1e-6,
+            "θ̄ = 0.75 θ₁ + 0.25 θ₂"
+        );
+    }
+}
+
+#[test]
 fn the_polyak_average_is_what_acts_and_what_resumes() {
     let mut cfg = config(true, Combine::Additive);
     cfg.train.optim.ema_tau = 0.25;
