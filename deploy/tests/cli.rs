@@ -97,6 +97,7 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
         "agent.eps_floor=0.05",
         "train.optim.ema_tau=0.005",
         "train.optim.ema_for=evaluation",
+        "train.optim.ema_start=0.4",
         "name=switch",
     ];
     let mut args = vec!["config", "show", "--config", "configs/switch-thesis.toml"];
