@@ -1,7 +1,8 @@
 //! What a user meets around a run, through the binary: the end-of-run report, watching a
 //! policy (terminal frames, GIF), `policy.safetensors` and the example that acts from it, the
 //! version line, help text, `--set` typos, causes printed once, `NO_COLOR` in a pseudo-terminal,
-//! Ctrl-C's exit code, plots with reference lines, and the stripped release binary.
+//! Ctrl-C's exit code, plots with reference lines, the stripped release binary, and the seeds
+//! table of a Predator-Prey run (judged on captures).
 
 use std::io::Read;
 use std::os::fd::{FromRawFd, OwnedFd};
@@ -596,4 +597,96 @@ fn elf_section_names(elf: &[u8]) -> Vec<String> {
             String::from_utf8_lossy(&elf[start..end]).into_owned()
         })
         .collect()
+}
+
+/// A Predator-Prey config small enough to train in seconds (corner prey: two agents capture).
+const TINY_PP: &str = r#"
+name = "tinypp"
+seed = 3
+[env]
+kind = "predator_prey"
+n_agents = 2
+grid = 5
+n_prey = 2
+view = 1
+central_wall = false
+horizon = 30
+[agent]
+hidden = 16
+coord_hidden = 16
+mixer_hidden = 8
+layer_norm = false
+[train]
+env_steps = 600
+n_envs = 2
+[train.replay]
+batch_size = 4
+chunk_len = 2
+capacity = 1000
+warmup_steps = 100
+ratio = 0.05
+[eval]
+every_episodes = 10
+episodes = 4
+"#;
+
+#[test]
+fn the_seeds_table_judges_predator_prey_on_captures_against_the_random_floor() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("tinypp.toml"), TINY_PP).unwrap();
+    let o = comix_in(
+        dir.path(),
+        &["train", "--local", "--config", "tinypp.toml", "--quiet"],
+    );
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let o = comix_in(
+        dir.path(),
+        &[
+            "summarize",
+            "runs/tinypp",
+            "--episodes",
+            "20",
+            "--seed",
+            "9",
+        ],
+    );
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    // "… | random 1.23 (-), 0.40 caught; target ≥ 2.40 caught": SPEC §5, max(4r, r + 2).
+    let group_line = out
+        .lines()
+        .find(|l| l.starts_with("tinypp: "))
+        .unwrap_or_else(|| panic!("{out}"));
+    let (_, tail) = group_line
+        .split_once("| random ")
+        .unwrap_or_else(|| panic!("{out}"));
+    let number = |s: &str| -> f64 {
+        s.trim_start_matches(|c: char| !c.is_ascii_digit())
+            .split(|c: char| !(c.is_ascii_digit() || c == '.'))
+            .next()
+            .and_then(|t| t.parse().ok())
+            .unwrap_or_else(|| panic!("no number in {s:?}:\n{out}"))
+    };
+    let (_, caught) = tail.split_once("), ").unwrap_or_else(|| panic!("{out}"));
+    let random = number(caught);
+    let target = number(caught.split_once("target ≥").unwrap().1);
+    assert!(
+        (target - (4.0 * random).max(random + 2.0)).abs() < 0.011,
+        "{out}"
+    );
+    // The final policy's captures are on its own line, and it is judged on them.
+    let run_line = out
+        .lines()
+        .find(|l| l.trim_start().starts_with("seed   3:"))
+        .unwrap_or_else(|| panic!("{out}"));
+    let final_caught = number(
+        run_line
+            .split(" / ")
+            .nth(2)
+            .unwrap_or_else(|| panic!("{out}")),
+    );
+    assert!(run_line.contains(" caught |"), "{out}");
+    let met = out.contains("final at target 1/1");
+    assert_eq!(met, final_caught >= target - 0.005, "{out}");
 }

@@ -3,6 +3,10 @@
 //! which its periodic evaluations first met a target, and the lowest evaluation after that;
 //! runs of one config (names that differ only by a seed suffix) grouped with the mean and a
 //! 95 % confidence interval over seeds. `docs/results.md`'s tables come from it.
+//!
+//! Switch is judged on the team return and the all-home share ([`Target`]); Predator-Prey on
+//! the captures per episode, against the uniform-random policy on the same episodes (SPEC §5:
+//! at least 4× random and at least random + 2, [`capture_target`]).
 
 use std::path::{Path, PathBuf};
 
@@ -75,10 +79,29 @@ pub struct RunReport {
     pub best_eval: Option<PlaySummary>,
     /// Env steps and wall seconds of the first periodic evaluation at the target.
     pub first_met: Option<(u64, f64)>,
-    /// The lowest periodic evaluation return after the first at the target.
+    /// The lowest periodic evaluation after the first at the target: its team return, or
+    /// its captures where the run is judged on captures.
     pub min_after_met: Option<f64>,
+    /// Predator-Prey: the uniform-random policy's captures per episode on the same episodes,
+    /// and the captures the final policy needs ([`capture_target`]); `None` elsewhere.
+    pub captures: Option<CaptureFloor>,
     /// Periodic evaluations made.
     pub evaluations: usize,
+}
+
+/// What a Predator-Prey run is judged against.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct CaptureFloor {
+    /// The uniform-random policy's mean captures per episode.
+    pub random: f64,
+    /// The captures per episode at the target.
+    pub target: f64,
+}
+
+/// SPEC §5: Predator-Prey works when the captures per episode are at least 4× the
+/// uniform-random policy's **and** at least 2 more.
+pub fn capture_target(random: f64) -> f64 {
+    (4.0 * random).max(random + 2.0)
 }
 
 /// Runs of one config.
@@ -90,6 +113,8 @@ pub struct GroupReport {
     pub runs: Vec<RunReport>,
     /// Uniform-random team return (and all-home share) on the same episodes' env.
     pub random: (f64, Option<f64>),
+    /// Predator-Prey: the uniform-random policy's captures per episode on the same episodes.
+    pub random_captures: Option<f64>,
     /// Mean and 95 % CI half-width over seeds.
     pub final_return: (f64, f64),
     /// Mean and 95 % CI half-width over seeds of the final all-home share; `None` unless every
@@ -98,6 +123,11 @@ pub struct GroupReport {
     /// Mean and 95 % CI half-width over seeds of the `best/` policies' returns; `None` unless
     /// every run has a `best/`.
     pub best_return: Option<(f64, f64)>,
+    /// Mean and 95 % CI half-width over seeds of the final captures per episode, and the
+    /// same of the `best/` policies (Predator-Prey).
+    pub final_captures: Option<(f64, f64)>,
+    /// See `final_captures`.
+    pub best_captures: Option<(f64, f64)>,
     /// Runs whose final policy met the target.
     pub final_met: usize,
     /// Runs whose periodic evaluations met the target at least once.
@@ -138,6 +168,23 @@ pub fn summarize_run(dir: &Path, opts: &SummarizeOptions) -> Result<RunReport, E
         evaluate_run_to(&cfg, &policy, opts.episodes, opts.seed, out)
     };
     let final_eval = eval_dir(dir)?;
+    let captures = match final_eval.mean_captures {
+        Some(_) => {
+            let random = random_floor(&cfg, opts, &cfg_path)?
+                .mean_captures
+                .unwrap_or(0.0);
+            Some(CaptureFloor {
+                random,
+                target: capture_target(random),
+            })
+        }
+        None => None,
+    };
+    // Judged on captures where there are captures, else on the return (and the all-home share).
+    let met = |ret: f64, success: Option<f64>, caught: Option<f64>| match (captures, caught) {
+        (Some(c), Some(caught)) => caught >= c.target,
+        _ => opts.target.met(ret, success),
+    };
     let best_dir = dir.join(BEST_DIR);
     let best_eval = if best_dir.join(crate::checkpoint::POLICY_FILE).exists() {
         Some(eval_dir(&best_dir)?)
@@ -157,10 +204,16 @@ pub fn summarize_run(dir: &Path, opts: &SummarizeOptions) -> Result<RunReport, E
         let Some(ret) = num(r, "eval/team_return") else {
             continue;
         };
+        let caught = num(r, "eval/captures");
         evaluations += 1;
         if first_met.is_some() {
-            min_after = Some(min_after.map_or(ret, |m| m.min(ret)));
-        } else if opts.target.met(ret, num(r, "eval/success_rate")) {
+            let judged = if captures.is_some() {
+                caught.unwrap_or(0.0)
+            } else {
+                ret
+            };
+            min_after = Some(min_after.map_or(judged, |m| m.min(judged)));
+        } else if met(ret, num(r, "eval/success_rate"), caught) {
             first_met = Some((
                 num(r, "env_steps").unwrap_or(0.0) as u64,
                 num(r, "wall_s").unwrap_or(0.0),
@@ -174,15 +227,36 @@ pub fn summarize_run(dir: &Path, opts: &SummarizeOptions) -> Result<RunReport, E
         finished: env_steps >= cfg.train.env_steps,
         env_steps,
         wall_s,
-        final_met: opts
-            .target
-            .met(final_eval.mean_team_return, final_eval.success_rate),
+        final_met: met(
+            final_eval.mean_team_return,
+            final_eval.success_rate,
+            final_eval.mean_captures,
+        ),
         final_eval,
+        captures,
         best_eval,
         first_met,
         min_after_met: min_after,
         evaluations,
     })
+}
+
+/// The uniform-random policy on the episodes every re-evaluation plays (at least 100).
+fn random_floor(
+    cfg: &Config,
+    opts: &SummarizeOptions,
+    cfg_path: &Path,
+) -> Result<PlaySummary, Error> {
+    rollout_random(
+        &cfg.env,
+        &RolloutOptions {
+            episodes: opts.episodes.max(100),
+            seed: opts.seed,
+        },
+        None,
+        None,
+    )
+    .map_err(|e| Error::io("random rollout", cfg_path, e))
 }
 
 /// Group reports by [`group_name`] (in first-seen order), with the random floor of each
@@ -205,16 +279,7 @@ pub fn group_runs(
             let text = std::fs::read_to_string(&cfg_path)
                 .map_err(|e| Error::io("reading", &cfg_path, e))?;
             let cfg = Config::from_toml_str(&text, &cfg_path, &[])?;
-            let random = rollout_random(
-                &cfg.env,
-                &RolloutOptions {
-                    episodes: opts.episodes.max(100),
-                    seed: opts.seed,
-                },
-                None,
-                None,
-            )
-            .map_err(|e| Error::io("random rollout", &cfg_path, e))?;
+            let random = random_floor(&cfg, opts, &cfg_path)?;
             let finals: Vec<f64> = runs.iter().map(|r| r.final_eval.mean_team_return).collect();
             let success: Option<Vec<f64>> =
                 runs.iter().map(|r| r.final_eval.success_rate).collect();
@@ -222,11 +287,20 @@ pub fn group_runs(
                 .iter()
                 .map(|r| r.best_eval.as_ref().map(|e| e.mean_team_return))
                 .collect();
+            let final_captures: Option<Vec<f64>> =
+                runs.iter().map(|r| r.final_eval.mean_captures).collect();
+            let best_captures: Option<Vec<f64>> = runs
+                .iter()
+                .map(|r| r.best_eval.as_ref().and_then(|e| e.mean_captures))
+                .collect();
             Ok(GroupReport {
                 random: (random.mean_team_return, random.success_rate),
+                random_captures: random.mean_captures,
                 final_return: mean_ci95(&finals),
                 final_success: success.map(|s| mean_ci95(&s)),
                 best_return: best.map(|b| mean_ci95(&b)),
+                final_captures: final_captures.map(|c| mean_ci95(&c)),
+                best_captures: best_captures.map(|c| mean_ci95(&c)),
                 final_met: runs.iter().filter(|r| r.final_met).count(),
                 ever_met: runs.iter().filter(|r| r.first_met.is_some()).count(),
                 group,
@@ -294,5 +368,14 @@ mod tests {
         assert!(!t.met(36.0, Some(0.94)));
         assert!(!t.met(35.9, Some(1.0)));
         assert!(t.met(40.0, None), "no success measure: the return alone");
+    }
+
+    #[test]
+    fn the_capture_target_is_four_times_random_and_two_more() {
+        // Near-zero floors (open maps): random + 2 binds.
+        assert_eq!(capture_target(0.02), 2.02);
+        // A high floor: 4× binds.
+        assert_eq!(capture_target(1.0), 4.0);
+        assert_eq!(capture_target(0.0), 2.0);
     }
 }
