@@ -16,6 +16,7 @@ use super::optim::{
     HostOptimizer, blend, coord_optimizer, global_norm, host_grads, host_values, param_sizes,
     q_optimizer, with_values,
 };
+use super::profile::{Part, update_costs};
 use crate::Error;
 use crate::config::{Config, CoordLoss, EmaFor, TargetUpdate, TdLoss, TrainConfig};
 use crate::env::EnvInfo;
@@ -97,6 +98,8 @@ pub struct Learner {
     /// The run's seed: with the update counter it draws the counterfactual masks, so a
     /// resumed run draws what an uninterrupted one would.
     pub(super) seed: u64,
+    /// Where the no-gradient passes run ([`SidePlace::for_costs`]).
+    pub(super) side_place: SidePlace,
 }
 
 impl Learner {
@@ -123,7 +126,14 @@ impl Learner {
             updates: 0,
             step_norms: Vec::new(),
             seed: cfg.seed,
+            side_place: SidePlace::for_costs(&update_costs(&dims, &cfg.train)),
         }
+    }
+
+    /// Whether an update's no-gradient passes run on a third thread (true) or on the Q
+    /// branch's after its online pass (false); chosen from the counted costs (`SidePlace`).
+    pub fn side_passes_apart(&self) -> bool {
+        self.side_place == SidePlace::OwnThread
     }
 
     /// The network sizes this learner trains.
@@ -765,12 +775,13 @@ impl Learner {
         )
     }
 
-    /// Start the update's no-gradient passes on a thread of their own: first the
-    /// Coordinator's end state for the chunks `k..B` outside L_C (double Q only), sent as soon
-    /// as it is ready, then the target network's greedy unroll over steps `0..=C`
-    /// (`[n, C·B, A]` for steps `1..=C`), returned by the join. Every input is an owned,
-    /// reference-counted clone, so the thread borrows nothing from `self`.
-    pub(super) fn spawn_side_passes(
+    /// The update's no-gradient passes: first the Coordinator's end state for the chunks
+    /// `k..B` outside L_C (double Q only), sent as soon as it is ready, then the target
+    /// network's greedy unroll over steps `0..=C` (`[n, C·B, A]` for steps `1..=C`). On a thread
+    /// of their own, started here, or on the caller's when its results are first needed
+    /// ([`SidePlace`]); the same computations in the same order either way. Every input is an
+    /// owned, reference-counted clone, so the passes borrow nothing from `self`.
+    pub(super) fn side_passes(
         &self,
         inp: &Inputs,
         online_plain: &CoMixNet,
@@ -793,33 +804,40 @@ impl Learner {
         let (alive, present) = (inp.alive.clone(), inp.present.clone());
         let (send, rest) = std::sync::mpsc::sync_channel(1);
         let advantage = self.train.td.advantage_alpha > 0.0;
-        let target = std::thread::spawn(move || {
-            serial(move || {
-                let rest_end = match (&coord, rest_inputs) {
-                    (Some(coord), Some((own, table, present, hc0))) => {
-                        Some(coord.end_state_seq(own, table, present, hc0, b - k)) // [n, B − k, 2hc]
-                    }
-                    _ => None,
-                };
-                // The receiver may have returned early (an error); nothing then waits for it.
-                let _ = send.send(rest_end);
-                let x = target_q.features(obs);
-                // Steps 1..=C; from step 0 on with advantage learning (it needs Q'(s_t, ·)).
-                let keep_from = usize::from(!advantage);
-                greedy_unroll(
-                    &target_q,
-                    coord.as_ref(),
-                    x,
-                    h0,
-                    hc0,
-                    alive,
-                    present,
-                    b,
-                    keep_from,
-                )
-            })
-        });
-        SidePasses { rest, target }
+        let job = move || {
+            let rest_end = match (&coord, rest_inputs) {
+                (Some(coord), Some((own, table, present, hc0))) => {
+                    Some(coord.end_state_seq(own, table, present, hc0, b - k)) // [n, B − k, 2hc]
+                }
+                _ => None,
+            };
+            // The receiver may have returned early (an error); nothing then waits for it.
+            let _ = send.send(rest_end);
+            let x = target_q.features(obs);
+            // Steps 1..=C; from step 0 on with advantage learning (it needs Q'(s_t, ·)).
+            let keep_from = usize::from(!advantage);
+            greedy_unroll(
+                &target_q,
+                coord.as_ref(),
+                x,
+                h0,
+                hc0,
+                alive,
+                present,
+                b,
+                keep_from,
+            )
+        };
+        let (thread, job): (_, Option<SideJob>) = match self.side_place {
+            SidePlace::OwnThread => (Some(std::thread::spawn(move || serial(job))), None),
+            SidePlace::Caller => (None, Some(Box::new(job))),
+        };
+        SidePasses {
+            rest,
+            thread,
+            job,
+            done: None,
+        }
     }
 
     /// gain_ik = max(0, w̄_i · (maxQ_i(mask with (i, k) flipped) − maxQ_i(mask as chosen))),
@@ -1021,12 +1039,83 @@ impl Learner {
     }
 }
 
-/// The update's no-gradient passes running beside it ([`Learner::spawn_side_passes`]).
+/// Where an update's no-gradient passes (the target pass, double Q's end state of the chunks
+/// outside L_C) run, on two cores (learn/mod.rs, "Three threads share an update").
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum SidePlace {
+    /// A third thread beside the Q branch and the Coordinator's: best when the Coordinator's
+    /// branch is short (Switch with `coord.batch = 4`), so the two cores share three threads.
+    OwnThread,
+    /// The Q branch's thread, after its online pass: best when the Coordinator's branch is the
+    /// longest anyway (Predator-Prey with per-agent Coordinators). Then each core runs one
+    /// thread, and the Coordinator's, the critical path, is not slowed by a third.
+    Caller,
+}
+
+impl SidePlace {
+    /// [`SidePlace::Caller`] when the Q branch and the side passes together cost no more than
+    /// 1.2 × the Coordinator's branch, by the counted multiply-adds ([`update_costs`]).
+    pub(crate) fn for_costs(costs: &[(Part, f64)]) -> Self {
+        let cost = |parts: &[Part]| -> f64 {
+            costs
+                .iter()
+                .filter(|(p, _)| parts.contains(p))
+                .map(|(_, c)| c)
+                .sum()
+        };
+        let coord = cost(&[Part::CoordReplay, Part::CoordBackward]);
+        let q = cost(&[
+            Part::QForward,
+            Part::Gains,
+            Part::TdTargets,
+            Part::QBackward,
+        ]);
+        let side = cost(&[Part::TargetPass]);
+        if coord > 0.0 && q + side <= 1.2 * coord {
+            SidePlace::Caller
+        } else {
+            SidePlace::OwnThread
+        }
+    }
+}
+
+/// The update's no-gradient passes ([`Learner::side_passes`]): on their own thread, or a job
+/// the caller's thread runs when it first needs their results.
 pub(super) struct SidePasses {
     /// The Coordinator's state after step C − 1 for chunks `k..B` (`None`: not needed).
-    pub(super) rest: std::sync::mpsc::Receiver<Option<Tensor<3>>>,
+    rest: std::sync::mpsc::Receiver<Option<Tensor<3>>>,
+    thread: Option<std::thread::JoinHandle<Tensor<3>>>,
+    job: Option<SideJob>,
+    /// The target pass's result once the caller ran the job.
+    done: Option<Tensor<3>>,
+}
+
+/// The side passes as a job for the caller's thread.
+type SideJob = Box<dyn FnOnce() -> Tensor<3> + Send>;
+
+impl SidePasses {
+    /// Run the passes now if they wait for the caller's thread (no-op otherwise).
+    pub(super) fn run_here(&mut self) {
+        if let Some(job) = self.job.take() {
+            self.done = Some(job());
+        }
+    }
+
+    /// The Coordinator's end state of chunks `k..B` (`None`: not needed).
+    pub(super) fn rest(&mut self) -> Result<Option<Tensor<3>>, Error> {
+        self.run_here();
+        self.rest.recv().map_err(|_| side_failed())
+    }
+
     /// The target network's Q values at steps `1..=C`.
-    pub(super) target: std::thread::JoinHandle<Tensor<3>>,
+    pub(super) fn target(mut self) -> Result<Tensor<3>, Error> {
+        self.run_here();
+        match (self.done, self.thread) {
+            (Some(q), _) => Ok(q),
+            (None, Some(handle)) => handle.join().map_err(|_| side_failed()),
+            (None, None) => Err(side_failed()),
+        }
+    }
 }
 
 /// The Q branch's plain outputs that L_C's gains re-run the combination from.

@@ -19,9 +19,11 @@
 //!
 //! Three threads share an update: the Q branch (1, 3, L_C's gains, the TD part of 4) on the
 //! caller's, the Coordinator's branch (2, L_C and its backward; a separate graph, it shares no
-//! parameter with the Q branch) on a scoped thread, and the no-gradient passes of 3 on a third;
-//! each runs burn's kernels inline ([`crate::fast::serial`]). The order of every computation is
-//! fixed, so an update is deterministic.
+//! parameter with the Q branch) on a scoped thread, and the no-gradient passes of 3 on a third,
+//! or on the caller's after step 1 where the Coordinator's branch is the longest anyway
+//! (`SidePlace`, chosen from the counted multiply-adds); each runs burn's kernels inline
+//! ([`crate::fast::serial`]). The order of every computation is fixed, so an update is
+//! deterministic, and the same wherever the side passes ran.
 //!
 //! [`Learner::state_bytes`] / [`Learner::load_state`] hold everything for an exact resume.
 //! [`Learner::profile`] runs an update's parts one after another and times them, beside their

@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use super::batch::Inputs;
-use super::learner::{Grads, Learner, side_failed};
+use super::learner::{Grads, Learner};
 use crate::Error;
 use crate::config::TrainConfig;
 use crate::fast::serial;
@@ -224,9 +224,9 @@ impl Learner {
         let online_plain = self.online.valid();
         let present_now = inp.present.clone().narrow(1, 0, rows);
         let (rest, target_q_all) = timed(times, Part::TargetPass, || {
-            let side = self.spawn_side_passes(inp, &online_plain, &present_now, k);
-            let rest = side.rest.recv().map_err(|_| side_failed());
-            let target = side.target.join().map_err(|_| side_failed());
+            let mut side = self.side_passes(inp, &online_plain, &present_now, k);
+            let rest = side.rest();
+            let target = side.target();
             (rest, target)
         });
         let (rest, target_q_all) = (rest?, target_q_all?);

@@ -27,7 +27,7 @@ impl Learner {
         // ---- 0. The no-gradient passes, on a second thread. They depend only on the batch
         // and the weights before this step, and on these small shapes most of the online pass
         // is single-threaded op overhead, so they run beside it.
-        let side = self.spawn_side_passes(inp, &online_plain, &present_now, k);
+        let mut side = self.side_passes(inp, &online_plain, &present_now, k);
         let (present_now, online_plain) = (&present_now, &online_plain);
         serial(move || {
             std::thread::scope(|scope| -> Result<Grads, Error> {
@@ -51,12 +51,14 @@ impl Learner {
                             self.lc_gains(inp, present_now, online_plain, k, online)
                         }));
                 let q_tot = self.online_q_tot(inp, &un); // [R]
+                // ---- 3a. The side passes, here if they are this thread's (`SidePlace`).
+                side.run_here();
                 // The Coordinator's end state after step C−1 (no gradient): chunks 0..k from
                 // its branch, the rest (double Q only) from the side thread.
                 let hc_end = match &coord_branch {
                     Some(_) => {
                         let mut hc_end = from_coord.recv().map_err(|_| side_failed())?; // [n, k, 2hc]
-                        if let Some(rest) = side.rest.recv().map_err(|_| side_failed())? {
+                        if let Some(rest) = side.rest()? {
                             hc_end = Tensor::cat(vec![hc_end, rest], 1); // [n, B, 2hc]
                         }
                         Some(hc_end)
@@ -64,7 +66,7 @@ impl Learner {
                     None => None,
                 };
                 // ---- 3. TD targets, from the target network's unroll on the side thread.
-                let target_q_all = side.target.join().map_err(|_| side_failed())?;
+                let target_q_all = side.target()?;
                 let (y, n_step_len) =
                     self.td_targets(inp, &un, online_plain, hc_end, target_q_all)?;
                 // ---- 4. TD loss, the Q branch's statistics and backward; the Coordinator's.

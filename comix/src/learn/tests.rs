@@ -596,15 +596,18 @@ fn first_chunks(batch: &Batch, k: usize) -> Batch {
     }
 }
 
+/// Collects every float parameter value a module holds, in module order.
+struct Values(Vec<f32>);
+
+impl burn::module::ModuleVisitor for Values {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0
+            .extend(param.val().into_data().try_into_vec::<f32>().unwrap());
+    }
+}
+
 /// Every Coordinator parameter value, in module order.
 fn coord_values(learner: &Learner) -> Vec<f32> {
-    struct Values(Vec<f32>);
-    impl burn::module::ModuleVisitor for Values {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.0
-                .extend(param.val().into_data().try_into_vec::<f32>().unwrap());
-        }
-    }
     let mut v = Values(Vec::new());
     learner
         .online()
@@ -1178,4 +1181,76 @@ fn counterfactual_masks_flip_only_present_pairs_at_their_rate_and_replay_alike()
     );
     assert!(s0.applied && s1.applied);
     assert_ne!(s0.td_loss, s1.td_loss, "the flipped masks reach the Q pass");
+}
+
+#[test]
+fn the_side_passes_give_the_same_update_on_their_own_thread_or_the_callers() {
+    use super::learner::SidePlace;
+    for coord_batch in [0, 2] {
+        let mut cfg = config(true, Combine::Additive);
+        cfg.train.coord.batch = coord_batch; // 2 of 4 chunks: the end state of the rest too
+        let inf = info(3);
+        let batch = acted_batch(&cfg, &inf, 4, 3, 5);
+        let mut apart = Learner::new(&cfg, &inf);
+        let mut here = Learner::new(&cfg, &inf);
+        apart.side_place = SidePlace::OwnThread;
+        here.side_place = SidePlace::Caller;
+        assert!(apart.side_passes_apart() && !here.side_passes_apart());
+        for _ in 0..2 {
+            let (a, h) = (apart.update(&batch).unwrap(), here.update(&batch).unwrap());
+            assert!(a.applied && h.applied);
+            assert_eq!(a.td_loss.to_bits(), h.td_loss.to_bits(), "{a:?} vs {h:?}");
+            assert_eq!(a.coord_loss.to_bits(), h.coord_loss.to_bits());
+        }
+        // Every weight, bit for bit: the agent network (Coordinator included), the target
+        // network and the mixer.
+        let values = |l: &Learner| -> Vec<u32> {
+            let mut v = Values(Vec::new());
+            l.online().valid().visit(&mut v);
+            l.target_q.visit(&mut v);
+            l.mixer.valid().visit(&mut v);
+            v.0.iter().map(|x| x.to_bits()).collect()
+        };
+        let (a, h) = (values(&apart), values(&here));
+        assert!(!a.is_empty());
+        assert!(
+            a == h,
+            "coord.batch = {coord_batch}: the weights after two updates differ"
+        );
+    }
+}
+
+#[test]
+fn the_side_passes_join_the_q_branch_only_where_the_coordinator_is_the_longest() {
+    use super::learner::SidePlace;
+    let costs = |coord: f64, q: f64, side: f64| {
+        vec![
+            (Part::TargetPass, side),
+            (Part::CoordReplay, coord / 3.0),
+            (Part::QForward, q / 2.0),
+            (Part::Gains, 0.0),
+            (Part::TdTargets, 0.0),
+            (Part::QBackward, q / 2.0),
+            (Part::CoordBackward, 2.0 * coord / 3.0),
+            (Part::Steps, 0.0),
+        ]
+    };
+    // PP-4 thesis shape (bench's counts, G mul-add): Coordinator 6.15, Q 3.51, target 3.19.
+    assert_eq!(
+        SidePlace::for_costs(&costs(6.15, 3.51, 3.19)),
+        SidePlace::Caller
+    );
+    // Switch's preset: Coordinator 0.78 on 4 chunks, Q 1.38, target 2.21.
+    assert_eq!(
+        SidePlace::for_costs(&costs(0.78, 1.38, 2.21)),
+        SidePlace::OwnThread
+    );
+    // No Coordinator (no comm): nothing to balance against.
+    assert_eq!(
+        SidePlace::for_costs(&costs(0.0, 1.0, 1.0)),
+        SidePlace::OwnThread
+    );
+    // Learner::new applies the rule to its own sizes.
+    let cfg = config(false, Combine::Additive);
+    assert!(Learner::new(&cfg, &info(3)).side_passes_apart());
 }

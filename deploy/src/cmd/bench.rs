@@ -189,10 +189,15 @@ fn bench_train(
         act_s * 1e6 / e as f64
     );
     println!(
-        "  update        {:>9.2} ms (B × C = {} × {})",
+        "  update        {:>9.2} ms (B × C = {} × {}; target pass {})",
         upd_s * 1e3,
         t.batch_size,
-        t.chunk_len
+        t.chunk_len,
+        if learner.side_passes_apart() {
+            "on a thread of its own"
+        } else {
+            "on the Q branch's thread"
+        }
     );
     print_parts(
         &update_costs(&learner.dims(), &config.train),
