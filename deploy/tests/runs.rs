@@ -747,3 +747,102 @@ fn the_local_cluster_keeps_strangers_out_and_an_actors_credentials_cannot_stop_o
         "the actor applied the learner's weights only: v{version}, {applied} applied"
     );
 }
+
+/// The env steps and updates of `runs/<name>/summary.json`.
+fn summary_counts(run: &Path) -> (u64, u64) {
+    let text = std::fs::read_to_string(run.join("summary.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    (
+        v["env_steps"].as_u64().unwrap(),
+        v["updates"].as_u64().unwrap(),
+    )
+}
+
+/// A baseline run (`agent.algo`, with its own section appended) trained for 400 env steps,
+/// then resumed with twice the budget: it says so and counts on from its checkpoint; a cut
+/// checkpoint is then refused with the file named, and the run is left as it was.
+fn a_baseline_run_resumes(algo: &str, section: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let name = format!("tiny-{algo}");
+    let cfg = TINY
+        .replace("name = \"tiny\"", &format!("name = \"{name}\""))
+        .replace("[agent]\n", &format!("[agent]\nalgo = \"{algo}\"\n"))
+        + section;
+    std::fs::write(d.join("tiny.toml"), cfg).unwrap();
+    let limit = Duration::from_secs(120);
+    let args = |extra: &[&str]| -> Vec<String> {
+        ["train", "--local", "--quiet"]
+            .iter()
+            .chain(extra)
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let run_arg = format!("runs/{name}");
+    let bounded = |a: Vec<String>| {
+        let a: Vec<&str> = a.iter().map(String::as_str).collect();
+        comix_bounded(d, &a, limit)
+    };
+    let first = bounded(args(&[
+        "--config",
+        "tiny.toml",
+        "--set",
+        "train.env_steps=400",
+    ]));
+    let err = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "{algo}: {err}");
+    let run = d.join(&run_arg);
+    assert!(run.join("checkpoint.bin").exists(), "{algo}");
+    let (steps_first, updates_first) = summary_counts(&run);
+    assert!(steps_first >= 400 && updates_first > 0, "{algo}");
+    let records_first = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+
+    let second = bounded(args(&[
+        "--resume",
+        &run_arg,
+        "--set",
+        "train.env_steps=800",
+    ]));
+    let (out, err) = (
+        String::from_utf8_lossy(&second.stdout),
+        String::from_utf8_lossy(&second.stderr),
+    );
+    assert!(second.status.success(), "{algo}: {out}\n{err}");
+    assert!(err.contains("resumed from checkpoint"), "{algo}: {err}");
+    let (steps, updates) = summary_counts(&run);
+    assert!(
+        steps >= 800 && steps > steps_first,
+        "{algo}: {steps} after {steps_first}"
+    );
+    assert!(
+        updates > updates_first,
+        "{algo}: {updates} after {updates_first}"
+    );
+    let records = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert!(records.lines().count() > records_first, "{algo}");
+
+    let ck = run.join("checkpoint.bin");
+    let bytes = std::fs::read(&ck).unwrap();
+    std::fs::write(&ck, &bytes[..bytes.len() / 2]).unwrap();
+    let third = bounded(args(&["--resume", &run_arg]));
+    let err = String::from_utf8_lossy(&third.stderr);
+    assert!(!third.status.success(), "{algo}");
+    assert!(err.contains("checkpoint.bin"), "{algo}: {err}");
+    assert_eq!(summary_counts(&run), (steps, updates), "{algo}");
+}
+
+#[test]
+fn an_ic3net_run_resumes_from_its_checkpoint_with_a_larger_budget() {
+    a_baseline_run_resumes("ic3net", "[ic3net]\nhidden = 8\n");
+}
+
+#[test]
+fn an_atoc_run_resumes_from_its_checkpoint_with_a_larger_budget() {
+    a_baseline_run_resumes(
+        "atoc",
+        "[atoc]\nthought = 8\nwarmup_steps = 100\nbatch_size = 4\nchunk_len = 4\nratio = 0.1\n",
+    );
+}

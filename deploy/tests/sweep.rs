@@ -273,7 +273,7 @@ fn a_sweep_trains_each_run_as_a_local_cluster_with_actors() {
 }
 
 #[test]
-fn a_finished_ic3net_run_is_skipped_though_it_keeps_no_checkpoint() {
+fn a_finished_ic3net_run_is_skipped() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     write_configs(d, 800);

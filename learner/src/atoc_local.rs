@@ -3,8 +3,12 @@
 //! (`[agent]`'s schedule), their chunks in a replay, updates at `atoc.ratio` per env step
 //! after the warm-up ([`comix::baseline::atoc_train`]). Episodes, losses and evaluations go to
 //! the same `metrics.jsonl`, `best/`, `policy.bin` and `summary.json` as a CoMix run, so
-//! `comix plot`, `comix eval` and `comix summarize` read it alike. There is no checkpoint to
-//! resume from yet: an interrupted run starts over.
+//! `comix plot`, `comix eval` and `comix summarize` read it alike. A checkpoint
+//! (`checkpoint.bin`: counters, the sampling RNG, online and target weights, both Adams) is
+//! written after every evaluation, every `train.checkpoint_every` updates and at the end;
+//! `--resume` continues from it. As for CoMix (learner/src/checkpoint.rs), the replay and the
+//! labelled thoughts are not saved: they refill, updates start again after `atoc.warmup_steps`
+//! more env steps, episodes in flight restart, and the envs are seeded anew from the resume count.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -17,9 +21,10 @@ use comix::explore::{ActionSelection, epsilon};
 use comix::play::{Outputs, PlaySummary};
 use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
+use tracing::{info, warn};
 
 use crate::Error;
-use crate::checkpoint::{POLICY_FILE, TrainerState, write_atomic};
+use crate::checkpoint::{Checkpoint, TrainerState, write_atomic};
 use crate::core::{TrainSummary, eval_seed, prepare_run_dir};
 use crate::eval::evaluate_atoc_to;
 use crate::local::LocalOptions;
@@ -27,13 +32,7 @@ use crate::record::{EpisodeRecord, Recorder};
 
 /// Train ATOC until `cfg.train.env_steps` are played or `stop` is raised.
 pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<TrainSummary, Error> {
-    if opts.resume {
-        return Err(Error::RunDir {
-            path: opts.run_dir.clone(),
-            reason: "an ATOC run keeps no checkpoint yet and cannot be resumed; start it over with --overwrite".into(),
-        });
-    }
-    prepare_run_dir(cfg, &opts.run_dir, false)?;
+    prepare_run_dir(cfg, &opts.run_dir, opts.resume)?;
     let mut trainer = Trainer::new(cfg, opts)?;
     while trainer.st.env_steps < cfg.train.env_steps && !stop.load(Ordering::Relaxed) {
         trainer.step()?;
@@ -54,11 +53,16 @@ struct Trainer<'a> {
     replay: AtocReplay,
     pairs: AttentionPairs,
     window: Window,
+    /// Env steps stored since this process started (the warm-up counts these: the replay
+    /// starts empty on a resume too).
+    stored: u64,
+    /// Checkpoints that could not be written (each logged; training went on).
+    checkpoint_failures: u64,
 }
 
 impl<'a> Trainer<'a> {
     fn new(cfg: &'a Config, opts: &'a LocalOptions) -> Result<Self, Error> {
-        let st = TrainerState {
+        let mut st = TrainerState {
             env_steps: 0,
             updates: 0,
             episodes: 0,
@@ -68,12 +72,26 @@ impl<'a> Trainer<'a> {
             resumes: 0,
             wall_s: 0.0,
         };
-        let rec = Recorder::new(cfg, &opts.run_dir, &st, false, opts.progress)?;
         let s = cfg.atoc;
         let dims = AtocDims::of(&cfg.env.info(), s.thought);
         let rule = GroupRule::new(&s, &cfg.env);
-        let learner = AtocLearner::new(dims, s, rule.max_len(dims.n_agents), cfg.seed);
-        let acting = AtocActing::new(&cfg.env, &s, cfg.train.n_envs, cfg.seed, learner.policy());
+        let mut learner = AtocLearner::new(dims, s, rule.max_len(dims.n_agents), cfg.seed);
+        if opts.resume {
+            let ck = Checkpoint::load(&opts.run_dir)?;
+            learner.load_state(&ck.learner)?;
+            st = ck.trainer;
+            st.resumes += 1;
+            st.learning_since = None;
+            st.update_credit = 0.0;
+            info!(
+                env_steps = st.env_steps,
+                updates = st.updates,
+                "resumed from checkpoint"
+            );
+        }
+        let rec = Recorder::new(cfg, &opts.run_dir, &st, opts.resume, opts.progress)?;
+        let env_seed = cfg.seed.wrapping_add(st.resumes.wrapping_mul(0x9e37_79b9));
+        let acting = AtocActing::new(&cfg.env, &s, cfg.train.n_envs, env_seed, learner.policy());
         Ok(Self {
             cfg,
             opts,
@@ -85,6 +103,8 @@ impl<'a> Trainer<'a> {
             replay: AtocReplay::new(s.capacity),
             pairs: AttentionPairs::new(s.attention_capacity),
             window: Window::default(),
+            stored: 0,
+            checkpoint_failures: 0,
         })
     }
 
@@ -107,8 +127,9 @@ impl<'a> Trainer<'a> {
         // 3. Count the steps; after the warm-up they earn updates at the ratio.
         let e_count = self.acting.n_envs() as u64;
         self.st.env_steps += e_count;
+        self.stored += e_count;
         let s = &self.cfg.atoc;
-        if self.st.env_steps >= s.warmup_steps {
+        if self.stored >= s.warmup_steps {
             self.st.learning_since.get_or_insert(self.st.env_steps);
             self.st.update_credit += e_count as f64 * f64::from(s.ratio);
         }
@@ -123,6 +144,7 @@ impl<'a> Trainer<'a> {
             self.st.env_steps,
             self.cfg.train.env_steps,
         ));
+        let mut evaluated = false;
         for ep in episodes {
             self.st.episodes += 1;
             let s = ep.summary;
@@ -144,10 +166,36 @@ impl<'a> Trainer<'a> {
                 .episode(&record, &[("charts/epsilon", eps)], &self.st)?
             {
                 self.evaluate_now()?;
+                evaluated = true;
             }
+        }
+        // 5. A checkpoint after an evaluation (and on the update schedule, in `update`).
+        if evaluated {
+            self.checkpoint_or_warn();
         }
         self.rec.maybe_progress(&self.st, "");
         Ok(())
+    }
+
+    /// Save a checkpoint now (atomic): counters, RNG, the learner's state, the policy.
+    fn checkpoint(&self) -> Result<(), Error> {
+        let mut trainer = self.st.clone();
+        trainer.wall_s = self.rec.wall();
+        Checkpoint {
+            trainer,
+            learner: self.learner.state_bytes()?,
+            policy: self.learner.policy().to_bytes(self.dims)?,
+        }
+        .save(&self.opts.run_dir)
+    }
+
+    /// [`Self::checkpoint`]; a failure is logged and counted, and training goes on (the
+    /// previous checkpoint is intact: it is written atomically).
+    fn checkpoint_or_warn(&mut self) {
+        if let Err(e) = self.checkpoint() {
+            self.checkpoint_failures += 1;
+            warn!(error = %e, failures = self.checkpoint_failures, "could not write the checkpoint; the previous one is kept and training goes on");
+        }
     }
 
     /// One update on a sampled batch and labelled thoughts; the `train` record on its
@@ -162,6 +210,13 @@ impl<'a> Trainer<'a> {
         let stats = self.learner.update(&chunks, attention);
         self.st.updates += 1;
         self.window.add(&stats);
+        if self
+            .st
+            .updates
+            .is_multiple_of(self.cfg.train.checkpoint_every)
+        {
+            self.checkpoint_or_warn();
+        }
         if self
             .st
             .updates
@@ -211,15 +266,14 @@ impl<'a> Trainer<'a> {
         Ok(ev)
     }
 
-    /// The policy file, the final evaluation (unless interrupted) and `summary.json`.
+    /// The last checkpoint (and policy file), the final evaluation (unless interrupted) and `summary.json`.
     fn finish(mut self, interrupted: bool) -> Result<TrainSummary, Error> {
         if self.rec.progress {
             self.rec.print_progress(&self.st, "");
             self.rec.finish_progress(&self.st);
         }
+        self.checkpoint()?;
         let run_dir = &self.opts.run_dir;
-        let bytes = self.learner.policy().to_bytes(self.dims)?;
-        write_atomic(&run_dir.join(POLICY_FILE), &bytes)?;
         let final_eval = if interrupted {
             None
         } else {

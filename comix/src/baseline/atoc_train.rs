@@ -24,12 +24,18 @@ use super::atoc_channel::{attention_labels, group_slots};
 use super::atoc_groups::Group;
 use super::atoc_replay::{AtocChunk, AtocChunkBuilder, AtocStep};
 use super::ic3net_train::make_envs;
+use crate::Error;
 use crate::env::{AnyEnv, EnvConfig, EpisodeSummary, MultiAgentEnv};
 use crate::explore::{ActionSelection, select_actions};
 use crate::learn::optim::{
-    HostOptimizer, adam, blend, clip_scale, global_norm, host_grads, host_values, with_values,
+    HostOptimizer, adam, blend, clip_scale, global_norm, host_grads, host_values, param_sizes,
+    with_values,
 };
-use crate::model::default_device;
+use crate::model::{decode_sections, default_device, encode_sections, section};
+
+/// Magic and version of [`AtocLearner::state_bytes`].
+const STATE_MAGIC: &[u8; 4] = b"ATCS";
+const STATE_VERSION: u32 = 1;
 
 /// ATOC's training values (`[atoc]`). The paper gives none of them but the thought layer's
 /// 128 units (notebook §4); each is a choice, kept the same across envs where it can be
@@ -474,6 +480,53 @@ impl AtocLearner {
     /// The acting copy (acting, evaluation, the policy file).
     pub fn policy(&self) -> &AtocNet {
         &self.acting
+    }
+
+    /// The sizes this learner trains.
+    pub fn policy_dims(&self) -> AtocDims {
+        self.dims
+    }
+
+    /// Everything a resume needs: the online and target weights and both optimisers' states.
+    pub fn state_bytes(&self) -> Result<Vec<u8>, Error> {
+        let online = self.acting.to_bytes(self.dims)?;
+        let target = self.target.to_bytes(self.dims)?;
+        let (opt, attention) = (self.opt.to_bytes(), self.attention_opt.to_bytes());
+        Ok(encode_sections(
+            STATE_MAGIC,
+            STATE_VERSION,
+            &[
+                ("online", &online),
+                ("target", &target),
+                ("opt", &opt),
+                ("attention_opt", &attention),
+            ],
+        ))
+    }
+
+    /// Restore [`Self::state_bytes`]; nothing changes unless every part decodes and fits this
+    /// learner's sizes and optimisers.
+    pub fn load_state(&mut self, bytes: &[u8]) -> Result<(), Error> {
+        let err = |message: String| Error::Checkpoint { message };
+        let sections = decode_sections(bytes, STATE_MAGIC, STATE_VERSION).map_err(err)?;
+        let part = |name: &str| section(&sections, name).map_err(err);
+        let online = part("online")?;
+        let acting = AtocNet::from_bytes(self.dims, online, &self.device)?;
+        let net = AtocNet::from_bytes(self.dims, online, &self.device.clone().autodiff())?;
+        let target = AtocNet::from_bytes(self.dims, part("target")?, &self.device)?;
+        let sizes = param_sizes(&acting);
+        let restored = |fresh: &HostOptimizer, name: &str| {
+            fresh
+                .restored(part(name)?, &sizes)
+                .map_err(|e| err(format!("ATOC {name}: {e}")))
+        };
+        let opt = restored(&self.opt, "opt")?;
+        let attention_opt = restored(&self.attention_opt, "attention_opt")?;
+        self.params = host_values(&acting);
+        self.target_params = host_values(&target);
+        (self.net, self.acting, self.target) = (net, acting, target);
+        (self.opt, self.attention_opt) = (opt, attention_opt);
+        Ok(())
     }
 
     /// One update on `chunks` (B of them, each ≤ C steps) and, if given, labelled thoughts
@@ -987,5 +1040,44 @@ mod tests {
                 .attention(floats(&h, [1, 1, 8], &default_device())),
         );
         assert_eq!(p0, p1, "no labels: the attention unit did not move");
+    }
+
+    /// A learner restored from another's state continues exactly as the original (online and
+    /// target weights, both Adams), and a state that does not fit changes nothing.
+    #[test]
+    fn a_restored_learner_continues_as_the_original() {
+        let env = smoke();
+        let s = settings();
+        let dims = AtocDims::of(&env.info(), s.thought);
+        let mut original = AtocLearner::new(dims, s, 2, 3);
+        let mut acting = AtocActing::new(&env, &s, 2, 4, original.policy());
+        let mut chunks = Vec::new();
+        for _ in 0..20 {
+            chunks.extend(
+                acting
+                    .step(original.policy(), ActionSelection::EpsilonGreedy(1.0))
+                    .chunks,
+            );
+        }
+        let refs: Vec<&AtocChunk> = chunks.iter().take(4).collect();
+        let labels = (vec![0.3f32; 8], vec![1.0f32]);
+        let attention = Some((labels.0.as_slice(), labels.1.as_slice()));
+        original.update(&refs, attention);
+        let state = original.state_bytes().unwrap();
+        let mut restored = AtocLearner::new(dims, s, 2, 77);
+        restored.load_state(&state).unwrap();
+        let all = |l: &AtocLearner| (l.params.clone(), l.target_params.clone());
+        assert_eq!(all(&restored), all(&original));
+        original.update(&refs, attention);
+        restored.update(&refs, attention);
+        assert_eq!(all(&restored), all(&original));
+        assert_eq!(
+            host_values(restored.policy()),
+            host_values(original.policy())
+        );
+        // A cut state: refused, nothing changed.
+        let before = all(&restored);
+        assert!(restored.load_state(&state[..state.len() - 9]).is_err());
+        assert_eq!(all(&restored), before);
     }
 }

@@ -12,9 +12,13 @@ use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::ic3net::{Ic3Dims, Ic3Net, Ic3State, Reinforce, returns, sample, to_vec};
+use crate::Error;
 use crate::env::{AnyEnv, EnvConfig, EpisodeSummary, MultiAgentEnv, make_env, slot_seed};
-use crate::learn::optim::{HostOptimizer, host_grads, host_values, rms_prop, with_values};
+use crate::learn::optim::{
+    HostOptimizer, host_grads, host_values, param_sizes, rms_prop, with_values,
+};
 use crate::model::default_device;
+use crate::model::{decode_sections, encode_sections, section};
 
 /// IC3Net's training values (`[ic3net]`; the authors' flags in brackets).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -85,6 +89,10 @@ pub struct Ic3UpdateStats {
     pub team_return: f32,
 }
 
+/// Magic and version of [`Ic3Learner::state_bytes`].
+const STATE_MAGIC: &[u8; 4] = b"IC3S";
+const STATE_VERSION: u32 = 1;
+
 /// IC3Net, its optimiser and an inference copy of its weights for acting.
 pub struct Ic3Learner {
     dims: Ic3Dims,
@@ -116,6 +124,41 @@ impl Ic3Learner {
     /// The acting copy (evaluation, export).
     pub fn policy(&self) -> &Ic3Net {
         &self.acting
+    }
+
+    /// The sizes this learner trains.
+    pub fn policy_dims(&self) -> Ic3Dims {
+        self.dims
+    }
+
+    /// Everything a resume needs: the weights ([`Ic3Net::to_bytes`]) and RMSprop's state.
+    pub fn state_bytes(&self) -> Result<Vec<u8>, Error> {
+        let net = self.acting.to_bytes(self.dims)?;
+        let opt = self.opt.to_bytes();
+        Ok(encode_sections(
+            STATE_MAGIC,
+            STATE_VERSION,
+            &[("net", &net), ("opt", &opt)],
+        ))
+    }
+
+    /// Restore [`Self::state_bytes`]; nothing changes unless every part decodes and fits this
+    /// learner's sizes and optimiser.
+    pub fn load_state(&mut self, bytes: &[u8]) -> Result<(), Error> {
+        let err = |message: String| Error::Checkpoint { message };
+        let sections = decode_sections(bytes, STATE_MAGIC, STATE_VERSION).map_err(err)?;
+        let net_bytes = section(&sections, "net").map_err(err)?;
+        let acting = Ic3Net::from_bytes(self.dims, net_bytes, &self.device)?;
+        let net = Ic3Net::from_bytes(self.dims, net_bytes, &self.device.clone().autodiff())?;
+        let opt = self
+            .opt
+            .restored(
+                section(&sections, "opt").map_err(err)?,
+                &param_sizes(&acting),
+            )
+            .map_err(|e| err(format!("IC3Net optimiser: {e}")))?;
+        (self.acting, self.net, self.opt) = (acting, net, opt);
+        Ok(())
     }
 
     /// One whole episode in each env, from its current reset state; moves and gates sampled
@@ -483,5 +526,39 @@ mod tests {
         }
         let after = learner.log_likelihood(&r);
         assert!(after > before, "{before} → {after}");
+    }
+
+    /// A learner restored from another's state continues exactly as the original: the same
+    /// weights and, after one more update on the same rollout, the same weights again (RMSprop's
+    /// state came along). A state that does not fit is refused and changes nothing.
+    #[test]
+    fn a_restored_learner_continues_as_the_original() {
+        let cfg = tiny_switch();
+        let d = dims(&cfg, 16);
+        let mut original = Ic3Learner::new(d, Ic3Settings::default(), 3);
+        let r = original.play(&mut make_envs(&cfg, 2, 5), false, &mut sampler(2));
+        original.update(&r);
+        let state = original.state_bytes().unwrap();
+        let mut restored = Ic3Learner::new(d, Ic3Settings::default(), 99);
+        assert_ne!(
+            restored.policy().to_bytes(d).unwrap(),
+            original.policy().to_bytes(d).unwrap()
+        );
+        restored.load_state(&state).unwrap();
+        let weights = |l: &Ic3Learner| host_values(&l.net);
+        assert_eq!(weights(&restored), weights(&original));
+        original.update(&r);
+        restored.update(&r);
+        assert_eq!(weights(&restored), weights(&original));
+        assert_eq!(
+            host_values(restored.policy()),
+            host_values(original.policy())
+        );
+        // Other sizes, or a cut file: refused, the learner as it was.
+        let mut other = Ic3Learner::new(dims(&cfg, 8), Ic3Settings::default(), 3);
+        let before = host_values(&other.net);
+        assert!(other.load_state(&state).is_err());
+        assert!(other.load_state(&state[..state.len() / 2]).is_err());
+        assert_eq!(host_values(&other.net), before);
     }
 }

@@ -167,7 +167,6 @@ impl State {
             .ok()
             .and_then(|t| serde_json::from_str::<TrainSummary>(&t).ok());
         match summary {
-            // (A baseline run, IC3Net or ATOC, leaves a policy but no checkpoint.)
             Some(s) if !s.interrupted && run.dir.join(POLICY_FILE).exists() => State::Done,
             _ if run.dir.join(CHECKPOINT_FILE).exists() => State::Resume,
             _ => State::Start,
