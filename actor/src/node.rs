@@ -157,11 +157,13 @@ impl Links {
         })
     }
 
-    /// Announce this actor's epoch (replacing an earlier token).
+    /// Announce this actor's epoch, replacing an earlier token only once the new one is
+    /// declared: this actor number is never without a token, so a second process claiming it
+    /// during a rejoin still sees it (`claim`).
     fn announce(&mut self, epoch: u64) -> Result<(), Error> {
-        self.token = None;
         let key = keys::alive(&self.run, Role::Actor, format!("{}-{epoch}", self.id))?;
-        self.token = Some(self.session.announce(key)?);
+        let token = self.session.announce(key)?;
+        self.token = Some(token); // the previous token goes here, after the new one exists
         Ok(())
     }
 

@@ -55,6 +55,24 @@ fn comix_bounded(dir: &Path, args: &[&str], limit: Duration) -> Output {
     child.wait_with_output().expect("output")
 }
 
+/// The output of a spawned `child` once it exits; killed, and the test failed, if it runs
+/// past `limit` (`what` names it).
+fn output_within(mut child: std::process::Child, limit: Duration, what: &str) -> Output {
+    let start = Instant::now();
+    while child.try_wait().expect("wait").is_none() {
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let out = child.wait_with_output().expect("output");
+            panic!(
+                "{what} still ran after {limit:?}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    child.wait_with_output().expect("output")
+}
+
 /// A loopback endpoint with a port nobody holds now.
 fn free_endpoint() -> String {
     let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
@@ -575,7 +593,7 @@ fn a_stranger_can_neither_take_the_actor_over_with_replayed_weights_nor_feed_the
         );
         std::thread::sleep(Duration::from_millis(100));
     }
-    let twin = twin.wait_with_output().unwrap();
+    let twin = output_within(twin, Duration::from_secs(60), "the second actor 0");
     let said = String::from_utf8_lossy(&twin.stderr);
     assert!(
         !twin.status.success() && said.contains("actor 0 is already in the run"),
