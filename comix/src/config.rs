@@ -338,6 +338,13 @@ pub struct TdConfig {
     /// α (Q'_tot(s_t, a*) − Q'_tot(s_t, a_t)), which widens every non-greedy action's gap by
     /// 1/(1 − α) and keeps the greedy policy. 0 = off (the thesis).
     pub advantage_alpha: f32,
+    /// Weight w of the steps whose Q_tot already exceeds its target y (Q_tot − y > 0); the
+    /// others carry 1. Below 1 it is Weighted QMIX's optimistic weighting (Rashid et al. 2020)
+    /// with the target standing in for its unrestricted Q*, and with `loss = "l1"` it regresses
+    /// Q_tot to the 1/(1 + w) quantile of its targets: a joint action that pays rarely (a
+    /// Predator-Prey capture under the others' exploration) is no longer valued at its median
+    /// (docs/design.md "Optimistic weighting"). 1 = off (the thesis).
+    pub optimistic_weight: f32,
     /// TD loss on `Q_tot − y`: `l1` (default, thesis eq. 3.7), `mse` (the release) or `huber`.
     pub loss: TdLoss,
     /// δ of the Huber loss, in units of team value (default 1; only with `loss = "huber"`).
@@ -355,6 +362,7 @@ impl Default for TdConfig {
             double_q: true,
             bootstrap_truncation: true,
             advantage_alpha: 0.0,
+            optimistic_weight: 1.0,
             loss: TdLoss::L1,
             huber_delta: 1.0,
             lambda_q: 1.0,
@@ -1201,6 +1209,11 @@ impl TdConfig {
             ("train.td.huber_delta", self.huber_delta, "> 0"),
             ("train.td.lambda_q", self.lambda_q, "> 0"),
             ("train.td.advantage_alpha", self.advantage_alpha, "[0, 1)"),
+            (
+                "train.td.optimistic_weight",
+                self.optimistic_weight,
+                "(0, 1]"
+            ),
         );
     }
 }

@@ -481,9 +481,18 @@ impl Learner {
     }
 
     /// Step 4a: the TD loss (thesis eq. 3.7), λ_q · the mean of ℓ(Q_tot − y) over the
-    /// loss-carrying steps.
+    /// loss-carrying steps; a step with Q_tot > y weighs `td.optimistic_weight` (docs/design.md
+    /// "Optimistic weighting").
     pub(super) fn td_loss(&self, inp: &Inputs, q_tot: Tensor<1>, y: Tensor<1>) -> Tensor<1> {
         let td = q_tot - y;
+        let w = self.train.td.optimistic_weight;
+        let mask = if w < 1.0 {
+            // 1 − (1 − w)·[Q_tot > y], a constant of the step (no gradient through the test).
+            let over = td.clone().greater_elem(0.0).float();
+            inp.step_mask.clone() * (over.mul_scalar(w - 1.0) + 1.0)
+        } else {
+            inp.step_mask.clone()
+        };
         let err = match self.train.td.loss {
             TdLoss::L1 => td.abs(),
             TdLoss::Mse => td.square(),
@@ -494,7 +503,7 @@ impl Learner {
                 quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
             }
         };
-        (err * inp.step_mask.clone())
+        (err * mask)
             .sum()
             .mul_scalar(self.train.td.lambda_q / inp.mask_sum)
     }

@@ -145,6 +145,30 @@ fn flagged_batch(cfg: &Config) -> Batch {
     b
 }
 
+/// `td.optimistic_weight`: steps whose Q_tot exceeds y weigh w, the others 1 (docs/design.md
+/// "Optimistic weighting"); the targets are those of the test below.
+#[test]
+fn the_optimistic_weight_scales_only_the_overestimated_steps() {
+    // Q_tot ≡ 3 against y = 3, 2, 5, 2.5, 2: Q_tot − y = 0, 1, −2, 0.5, 1.
+    for (w, want_td) in [(1.0, 4.5 / 5.0), (0.5, 3.25 / 5.0), (0.1, 2.25 / 5.0)] {
+        let mut cfg = config(true, Combine::Additive);
+        cfg.train.td.gamma = 0.5;
+        cfg.train.td.optimistic_weight = w;
+        let batch = flagged_batch(&cfg);
+        let mut learner = Learner::new(&cfg, &info(3));
+        let (online, target) = learner.mixers_mut();
+        *target = constant_mixer(target, 4.0);
+        *online = constant_mixer(online, 3.0);
+        let stats = learner.update(&batch).unwrap();
+        assert!((stats.target_mean - 14.5 / 5.0).abs() < 1e-5);
+        assert!(
+            (stats.td_loss - want_td).abs() < 1e-5,
+            "w = {w}: td loss {} vs {want_td}",
+            stats.td_loss
+        );
+    }
+}
+
 #[test]
 fn td_targets_terminal_truncation_padding_and_burn_in() {
     for (loss, want_td) in [(TdLoss::L1, 1.9), (TdLoss::Mse, 4.85), (TdLoss::Huber, 1.4)] {
