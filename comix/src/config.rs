@@ -148,6 +148,12 @@ pub struct AgentConfig {
     pub comm: bool,
     /// Per-agent weights (`none`, the thesis) or shared across agents (`coord`, `all`).
     pub share: Share,
+    /// With `share = all`: every agent keeps its own Q_self head (and the additive Q_coord
+    /// head), h·A + A weights each. Predators that start stacked see the same observation, and
+    /// with every weight shared they move as one block until the id in the FE input tells them
+    /// apart; own heads give them different greedy actions from the first step, as the thesis's
+    /// per-agent networks do (docs/design.md "Sharing"). `false` (default) shares the heads too.
+    pub own_heads: bool,
     /// How the Coordinator decides while training: `gumbel` (default, hard Gumbel-softmax,
     /// thesis §3.2.2) or `argmax` (the release); evaluation always takes the argmax.
     pub coord_sampling: CoordSampling,
@@ -188,6 +194,7 @@ impl Default for AgentConfig {
             combine: Combine::Additive,
             comm: true,
             share: Share::None,
+            own_heads: false,
             coord_sampling: CoordSampling::Gumbel,
             gumbel_tau: 1.0,
             exploration: Exploration::EpsilonGreedy,
@@ -1151,6 +1158,13 @@ macro_rules! reals {
 impl AgentConfig {
     fn validate(&self, r: &mut Rules) {
         r.count("agent.hidden", self.hidden, 1, 4096);
+        r.check(
+            !self.own_heads || self.share == Share::All,
+            format!(
+                "agent.own_heads: only with agent.share = \"all\" (the heads are per agent otherwise), got share = {:?}",
+                self.share
+            ),
+        );
         r.count("agent.coord_hidden", self.coord_hidden, 1, 4096);
         r.count("agent.mixer_hidden", self.mixer_hidden, 1, 1024);
         r.check(
@@ -1454,6 +1468,38 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("atoc.thougth"), "{err}");
+    }
+
+    #[test]
+    fn own_heads_and_the_optimistic_weight_are_checked_naming_their_keys() {
+        let ok = Config::from_toml_str(
+            "[agent]\nshare = \"all\"\nown_heads = true\n[train.td]\noptimistic_weight = 0.25\n",
+            Path::new("a.toml"),
+            &[],
+        )
+        .unwrap();
+        assert!(ok.agent.own_heads);
+        assert_eq!(ok.train.td.optimistic_weight, 0.25);
+        for (text, key) in [
+            ("[agent]\nown_heads = true\n", "agent.own_heads"),
+            (
+                "[agent]\nshare = \"coord\"\nown_heads = true\n",
+                "agent.own_heads",
+            ),
+            (
+                "[train.td]\noptimistic_weight = 0.0\n",
+                "train.td.optimistic_weight",
+            ),
+            (
+                "[train.td]\noptimistic_weight = 1.5\n",
+                "train.td.optimistic_weight",
+            ),
+        ] {
+            let err = Config::from_toml_str(text, Path::new("b.toml"), &[])
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{text}: {err}");
+        }
     }
 
     #[test]

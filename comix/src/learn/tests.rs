@@ -459,14 +459,16 @@ fn state_round_trip_gives_an_identical_next_update_and_corruption_is_an_error() 
 
 #[test]
 fn loss_decreases_on_a_fixed_batch() {
-    for (share, combine) in [
-        (Share::None, Combine::Additive),
-        (Share::Coord, Combine::Additive),
-        (Share::All, Combine::Additive),
-        (Share::All, Combine::Gated),
+    for (share, combine, own_heads) in [
+        (Share::None, Combine::Additive, false),
+        (Share::Coord, Combine::Additive, false),
+        (Share::All, Combine::Additive, false),
+        (Share::All, Combine::Additive, true),
+        (Share::All, Combine::Gated, false),
     ] {
         let mut cfg = config(true, combine);
         cfg.agent.share = share;
+        cfg.agent.own_heads = own_heads;
         cfg.train.td.loss = TdLoss::Mse;
         cfg.train.optim.lr = 1e-3;
         let inf = info(3);
@@ -488,11 +490,18 @@ fn loss_decreases_on_a_fixed_batch() {
 #[test]
 fn shared_weights_are_fewer_round_trip_and_refuse_another_sharing_s_bytes() {
     let inf = info(3);
-    let sizes: Vec<(Share, usize, Vec<u8>)> = [Share::None, Share::Coord, Share::All]
+    let modes = [
+        (Share::None, false),
+        (Share::Coord, false),
+        (Share::All, false),
+        (Share::All, true),
+    ];
+    let sizes: Vec<((Share, bool), usize, Vec<u8>)> = modes
         .into_iter()
-        .map(|share| {
+        .map(|(share, own_heads)| {
             let mut cfg = config(true, Combine::Additive);
             cfg.agent.share = share;
+            cfg.agent.own_heads = own_heads;
             let mut learner = Learner::new(&cfg, &inf);
             learner.update(&acted_batch(&cfg, &inf, 2, 2, 3)).unwrap();
             let bytes = learner.policy_bytes().unwrap();
@@ -502,7 +511,7 @@ fn shared_weights_are_fewer_round_trip_and_refuse_another_sharing_s_bytes() {
                 .iter()
                 .map(|(_, _, v)| v.len())
                 .sum();
-            (share, params, bytes)
+            ((share, own_heads), params, bytes)
         })
         .collect();
     assert!(
@@ -510,15 +519,24 @@ fn shared_weights_are_fewer_round_trip_and_refuse_another_sharing_s_bytes() {
         "parameters none > coord > all: {:?}",
         sizes.iter().map(|s| (s.0, s.1)).collect::<Vec<_>>()
     );
+    // Own heads add n − 1 copies of the Q_self head and of the additive Q_coord head.
+    let cfg = config(true, Combine::Additive);
+    let (h, a) = (cfg.agent.hidden, inf.n_actions);
+    assert_eq!(
+        sizes[3].1,
+        sizes[2].1 + 2 * (inf.n_agents - 1) * (h * a + a)
+    );
     // A policy of one sharing mode refuses another's weights (the sizes header differs).
-    for (share, _, _) in &sizes {
+    for ((share, own_heads), _, _) in &sizes {
         let agent = AgentConfig {
             share: *share,
+            own_heads: *own_heads,
             ..config(true, Combine::Additive).agent
         };
         for (other, _, bytes) in &sizes {
             let loaded = Policy::from_bytes(&agent, &inf, bytes);
-            assert_eq!(loaded.is_ok(), share == other, "{share:?} ← {other:?}");
+            let same = (*share, *own_heads) == *other;
+            assert_eq!(loaded.is_ok(), same, "{share:?} {own_heads} ← {other:?}");
         }
     }
 }

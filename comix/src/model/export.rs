@@ -87,6 +87,7 @@ pub fn to_safetensors(
         crate::config::Share::All => "all",
     };
     metadata.insert("dims.share".into(), share.into());
+    metadata.insert("dims.own_heads".into(), d.own_heads.to_string());
     safetensors::serialize(views, Some(metadata)).map_err(|e| err(e.to_string()))
 }
 

@@ -103,6 +103,7 @@ mod tests {
             combine: Combine::Additive,
             comm: true,
             share: crate::config::Share::None,
+            own_heads: false,
         }
     }
 

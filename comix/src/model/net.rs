@@ -44,6 +44,8 @@ pub struct NetDims {
     pub comm: bool,
     /// Which per-agent parts share their weights across agents (`agent.share`).
     pub share: Share,
+    /// Per-agent Q heads under `share = all` (`agent.own_heads`).
+    pub own_heads: bool,
 }
 
 impl NetDims {
@@ -62,6 +64,7 @@ impl NetDims {
             combine: agent.combine,
             comm: agent.comm,
             share: agent.share,
+            own_heads: agent.own_heads && agent.share == Share::All,
         }
     }
 
@@ -72,6 +75,16 @@ impl NetDims {
             1
         } else {
             self.n_agents
+        }
+    }
+
+    /// Weight slots of the Q heads (the Q_self head, the additive Q_coord head): the Q side's,
+    /// or n with `own_heads`.
+    pub fn head_slots(&self) -> usize {
+        if self.own_heads {
+            self.n_agents
+        } else {
+            self.q_slots()
         }
     }
 
@@ -107,7 +120,8 @@ impl NetDims {
     }
 
     /// The sizes as integers, for weight headers (order fixed; append only: `share` is
-    /// appended only when not `none`, so the records of earlier builds still load).
+    /// appended only when not `none`, then `own_heads` only when set, so the records of
+    /// earlier builds still load).
     pub(crate) fn to_words(self) -> Vec<u64> {
         let mut words = vec![
             self.n_agents as u64,
@@ -129,6 +143,9 @@ impl NetDims {
             Share::None => {}
             Share::Coord => words.push(1),
             Share::All => words.push(2),
+        }
+        if self.own_heads {
+            words.push(1);
         }
         words
     }
@@ -270,7 +287,8 @@ impl QNet {
         let fe = FeatureExtractor::new(init, dims, device);
         let gru = StackedGruCell::new(init, n, h, h, device);
         let ln = dims.layer_norm.then(|| StackedLayerNorm::new(n, h, device));
-        let head = StackedLinear::new(init, WeightInit::TorchDefault, n, h, a, device);
+        let hn = dims.head_slots();
+        let head = StackedLinear::new(init, WeightInit::TorchDefault, hn, h, a, device);
         let (intents, additive, gated) = if dims.comm {
             let intents = IntentNet {
                 l1: StackedLinear::new(init, WeightInit::KaimingNormal, n, p, h, device),
@@ -280,7 +298,7 @@ impl QNet {
                 Combine::Additive => {
                     let add = AdditiveQ {
                         gru: StackedGruCell::new(init, n, h, h, device),
-                        head: StackedLinear::new(init, WeightInit::TorchDefault, n, h, a, device),
+                        head: StackedLinear::new(init, WeightInit::TorchDefault, hn, h, a, device),
                     };
                     (Some(intents), Some(add), None)
                 }
@@ -725,6 +743,7 @@ pub(crate) mod tests {
             combine,
             comm,
             share: crate::config::Share::None,
+            own_heads: false,
         }
     }
 
