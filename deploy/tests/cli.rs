@@ -28,6 +28,9 @@ const PRESETS: &[&str] = &[
     "configs/predator_prey_4.toml",
     "configs/predator_prey_8.toml",
     "configs/predator_prey_16.toml",
+    "configs/predator_prey_4-thesis.toml",
+    "configs/predator_prey_8-thesis.toml",
+    "configs/predator_prey_16-thesis.toml",
     "configs/reference/switch.toml",
     "configs/reference/predator_prey_4.toml",
     "configs/reference/predator_prey_8.toml",
@@ -112,6 +115,45 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
     assert_eq!(tuned["agent"]["hidden"], thesis["agent"]["hidden"]);
     assert_eq!(thesis["train"]["td"]["loss"].as_str(), Some("l1"));
     assert_eq!(tuned["train"]["td"]["loss"].as_str(), Some("mse"));
+}
+
+/// configs/predator_prey_N.toml is the thesis's network shape (configs/predator_prey_N-thesis.toml)
+/// with the options docs/results.md "Predator-Prey-4" compares against it (shared weights, own
+/// heads, a 64-wide Coordinator, L_C on 4 chunks): same environment and training, nothing else.
+#[test]
+fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
+    let show = |args: &[&str]| -> toml::Table {
+        let o = comix(args);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{args:?}: {err}");
+        out.parse().unwrap()
+    };
+    for n in [4, 8, 16] {
+        let (preset, thesis) = (
+            format!("configs/predator_prey_{n}.toml"),
+            format!("configs/predator_prey_{n}-thesis.toml"),
+        );
+        let name = format!("name=predator_prey_{n}");
+        let mut args = vec!["config", "show", "--config", &thesis];
+        for kv in [
+            "agent.share=all",
+            "agent.own_heads=true",
+            "agent.coord_hidden=64",
+            "train.coord.batch=4",
+            &name,
+        ] {
+            args.extend(["--set", kv]);
+        }
+        let tuned = show(&["config", "show", "--config", &preset]);
+        assert_eq!(tuned, show(&args), "{preset}");
+        let thesis = show(&["config", "show", "--config", &thesis]);
+        assert_eq!(thesis["agent"]["share"].as_str(), Some("none"), "{n}");
+        assert_eq!(
+            thesis["agent"]["coord_hidden"].as_integer(),
+            Some(256),
+            "{n}"
+        );
+    }
 }
 
 /// Every ablation preset (configs/ablations/) is its base preset with exactly the one key
