@@ -425,6 +425,11 @@ pub struct OptimConfig {
     /// Adam's ε (all three optimisers; PyTorch's 1e-8 by default). A larger ε keeps
     /// gradients of noise size from moving weights by ≈ lr.
     pub adam_eps: f32,
+    /// Adam's β₂ (all three optimisers; default 0.999, PyTorch's and the thesis's Adam). The
+    /// second moment remembers ≈ 1 / (1 − β₂) updates: after a burst of large gradients (an
+    /// unclipped loss on rare large rewards) every later step is divided by that burst's size
+    /// for as long (docs/design.md "Optimiser options").
+    pub adam_beta2: f32,
     /// Polyak averaging of the acting weights: after every update θ̄ ← (1 − τ)θ̄ + τθ, and
     /// acting, evaluation, checkpoints' `policy.bin`, `best/` and the weights broadcast use θ̄
     /// (the online weights keep training). 0 = off: they use θ.
@@ -450,6 +455,7 @@ impl Default for OptimConfig {
             weight_decay: 1e-4,
             weight_decay_mode: WeightDecayMode::L2,
             adam_eps: 1e-8,
+            adam_beta2: 0.999,
             ema_tau: 0.0,
             ema_for: EmaFor::Acting,
             ema_start: 0.0,
@@ -1250,6 +1256,7 @@ impl OptimConfig {
             ("train.optim.ema_tau", self.ema_tau, "[0, 1]"),
             ("train.optim.ema_start", self.ema_start, "[0, 1)"),
             ("train.optim.adam_eps", self.adam_eps, "(0, 1)"),
+            ("train.optim.adam_beta2", self.adam_beta2, "(0, 1)"),
             ("train.optim.grad_clip", self.grad_clip, "> 0"),
         );
     }
@@ -1471,7 +1478,7 @@ mod tests {
     }
 
     #[test]
-    fn own_heads_and_the_optimistic_weight_are_checked_naming_their_keys() {
+    fn own_heads_the_optimistic_weight_and_adams_beta2_are_checked_naming_their_keys() {
         let ok = Config::from_toml_str(
             "[agent]\nshare = \"all\"\nown_heads = true\n[train.td]\noptimistic_weight = 0.25\n",
             Path::new("a.toml"),
@@ -1493,6 +1500,14 @@ mod tests {
             (
                 "[train.td]\noptimistic_weight = 1.5\n",
                 "train.td.optimistic_weight",
+            ),
+            (
+                "[train.optim]\nadam_beta2 = 1.0\n",
+                "train.optim.adam_beta2",
+            ),
+            (
+                "[train.optim]\nadam_beta2 = 0.0\n",
+                "train.optim.adam_beta2",
             ),
         ] {
             let err = Config::from_toml_str(text, Path::new("b.toml"), &[])

@@ -23,8 +23,10 @@ use crate::fast::{AdamConsts, RmsConsts, adam_step, blend_into, rms_step, sum_sq
 
 /// RMSprop's ε = 1e-8 as PyTorch (Adam's is `train.optim.adam_eps`, by default the same).
 const EPSILON: f32 = 1e-8;
-/// Adam's β₁, β₂ (PyTorch and burn defaults).
-const BETAS: (f32, f32) = (0.9, 0.999);
+/// Adam's β₁ (PyTorch and burn default; β₂ is `train.optim.adam_beta2`, by default their 0.999).
+const BETA1: f32 = 0.9;
+/// Adam's β₂ where no config sets it (ATOC's optimisers).
+const BETA2: f32 = 0.999;
 /// RMSprop's smoothing constant α (release).
 const RMS_ALPHA: f32 = 0.97;
 
@@ -56,6 +58,8 @@ pub(crate) struct HostOptimizer {
     decoupled: bool,
     /// Adam's ε.
     eps: f32,
+    /// Adam's β₂: the second moment's memory is ≈ 1 / (1 − β₂) steps.
+    b2: f32,
     /// RMSprop's ε ([`EPSILON`] but for IC3Net's 1e-6).
     rms_eps: f32,
     slots: Vec<Slot>,
@@ -72,19 +76,21 @@ pub(crate) fn q_optimizer(train: &TrainConfig) -> HostOptimizer {
         weight_decay: train.optim.weight_decay,
         decoupled: train.optim.weight_decay_mode == WeightDecayMode::Decoupled,
         eps: train.optim.adam_eps,
+        b2: train.optim.adam_beta2,
         rms_eps: EPSILON,
         slots: Vec::new(),
     }
 }
 
 /// The Coordinator's own Adam (thesis lr 8e-5; no weight decay, no clipping, as the release;
-/// ε = `train.optim.adam_eps`).
+/// ε = `train.optim.adam_eps`, β₂ = `train.optim.adam_beta2`).
 pub(crate) fn coord_optimizer(train: &TrainConfig) -> HostOptimizer {
     HostOptimizer {
         rule: Rule::Adam,
         weight_decay: 0.0,
         decoupled: false,
         eps: train.optim.adam_eps,
+        b2: train.optim.adam_beta2,
         rms_eps: EPSILON,
         slots: Vec::new(),
     }
@@ -98,6 +104,7 @@ pub(crate) fn rms_prop(eps: f32) -> HostOptimizer {
         weight_decay: 0.0,
         decoupled: false,
         eps: 0.0,
+        b2: BETA2,
         rms_eps: eps,
         slots: Vec::new(),
     }
@@ -111,6 +118,7 @@ pub(crate) fn adam() -> HostOptimizer {
         weight_decay: 0.0,
         decoupled: false,
         eps: EPSILON,
+        b2: BETA2,
         rms_eps: EPSILON,
         slots: Vec::new(),
     }
@@ -144,7 +152,7 @@ impl HostOptimizer {
             slot.time += 1;
             match self.rule {
                 Rule::Adam => {
-                    let (b1, b2) = BETAS;
+                    let (b1, b2) = (BETA1, self.b2);
                     let t = slot.time.min(i32::MAX as u64) as i32;
                     let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
                     let k = AdamConsts {
@@ -462,6 +470,55 @@ mod tests {
             AdamConfig::new().with_epsilon(EPSILON).init(),
             coord_optimizer(&TrainConfig::default()),
         );
+    }
+
+    #[test]
+    fn adams_beta2_is_the_configured_one() {
+        let train = TrainConfig {
+            optim: OptimConfig {
+                kind: Optimizer::Adam,
+                weight_decay: 0.0,
+                adam_beta2: 0.99,
+                ..TrainConfig::default().optim
+            },
+            ..TrainConfig::default()
+        };
+        let burn_adam = || {
+            AdamConfig::new()
+                .with_epsilon(EPSILON)
+                .with_beta_2(0.99)
+                .init()
+        };
+        burn_ours_after_steps(burn_adam(), q_optimizer(&train));
+        burn_ours_after_steps(burn_adam(), coord_optimizer(&train));
+        // Gradients of 1, one of 100, then 1 again: 1 000 steps after the burst, β₂ = 0.99 has
+        // forgotten it (steps ≈ lr again), β₂ = 0.999 still divides every step by ≈ 2.
+        let last_step = |b2: f32| {
+            let mut opt = q_optimizer(&TrainConfig {
+                optim: OptimConfig {
+                    weight_decay: 0.0,
+                    adam_beta2: b2,
+                    ..TrainConfig::default().optim
+                },
+                ..TrainConfig::default()
+            });
+            let mut p = vec![vec![0.0f32]];
+            let mut step = |g: f32| {
+                let before = p[0][0];
+                opt.step(1.0, &mut p, &[Some(vec![g])], 1.0);
+                before - p[0][0]
+            };
+            (0..2000).for_each(|_| {
+                step(1.0);
+            });
+            step(100.0);
+            (0..999).for_each(|_| {
+                step(1.0);
+            });
+            step(1.0)
+        };
+        let (fast, slow) = (last_step(0.99), last_step(0.999));
+        assert!(fast > 0.95 && slow < 0.6, "β₂ 0.99: {fast}, 0.999: {slow}");
     }
 
     #[test]
