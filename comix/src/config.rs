@@ -88,6 +88,18 @@ pub enum Combine {
     Gated,
 }
 
+/// The QMIX mixer's hidden activation (docs/design.md "The mixer").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MixerAct {
+    /// The release's (REFERENCE-IMPLEMENTATION.md §2.6): `z = ReLU(qᵀW1 + b1)`.
+    #[default]
+    Relu,
+    /// pymarl's QMIX (Rashid et al. 2018): `z = ELU(qᵀW1 + b1)`, whose slope `exp(min(x, 0))`
+    /// is never 0, so a unit pushed below 0 still passes gradient and can come back.
+    Elu,
+}
+
 /// Which per-agent parts of the network share one set of weights across agents (issue 27;
 /// docs/design.md "Sharing"). The thesis gives every agent its own (`none`); the QMIX/pymarl
 /// convention shares them and tells the agents apart by an id input.
@@ -137,6 +149,8 @@ pub struct AgentConfig {
     pub coord_hidden: usize,
     /// hm: QMIX mixer embedding size.
     pub mixer_hidden: usize,
+    /// The mixer's hidden activation: `relu` (default, the release) or `elu` (pymarl's QMIX).
+    pub mixer_act: MixerAct,
     /// Feature-extractor depth: 2 = d→2h→h (release hs=1), 3 = d→4h→2h→h (hs=0).
     pub fe_layers: usize,
     /// LayerNorm in the Q networks and the Coordinator (Predator-Prey: on).
@@ -189,6 +203,7 @@ impl Default for AgentConfig {
             hidden: 128,
             coord_hidden: 128,
             mixer_hidden: 16,
+            mixer_act: MixerAct::Relu,
             fe_layers: 2,
             layer_norm: false,
             combine: Combine::Additive,
@@ -1515,6 +1530,20 @@ mod tests {
                 .to_string();
             assert!(err.contains(key), "{text}: {err}");
         }
+    }
+
+    #[test]
+    fn the_mixer_activation_is_relu_unless_set_and_an_unknown_one_names_its_key() {
+        let plain = Config::from_toml_str("", Path::new("a.toml"), &[]).unwrap();
+        assert_eq!(plain.agent.mixer_act, MixerAct::Relu);
+        let elu = Config::from_toml_str("[agent]\nmixer_act = \"elu\"\n", Path::new("a.toml"), &[])
+            .unwrap();
+        assert_eq!(elu.agent.mixer_act, MixerAct::Elu);
+        let err =
+            Config::from_toml_str("[agent]\nmixer_act = \"tanh\"\n", Path::new("b.toml"), &[])
+                .unwrap_err()
+                .to_string();
+        assert!(err.contains("mixer_act") && err.contains("b.toml"), "{err}");
     }
 
     #[test]

@@ -65,6 +65,10 @@ struct Window {
     gap: f64,
     gap_p5: f64,
     entropy: f64,
+    mixer_gain: f64,
+    mixer_active: f64,
+    grad_q: f64,
+    grad_mixer: f64,
     /// Updates made (the replay ratio counts them all) …
     updates: u64,
     /// … of which applied (the means are over these); the rest had a non-finite loss.
@@ -91,6 +95,10 @@ impl Window {
         self.gap += f64::from(s.action_gap);
         self.gap_p5 += f64::from(s.action_gap_p5);
         self.entropy += f64::from(s.coord_entropy);
+        self.mixer_gain += f64::from(s.mixer_gain);
+        self.mixer_active += f64::from(s.mixer_active);
+        self.grad_q += f64::from(s.grad_norm_q);
+        self.grad_mixer += f64::from(s.grad_norm_mixer);
     }
 }
 
@@ -383,6 +391,10 @@ impl Recorder {
             ("q/action_gap", w.gap / k),
             ("q/action_gap_p5", w.gap_p5 / k),
             ("coord/entropy", w.entropy / k),
+            ("mixer/agent_gain", w.mixer_gain / k),
+            ("mixer/active", w.mixer_active / k),
+            ("losses/grad_norm_q", w.grad_q / k),
+            ("losses/grad_norm_mixer", w.grad_mixer / k),
         ];
         // What the replay holds (docs/design.md, "Diagnostics").
         let comp = replay.composition();

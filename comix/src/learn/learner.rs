@@ -65,6 +65,15 @@ pub struct UpdateStats {
     pub action_gap: f32,
     /// The 5th percentile of that gap.
     pub action_gap_p5: f32,
+    /// Mean over alive agents of loss-carrying steps of the mixer's gain ∂Q_tot/∂q_i: every
+    /// agent network's TD gradient is scaled by it (0: the agents learn nothing from L_TD).
+    pub mixer_gain: f32,
+    /// Share of the mixer's hidden units z = ReLU(qᵀW1 + b1) that are active, over those steps.
+    pub mixer_active: f32,
+    /// Global L2 norm of the agent network's TD gradient alone (before clipping).
+    pub grad_norm_q: f32,
+    /// … and of the mixer's.
+    pub grad_norm_mixer: f32,
     /// Mean entropy (nats) of the Coordinator's listen/ignore decision over the pairs of L_C
     /// (ln 2 = undecided, 0 = saturated; 0 without comm).
     pub coord_entropy: f32,
@@ -110,7 +119,12 @@ impl Learner {
         let plain = default_device();
         let device = plain.clone().autodiff();
         let online = CoMixNet::new(dims, cfg.seed, &device);
-        let mixer = Mixer::new(&dims, cfg.seed ^ MIXER_SEED_SALT, &device);
+        let mixer = Mixer::new(
+            &dims,
+            cfg.agent.mixer_act,
+            cfg.seed ^ MIXER_SEED_SALT,
+            &device,
+        );
         Self {
             ema: (cfg.train.optim.ema_tau > 0.0).then(|| online.valid()),
             dims,
@@ -510,7 +524,7 @@ impl Learner {
 
     /// Statistics of the Q branch in one download: `[TD loss, mean Q_tot, mean y, ‖Q_self‖,
     /// ‖Q − Q_self‖, alive pairs of L_C]`, then Q `[n·R·A]` and the counted (agent, row)
-    /// flags `[n·R]` for the action gap.
+    /// flags `[n·R]` for the action gap, then `[mean ∂Q_tot/∂q_i, share of active mixer units]`.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn q_stats(
         &self,
@@ -525,12 +539,27 @@ impl Learner {
         let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
         let alive_now = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
         let valid_agent =
-            alive_now.reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
+            alive_now.clone().reshape([n, rows, 1]) * inp.step_mask.clone().reshape([1, rows, 1]); // [n, R, 1]
         let agent_count = valid_agent.clone().sum().clamp_min(1.0);
         let norm_of = |t: Tensor<3>| {
             (t.square().sum_dim(2).sqrt() * valid_agent.clone()).sum() / agent_count.clone()
         };
         let masked_mean = |t: Tensor<1>| (t * inp.step_mask.clone()).sum().div_scalar(inp.mask_sum);
+        // The mixer's gain ∂Q_tot/∂q_i at the chosen values, and its active hidden units.
+        let chosen =
+            un.q.clone()
+                .without_autodiff()
+                .gather(2, inp.actions.clone())
+                .reshape([n, rows])
+                * alive_now.clone(); // [n, R]
+        let (gain, active) = self.mixer.agent_gain(
+            chosen.swap_dims(0, 1),
+            inp.states.clone().narrow(0, 0, rows),
+        );
+        let gain = gain
+            .without_autodiff()
+            .swap_dims(0, 1)
+            .reshape([n, rows, 1]); // [n, R, 1]
         model::to_vec(Tensor::cat(
             vec![
                 td_loss.clone().without_autodiff(),
@@ -543,7 +572,9 @@ impl Learner {
                 un.q.clone()
                     .without_autodiff()
                     .reshape([n * rows * self.dims.n_actions]),
-                valid_agent.reshape([n * rows]),
+                valid_agent.clone().reshape([n * rows]),
+                (gain * valid_agent).sum() / agent_count,
+                masked_mean(active.without_autodiff()),
             ],
             0,
         ))
@@ -579,6 +610,7 @@ impl Learner {
         let qa = n * rows * a;
         let (action_gap, action_gap_p5) =
             action_gaps(&s[6..6 + qa], &s[6 + qa..6 + qa + n * rows], a);
+        let mixer = 6 + qa + n * rows;
         let per_pair = |x: f32, empty: f32| {
             if pair_count > 0.0 {
                 x / pair_count
@@ -601,6 +633,10 @@ impl Learner {
             q_coord_norm: s[4],
             action_gap,
             action_gap_p5,
+            mixer_gain: s[mixer],
+            mixer_active: s[mixer + 1],
+            grad_norm_q: norm_q,
+            grad_norm_mixer: norm_m,
             coord_entropy: per_pair(entropy, 0.0),
             applied: true,
         }

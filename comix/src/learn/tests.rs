@@ -379,6 +379,41 @@ fn coord_loss_variants_and_no_comm_run() {
     assert!(s.q_self_norm > 0.0);
 }
 
+/// A mixer whose hidden units are all dead (b1 far below every qᵀW1) passes no TD gradient to
+/// the agent network: the update reports a gain of 0 and a Q-side gradient of 0 while the mixer
+/// still learns; with ELU (`agent.mixer_act`) the same weights still pass some.
+#[test]
+fn a_dead_mixer_reports_zero_gain_and_starves_the_agents_unless_elu() {
+    for elu in [false, true] {
+        let mut cfg = config(false, Combine::Additive);
+        if elu {
+            cfg.agent.mixer_act = crate::config::MixerAct::Elu;
+        }
+        let batch = acted_batch(&cfg, &info(3), 3, 2, 4);
+        let fresh = Learner::new(&cfg, &info(3)).update(&batch).unwrap();
+        let mut learner = Learner::new(&cfg, &info(3));
+        assert!(fresh.mixer_gain > 0.0 && (0.0..=1.0).contains(&fresh.mixer_active));
+        let both = (fresh.grad_norm_q.powi(2) + fresh.grad_norm_mixer.powi(2)).sqrt();
+        assert!(
+            (both - fresh.grad_norm).abs() <= 1e-5 * both.max(1.0),
+            "{fresh:?}"
+        );
+        let dev = default_device().autodiff();
+        let (online, _) = learner.mixers_mut();
+        let [i, hm] = online.b1.weight.val().dims();
+        online.b1.weight = Param::from_data(TensorData::new(vec![0.0f32; i * hm], [i, hm]), &dev);
+        online.b1.bias = Param::from_data(TensorData::new(vec![-30.0f32; hm], [1, hm]), &dev);
+        let s = learner.update(&batch).unwrap();
+        assert_eq!(s.mixer_active, 0.0, "{s:?}");
+        assert!(s.grad_norm_mixer > 0.0, "{s:?}");
+        if elu {
+            assert!(s.mixer_gain > 0.0 && s.grad_norm_q > 0.0, "{s:?}");
+        } else {
+            assert_eq!((s.mixer_gain, s.grad_norm_q), (0.0, 0.0), "{s:?}");
+        }
+    }
+}
+
 #[test]
 fn policy_bytes_round_trip_gives_identical_q() {
     let cfg = config(true, Combine::Additive);

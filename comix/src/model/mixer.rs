@@ -2,14 +2,16 @@
 //! so `∂Q_tot/∂q_i ≥ 0` (thesis eq. 3.6).
 
 use burn::module::Module;
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{elu, relu};
 use burn::tensor::{Device, Tensor};
 
 use super::init::{Init, WeightInit};
 use super::layers::Dense;
 use super::net::NetDims;
+use crate::config::MixerAct;
 
-/// `Q_tot(q, s) = ReLU(qᵀ W1(s) + b1(s)) · w2(s) + V(s)` with `W1 = |A1(s)|`, `w2 = |A2(s)|`.
+/// `Q_tot(q, s) = act(qᵀ W1(s) + b1(s)) · w2(s) + V(s)` with `W1 = |A1(s)|`, `w2 = |A2(s)|`, act
+/// ReLU or ELU (`agent.mixer_act`; both increasing, so eq. 3.6's monotonicity holds).
 #[derive(Module, Debug)]
 pub struct Mixer {
     /// A1: Linear(S → 2·hm·n), ReLU, Linear(→ hm·n); agent-major (row i = agent i).
@@ -25,11 +27,13 @@ pub struct Mixer {
     pub(crate) v_out: Dense,
     pub(crate) n_agents: usize,
     pub(crate) mixer_hidden: usize,
+    /// ELU instead of ReLU in the hidden layer (a constant of the module: not in its record).
+    pub(crate) elu: bool,
 }
 
 impl Mixer {
     /// PyTorch-default init (U(±1/√fan_in) for weights and biases), from `seed`.
-    pub fn new(dims: &NetDims, seed: u64, device: &Device) -> Self {
+    pub fn new(dims: &NetDims, act: MixerAct, seed: u64, device: &Device) -> Self {
         let (n, hm, s) = (dims.n_agents, dims.mixer_hidden, dims.state_dim);
         let mut init = Init::new(seed);
         let mut dense = |a, b| Dense::new(&mut init, WeightInit::TorchDefault, a, b, device);
@@ -43,6 +47,7 @@ impl Mixer {
             v_out: dense(hm, 1),
             n_agents: n,
             mixer_hidden: hm,
+            elu: act == MixerAct::Elu,
         }
     }
 
@@ -55,22 +60,51 @@ impl Mixer {
             .reshape([rows, self.n_agents, self.mixer_hidden])
     }
 
-    /// `Q_tot`: `q [rows, n]` (chosen per-agent values), `state [rows, S]` → `[rows]`.
-    pub fn forward(&self, q: Tensor<2>, state: Tensor<2>) -> Tensor<1> {
+    /// The hidden layer's pre-activation `qᵀ W1(s) + b1(s)`: `[rows, 1, hm]`, with `W1`.
+    fn hidden(&self, q: Tensor<2>, state: Tensor<2>) -> (Tensor<3>, Tensor<3>) {
         let [rows, n] = q.dims();
         let w1 = self.w1(state.clone()); // [rows, n, hm]
-        let b1 = self
-            .b1
-            .forward(state.clone())
-            .reshape([rows, 1, self.mixer_hidden]);
-        let z = relu(q.reshape([rows, 1, n]).matmul(w1) + b1); // [rows, 1, hm]
-        let w2 = self
-            .a2_out
-            .forward(relu(self.a2_in.forward(state.clone())))
+        let b1 = self.b1.forward(state).reshape([rows, 1, self.mixer_hidden]);
+        (q.reshape([rows, 1, n]).matmul(w1.clone()) + b1, w1)
+    }
+
+    /// `w2 = |A2(s)|`: `[rows, S] → [rows, hm, 1]`.
+    fn w2(&self, state: Tensor<2>) -> Tensor<3> {
+        let rows = state.dims()[0];
+        self.a2_out
+            .forward(relu(self.a2_in.forward(state)))
             .abs()
-            .reshape([rows, self.mixer_hidden, 1]);
+            .reshape([rows, self.mixer_hidden, 1])
+    }
+
+    /// `Q_tot`: `q [rows, n]` (chosen per-agent values), `state [rows, S]` → `[rows]`.
+    pub fn forward(&self, q: Tensor<2>, state: Tensor<2>) -> Tensor<1> {
+        let rows = q.dims()[0];
+        let (pre, _) = self.hidden(q, state.clone());
+        let z = if self.elu { elu(pre, 1.0) } else { relu(pre) }; // [rows, 1, hm]
+        let w2 = self.w2(state.clone());
         let v = self.v_out.forward(relu(self.v_in.forward(state))); // [rows, 1]
         z.matmul(w2).reshape([rows]) + v.reshape([rows])
+    }
+
+    /// The gain every agent's TD gradient passes through, `∂Q_tot/∂q_i = Σ_h W1_ih ·
+    /// act'(pre_h) · w2_h` (≥ 0, thesis eq. 3.6), `[rows, n]`, and the share of the hm hidden
+    /// units with a positive pre-activation, `[rows]`. A gain of 0 on every row leaves the agent networks
+    /// without a TD gradient while `V(s)` alone fits the targets (docs/design.md "Diagnostics").
+    pub fn agent_gain(&self, q: Tensor<2>, state: Tensor<2>) -> (Tensor<2>, Tensor<1>) {
+        let [rows, n] = q.dims();
+        let hm = self.mixer_hidden;
+        let (pre, w1) = self.hidden(q, state.clone());
+        let on = pre.clone().greater_elem(0.0).float(); // [rows, 1, hm]
+        // act'(x): 1[x > 0] for ReLU, exp(min(x, 0)) for ELU.
+        let slope = if self.elu {
+            pre.clamp_max(0.0).exp()
+        } else {
+            on.clone()
+        };
+        let through = slope.reshape([rows, hm, 1]) * self.w2(state); // [rows, hm, 1]
+        let gain = w1.matmul(through).reshape([rows, n]);
+        (gain, on.mean_dim(2).reshape([rows]))
     }
 
     /// `w̄_i(s)` = mean over hm of `|A1(s)|` for agent i: `[rows, S] → [rows, n]` (the
@@ -117,7 +151,7 @@ mod tests {
     fn hand_computed_forward_on_tiny_weights() {
         // n = 2, hm = 1, S = 1: every hypernetwork is a tiny chain we can do by hand.
         let dev = default_device();
-        let mut m = Mixer::new(&dims(2, 1, 1), 0, &dev);
+        let mut m = Mixer::new(&dims(2, 1, 1), MixerAct::Relu, 0, &dev);
         // A1: s → [2 s, −s, ...] (4 hidden), ReLU, → 2 outputs (one per agent).
         set(&mut m.a1_in, vec![1.0, -1.0, 2.0, 0.5], vec![0.0; 4], &dev);
         set(
@@ -144,10 +178,75 @@ mod tests {
     }
 
     #[test]
+    fn agent_gain_is_the_gradient_of_q_tot_and_zero_when_every_unit_is_dead() {
+        for act in [MixerAct::Relu, MixerAct::Elu] {
+            gain_matches_autodiff(act);
+        }
+        // b1 far below every qᵀW1: every ReLU unit dead, no gradient reaches the agents; ELU's
+        // slope exp(x) is small there but not 0.
+        let dev = default_device().autodiff();
+        let mut m = Mixer::new(&dims(3, 4, 6), MixerAct::Relu, 7, &dev);
+        let mut init = Init::new(11);
+        let q = Tensor::<2>::from_data(TensorData::new(init.normal(8 * 3, 2.0), [8, 3]), &dev);
+        let st = Tensor::<2>::from_data(TensorData::new(init.normal(8 * 6, 1.0), [8, 6]), &dev);
+        let hm = 4;
+        let [i, _] = m.b1.weight.val().dims();
+        m.b1.weight = Param::from_data(TensorData::new(vec![0.0f32; i * hm], [i, hm]), &dev);
+        m.b1.bias = Param::from_data(TensorData::new(vec![-50.0f32; hm], [1, hm]), &dev);
+        let (gain, active) = m.agent_gain(q.clone(), st.clone());
+        assert!(
+            gain.into_data()
+                .try_into_vec::<f32>()
+                .unwrap()
+                .iter()
+                .all(|g| *g == 0.0)
+        );
+        assert!(
+            active
+                .into_data()
+                .try_into_vec::<f32>()
+                .unwrap()
+                .iter()
+                .all(|a| *a == 0.0)
+        );
+        m.elu = true;
+        let (gain, _) = m.agent_gain(q, st);
+        let gain = gain.into_data().try_into_vec::<f32>().unwrap();
+        assert!(gain.iter().all(|g| *g > 0.0), "{gain:?}");
+    }
+
+    /// `agent_gain` equals autodiff's ∂Q_tot/∂q, and the active share is a share.
+    fn gain_matches_autodiff(act: MixerAct) {
+        let dev = default_device().autodiff();
+        let (n, s, rows) = (3, 6, 8);
+        let m = Mixer::new(&dims(n, 4, s), act, 7, &dev);
+        let mut init = Init::new(11);
+        let q =
+            Tensor::<2>::from_data(TensorData::new(init.normal(rows * n, 2.0), [rows, n]), &dev)
+                .require_grad();
+        let st =
+            Tensor::<2>::from_data(TensorData::new(init.normal(rows * s, 1.0), [rows, s]), &dev);
+        let grads = m.forward(q.clone(), st.clone()).sum().backward();
+        let want = q
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let (gain, active) = m.agent_gain(q.clone(), st.clone());
+        let gain = gain.into_data().try_into_vec::<f32>().unwrap();
+        for (g, w) in gain.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-5, "{gain:?} vs {want:?}");
+        }
+        let active = active.into_data().try_into_vec::<f32>().unwrap();
+        assert!(active.iter().all(|a| (0.0..=1.0).contains(a)));
+    }
+
+    #[test]
     fn monotonic_in_every_agent_value() {
         let dev = default_device().autodiff();
         let (n, s) = (4, 20);
-        let m = Mixer::new(&dims(n, 8, s), 3, &dev);
+        let m = Mixer::new(&dims(n, 8, s), MixerAct::Relu, 3, &dev);
         let mut init = Init::new(5);
         for _ in 0..5 {
             let q =
