@@ -151,6 +151,10 @@ pub struct AgentConfig {
     pub mixer_hidden: usize,
     /// The mixer's hidden activation: `relu` (default, the release) or `elu` (pymarl's QMIX).
     pub mixer_act: MixerAct,
+    /// κ ≥ 0 of a skip term `κ · Σ_i q_i` added to the mixer's Q_tot: every agent's gain
+    /// ∂Q_tot/∂q_i is then at least κ, so the agents' values stay tied to the team's
+    /// (docs/design.md "The mixer"). 0 (default) = the thesis's mixer.
+    pub mixer_skip: f32,
     /// Feature-extractor depth: 2 = d→2h→h (release hs=1), 3 = d→4h→2h→h (hs=0).
     pub fe_layers: usize,
     /// LayerNorm in the Q networks and the Coordinator (Predator-Prey: on).
@@ -204,6 +208,7 @@ impl Default for AgentConfig {
             coord_hidden: 128,
             mixer_hidden: 16,
             mixer_act: MixerAct::Relu,
+            mixer_skip: 0.0,
             fe_layers: 2,
             layer_norm: false,
             combine: Combine::Additive,
@@ -1188,6 +1193,12 @@ impl AgentConfig {
         );
         r.count("agent.coord_hidden", self.coord_hidden, 1, 4096);
         r.count("agent.mixer_hidden", self.mixer_hidden, 1, 1024);
+        r.real(
+            "agent.mixer_skip",
+            f64::from(self.mixer_skip),
+            &self.mixer_skip,
+            "[0, 100]",
+        );
         r.check(
             matches!(self.fe_layers, 2 | 3),
             format!("agent.fe_layers: must be 2 or 3, got {}", self.fe_layers),
@@ -1533,7 +1544,7 @@ mod tests {
     }
 
     #[test]
-    fn the_mixer_activation_is_relu_unless_set_and_an_unknown_one_names_its_key() {
+    fn the_mixer_options_default_to_the_thesis_and_bad_values_name_their_keys() {
         let plain = Config::from_toml_str("", Path::new("a.toml"), &[]).unwrap();
         assert_eq!(plain.agent.mixer_act, MixerAct::Relu);
         let elu = Config::from_toml_str("[agent]\nmixer_act = \"elu\"\n", Path::new("a.toml"), &[])
@@ -1544,6 +1555,10 @@ mod tests {
                 .unwrap_err()
                 .to_string();
         assert!(err.contains("mixer_act") && err.contains("b.toml"), "{err}");
+        let err = Config::from_toml_str("[agent]\nmixer_skip = -0.5\n", Path::new("c.toml"), &[])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("agent.mixer_skip"), "{err}");
     }
 
     #[test]

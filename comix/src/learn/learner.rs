@@ -122,6 +122,7 @@ impl Learner {
         let mixer = Mixer::new(
             &dims,
             cfg.agent.mixer_act,
+            cfg.agent.mixer_skip,
             cfg.seed ^ MIXER_SEED_SALT,
             &device,
         );

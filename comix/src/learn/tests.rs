@@ -381,14 +381,16 @@ fn coord_loss_variants_and_no_comm_run() {
 
 /// A mixer whose hidden units are all dead (b1 far below every qᵀW1) passes no TD gradient to
 /// the agent network: the update reports a gain of 0 and a Q-side gradient of 0 while the mixer
-/// still learns; with ELU (`agent.mixer_act`) the same weights still pass some.
+/// still learns; with ELU (`agent.mixer_act`) the same weights still pass some, and with the
+/// skip term (`agent.mixer_skip` = κ) exactly κ.
 #[test]
-fn a_dead_mixer_reports_zero_gain_and_starves_the_agents_unless_elu() {
-    for elu in [false, true] {
+fn a_dead_mixer_reports_zero_gain_and_starves_the_agents_unless_elu_or_skip() {
+    for (elu, skip) in [(false, 0.0), (true, 0.0), (false, 0.25)] {
         let mut cfg = config(false, Combine::Additive);
         if elu {
             cfg.agent.mixer_act = crate::config::MixerAct::Elu;
         }
+        cfg.agent.mixer_skip = skip;
         let batch = acted_batch(&cfg, &info(3), 3, 2, 4);
         let fresh = Learner::new(&cfg, &info(3)).update(&batch).unwrap();
         let mut learner = Learner::new(&cfg, &info(3));
@@ -406,7 +408,13 @@ fn a_dead_mixer_reports_zero_gain_and_starves_the_agents_unless_elu() {
         let s = learner.update(&batch).unwrap();
         assert_eq!(s.mixer_active, 0.0, "{s:?}");
         assert!(s.grad_norm_mixer > 0.0, "{s:?}");
-        if elu {
+        if skip > 0.0 {
+            // Every unit dead: the skip term alone, κ on every agent.
+            assert!(
+                (s.mixer_gain - skip).abs() < 1e-6 && s.grad_norm_q > 0.0,
+                "{s:?}"
+            );
+        } else if elu {
             assert!(s.mixer_gain > 0.0 && s.grad_norm_q > 0.0, "{s:?}");
         } else {
             assert_eq!((s.mixer_gain, s.grad_norm_q), (0.0, 0.0), "{s:?}");

@@ -11,7 +11,9 @@ use super::net::NetDims;
 use crate::config::MixerAct;
 
 /// `Q_tot(q, s) = act(qᵀ W1(s) + b1(s)) · w2(s) + V(s)` with `W1 = |A1(s)|`, `w2 = |A2(s)|`, act
-/// ReLU or ELU (`agent.mixer_act`; both increasing, so eq. 3.6's monotonicity holds).
+/// ReLU or ELU (`agent.mixer_act`; both increasing, so eq. 3.6's monotonicity holds), plus
+/// `κ · Σ_i q_i` with κ = `agent.mixer_skip` (default 0, the thesis): a floor κ under every
+/// agent's gain ∂Q_tot/∂q_i (docs/design.md "The mixer").
 #[derive(Module, Debug)]
 pub struct Mixer {
     /// A1: Linear(S → 2·hm·n), ReLU, Linear(→ hm·n); agent-major (row i = agent i).
@@ -29,11 +31,13 @@ pub struct Mixer {
     pub(crate) mixer_hidden: usize,
     /// ELU instead of ReLU in the hidden layer (a constant of the module: not in its record).
     pub(crate) elu: bool,
+    /// κ of the skip term `κ · Σ_i q_i` (a constant of the module: not in its record).
+    pub(crate) skip: f32,
 }
 
 impl Mixer {
     /// PyTorch-default init (U(±1/√fan_in) for weights and biases), from `seed`.
-    pub fn new(dims: &NetDims, act: MixerAct, seed: u64, device: &Device) -> Self {
+    pub fn new(dims: &NetDims, act: MixerAct, skip: f32, seed: u64, device: &Device) -> Self {
         let (n, hm, s) = (dims.n_agents, dims.mixer_hidden, dims.state_dim);
         let mut init = Init::new(seed);
         let mut dense = |a, b| Dense::new(&mut init, WeightInit::TorchDefault, a, b, device);
@@ -48,6 +52,7 @@ impl Mixer {
             n_agents: n,
             mixer_hidden: hm,
             elu: act == MixerAct::Elu,
+            skip,
         }
     }
 
@@ -80,11 +85,17 @@ impl Mixer {
     /// `Q_tot`: `q [rows, n]` (chosen per-agent values), `state [rows, S]` → `[rows]`.
     pub fn forward(&self, q: Tensor<2>, state: Tensor<2>) -> Tensor<1> {
         let rows = q.dims()[0];
+        let skip =
+            (self.skip > 0.0).then(|| q.clone().sum_dim(1).reshape([rows]).mul_scalar(self.skip));
         let (pre, _) = self.hidden(q, state.clone());
         let z = if self.elu { elu(pre, 1.0) } else { relu(pre) }; // [rows, 1, hm]
         let w2 = self.w2(state.clone());
         let v = self.v_out.forward(relu(self.v_in.forward(state))); // [rows, 1]
-        z.matmul(w2).reshape([rows]) + v.reshape([rows])
+        let q_tot = z.matmul(w2).reshape([rows]) + v.reshape([rows]);
+        match skip {
+            Some(s) => q_tot + s,
+            None => q_tot,
+        }
     }
 
     /// The gain every agent's TD gradient passes through, `∂Q_tot/∂q_i = Σ_h W1_ih ·
@@ -103,7 +114,7 @@ impl Mixer {
             on.clone()
         };
         let through = slope.reshape([rows, hm, 1]) * self.w2(state); // [rows, hm, 1]
-        let gain = w1.matmul(through).reshape([rows, n]);
+        let gain = w1.matmul(through).reshape([rows, n]).add_scalar(self.skip);
         (gain, on.mean_dim(2).reshape([rows]))
     }
 
@@ -151,7 +162,7 @@ mod tests {
     fn hand_computed_forward_on_tiny_weights() {
         // n = 2, hm = 1, S = 1: every hypernetwork is a tiny chain we can do by hand.
         let dev = default_device();
-        let mut m = Mixer::new(&dims(2, 1, 1), MixerAct::Relu, 0, &dev);
+        let mut m = Mixer::new(&dims(2, 1, 1), MixerAct::Relu, 0.0, 0, &dev);
         // A1: s → [2 s, −s, ...] (4 hidden), ReLU, → 2 outputs (one per agent).
         set(&mut m.a1_in, vec![1.0, -1.0, 2.0, 0.5], vec![0.0; 4], &dev);
         set(
@@ -179,13 +190,17 @@ mod tests {
 
     #[test]
     fn agent_gain_is_the_gradient_of_q_tot_and_zero_when_every_unit_is_dead() {
-        for act in [MixerAct::Relu, MixerAct::Elu] {
-            gain_matches_autodiff(act);
+        for (act, skip) in [
+            (MixerAct::Relu, 0.0),
+            (MixerAct::Elu, 0.0),
+            (MixerAct::Relu, 0.25),
+        ] {
+            gain_matches_autodiff(act, skip);
         }
         // b1 far below every qᵀW1: every ReLU unit dead, no gradient reaches the agents; ELU's
         // slope exp(x) is small there but not 0.
         let dev = default_device().autodiff();
-        let mut m = Mixer::new(&dims(3, 4, 6), MixerAct::Relu, 7, &dev);
+        let mut m = Mixer::new(&dims(3, 4, 6), MixerAct::Relu, 0.0, 7, &dev);
         let mut init = Init::new(11);
         let q = Tensor::<2>::from_data(TensorData::new(init.normal(8 * 3, 2.0), [8, 3]), &dev);
         let st = Tensor::<2>::from_data(TensorData::new(init.normal(8 * 6, 1.0), [8, 6]), &dev);
@@ -210,16 +225,22 @@ mod tests {
                 .all(|a| *a == 0.0)
         );
         m.elu = true;
-        let (gain, _) = m.agent_gain(q, st);
+        let (gain, _) = m.agent_gain(q.clone(), st.clone());
         let gain = gain.into_data().try_into_vec::<f32>().unwrap();
         assert!(gain.iter().all(|g| *g > 0.0), "{gain:?}");
+        // The skip term is a floor: ReLU units all dead, every gain is exactly κ.
+        m.elu = false;
+        m.skip = 0.25;
+        let (gain, _) = m.agent_gain(q, st);
+        let gain = gain.into_data().try_into_vec::<f32>().unwrap();
+        assert!(gain.iter().all(|g| *g == 0.25), "{gain:?}");
     }
 
     /// `agent_gain` equals autodiff's ∂Q_tot/∂q, and the active share is a share.
-    fn gain_matches_autodiff(act: MixerAct) {
+    fn gain_matches_autodiff(act: MixerAct, skip: f32) {
         let dev = default_device().autodiff();
         let (n, s, rows) = (3, 6, 8);
-        let m = Mixer::new(&dims(n, 4, s), act, 7, &dev);
+        let m = Mixer::new(&dims(n, 4, s), act, skip, 7, &dev);
         let mut init = Init::new(11);
         let q =
             Tensor::<2>::from_data(TensorData::new(init.normal(rows * n, 2.0), [rows, n]), &dev)
@@ -246,7 +267,7 @@ mod tests {
     fn monotonic_in_every_agent_value() {
         let dev = default_device().autodiff();
         let (n, s) = (4, 20);
-        let m = Mixer::new(&dims(n, 8, s), MixerAct::Relu, 3, &dev);
+        let m = Mixer::new(&dims(n, 8, s), MixerAct::Relu, 0.0, 3, &dev);
         let mut init = Init::new(5);
         for _ in 0..5 {
             let q =
