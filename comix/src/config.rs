@@ -372,6 +372,12 @@ pub struct TdConfig {
     /// Predator-Prey capture under the others' exploration) is no longer valued at its median
     /// (docs/design.md "Optimistic weighting"). 1 = off (the thesis).
     pub optimistic_weight: f32,
+    /// λ_ind of an auxiliary per-agent TD loss beside the team's (docs/design.md "Individual
+    /// utilities"): each agent's chosen Q_i(τ_i, a_i) regressed, with `loss`, on its own reward
+    /// r_i + γ (1 − terminal) Q'_i(τ'_i, a*_i), a*_i the double-Q argmax (or the target's max).
+    /// It ties each utility's scale and action preferences to what the agent is paid, which the
+    /// mixer's gain alone does not (docs/results.md "Predator-Prey-4"). 0 = off (the thesis).
+    pub individual: f32,
     /// TD loss on `Q_tot − y`: `l1` (default, thesis eq. 3.7), `mse` (the release) or `huber`.
     pub loss: TdLoss,
     /// δ of the Huber loss, in units of team value (default 1; only with `loss = "huber"`).
@@ -390,6 +396,7 @@ impl Default for TdConfig {
             bootstrap_truncation: true,
             advantage_alpha: 0.0,
             optimistic_weight: 1.0,
+            individual: 0.0,
             loss: TdLoss::L1,
             huber_delta: 1.0,
             lambda_q: 1.0,
@@ -1255,6 +1262,7 @@ impl TdConfig {
             ("train.td.huber_delta", self.huber_delta, "> 0"),
             ("train.td.lambda_q", self.lambda_q, "> 0"),
             ("train.td.advantage_alpha", self.advantage_alpha, "[0, 1)"),
+            ("train.td.individual", self.individual, "[0, 100]"),
             (
                 "train.td.optimistic_weight",
                 self.optimistic_weight,
@@ -1513,6 +1521,7 @@ mod tests {
         .unwrap();
         assert!(ok.agent.own_heads);
         assert_eq!(ok.train.td.optimistic_weight, 0.25);
+        assert_eq!(ok.train.td.individual, 0.0, "off by default (the thesis)");
         for (text, key) in [
             ("[agent]\nown_heads = true\n", "agent.own_heads"),
             (
@@ -1527,6 +1536,7 @@ mod tests {
                 "[train.td]\noptimistic_weight = 1.5\n",
                 "train.td.optimistic_weight",
             ),
+            ("[train.td]\nindividual = -1.0\n", "train.td.individual"),
             (
                 "[train.optim]\nadam_beta2 = 1.0\n",
                 "train.optim.adam_beta2",

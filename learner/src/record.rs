@@ -69,6 +69,7 @@ struct Window {
     mixer_active: f64,
     grad_q: f64,
     grad_mixer: f64,
+    individual: f64,
     /// Updates made (the replay ratio counts them all) …
     updates: u64,
     /// … of which applied (the means are over these); the rest had a non-finite loss.
@@ -99,6 +100,7 @@ impl Window {
         self.mixer_active += f64::from(s.mixer_active);
         self.grad_q += f64::from(s.grad_norm_q);
         self.grad_mixer += f64::from(s.grad_norm_mixer);
+        self.individual += f64::from(s.individual_loss);
     }
 }
 
@@ -395,6 +397,7 @@ impl Recorder {
             ("mixer/active", w.mixer_active / k),
             ("losses/grad_norm_q", w.grad_q / k),
             ("losses/grad_norm_mixer", w.grad_mixer / k),
+            ("losses/individual", w.individual / k),
         ];
         // What the replay holds (docs/design.md, "Diagnostics").
         let comp = replay.composition();

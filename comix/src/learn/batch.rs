@@ -21,6 +21,8 @@ pub(crate) struct Inputs {
     pub actions: Tensor<3, Int>,
     /// `[R]` Σ_i r_{t,i}
     pub team_reward: Tensor<1>,
+    /// `[n, R]` r_{t,i}, agent-major (the per-agent TD loss, `train.td.individual`)
+    pub agent_reward: Tensor<2>,
     /// `[R]` valid and past burn-in: the steps that carry loss
     pub step_mask: Tensor<1>,
     /// Σ step_mask (> 0)
@@ -87,6 +89,7 @@ impl Inputs {
         let StepColumns {
             actions,
             team_reward,
+            agent_reward,
             not_terminal,
             step_mask,
             valid,
@@ -106,6 +109,7 @@ impl Inputs {
             host_not_terminal: not_terminal.clone(),
             host_valid: valid,
             team_reward: f1(team_reward),
+            agent_reward: Tensor::from_data(TensorData::new(agent_reward, [n, rows]), device),
             step_mask: f1(step_mask),
             mask_sum,
             alive: f3(alive_am, [n, rows1, 1]),
@@ -187,6 +191,8 @@ struct StepColumns {
     actions: Vec<i64>,
     /// `[R]` Σ_i r_{t,i}
     team_reward: Vec<f32>,
+    /// `[n, R]` r_{t,i}
+    agent_reward: Vec<f32>,
     /// `[R]` 1 − (terminated, or truncated without truncation bootstrapping)
     not_terminal: Vec<f32>,
     /// `[R]` valid and t ≥ burn-in
@@ -208,6 +214,7 @@ impl StepColumns {
         let mut cols = Self {
             actions: vec![0i64; n * rows],
             team_reward: vec![0.0f32; rows],
+            agent_reward: vec![0.0f32; n * rows],
             not_terminal: vec![0.0f32; rows],
             step_mask: vec![0.0f32; rows],
             valid: vec![0.0f32; rows],
@@ -231,6 +238,7 @@ impl StepColumns {
                 cols.table.extend_from_slice(msgs);
                 for i in 0..n {
                     cols.actions[i * rows + r] = batch.actions[s * n + i];
+                    cols.agent_reward[i * rows + r] = batch.rewards[s * n + i];
                     cols.own[(i * rows + r) * p..(i * rows + r + 1) * p]
                         .copy_from_slice(&msgs[i * p..(i + 1) * p]);
                     cols.listen[(i * rows + r) * n..(i * rows + r + 1) * n]

@@ -77,6 +77,8 @@ pub struct UpdateStats {
     /// Mean entropy (nats) of the Coordinator's listen/ignore decision over the pairs of L_C
     /// (ln 2 = undecided, 0 = saturated; 0 without comm).
     pub coord_entropy: f32,
+    /// λ_ind · the auxiliary per-agent TD loss (`train.td.individual`; 0 when off).
+    pub individual_loss: f32,
     /// False when a loss or a gradient was not finite: then no optimiser stepped and the
     /// targets did not move (the weights are exactly as before), and the update is only counted.
     pub applied: bool,
@@ -355,8 +357,10 @@ impl Learner {
     }
 
     /// Step 3: TD targets y_t = Σ_{k<m} γ^k r_{t+k} + γ^m (1 − terminated) Q'_tot(s_{t+m})
-    /// (`[R]`), and the mean number of rewards they sum. `hc_end` is the Coordinator's state
-    /// after step C−1 (double Q), `target_q_all` the target network's own unroll.
+    /// (`[R]`), the mean number of rewards they sum, and the per-agent bootstrap values
+    /// Q'_i(τ_{t+1}, a*_i) the mixer combined (`[n, R]`, 0 where i is not alive at t+1).
+    /// `hc_end` is the Coordinator's state after step C−1 (double Q), `target_q_all` the
+    /// target network's own unroll.
     pub(super) fn td_targets(
         &self,
         inp: &Inputs,
@@ -364,7 +368,7 @@ impl Learner {
         online_plain: &CoMixNet,
         hc_end: Option<Tensor<3>>,
         target_q_all: Tensor<3>,
-    ) -> Result<(Tensor<1>, f32), Error> {
+    ) -> Result<(Tensor<1>, f32, Tensor<2>), Error> {
         let (n, b, c) = (self.dims.n_agents, inp.b, inp.c);
         let rows = c * b;
         let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
@@ -405,7 +409,7 @@ impl Learner {
         let states_next = inp.states.clone().narrow(0, b, rows); // [R, S]
         let target_q_tot = self
             .target_mixer
-            .forward(target_chosen.swap_dims(0, 1), states_next); // [R]
+            .forward(target_chosen.clone().swap_dims(0, 1), states_next); // [R]
         // n-step sums on the host ([R] values).
         let boot: Vec<f32> = target_q_tot
             .into_data()
@@ -427,7 +431,7 @@ impl Learner {
             self.advantage_correction(inp, q_now, &mut y);
         }
         let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device());
-        Ok((y, n_step_len))
+        Ok((y, n_step_len, target_chosen))
     }
 
     /// Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the unroll
@@ -508,19 +512,60 @@ impl Learner {
         } else {
             inp.step_mask.clone()
         };
-        let err = match self.train.td.loss {
-            TdLoss::L1 => td.abs(),
-            TdLoss::Mse => td.square(),
-            TdLoss::Huber => {
-                let delta = self.train.td.huber_delta;
-                let abs = td.abs();
-                let quad = abs.clone().clamp_max(delta);
-                quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
-            }
-        };
+        let err = elementwise_loss(td, self.train.td.loss, self.train.td.huber_delta);
         (err * mask)
             .sum()
             .mul_scalar(self.train.td.lambda_q / inp.mask_sum)
+    }
+
+    /// The Q branch's loss: the TD loss plus, with `train.td.individual` > 0, the per-agent
+    /// one, whose value comes back beside it (0 when off).
+    pub(super) fn q_loss(
+        &self,
+        inp: &Inputs,
+        un: &OnlineUnroll,
+        td_loss: Tensor<1>,
+        boot: Tensor<2>,
+    ) -> (Tensor<1>, f32) {
+        if self.train.td.individual > 0.0 {
+            let ind = self.individual_loss(inp, un, boot);
+            let value = model::to_vec(ind.clone().without_autodiff())[0];
+            (td_loss + ind, value)
+        } else {
+            (td_loss, 0.0)
+        }
+    }
+
+    /// Step 4a′: the auxiliary per-agent TD loss (`train.td.individual` = λ; docs/design.md
+    /// "Individual utilities"), from the online unroll's chosen Q_i(τ_t, a_t,i) and `boot`
+    /// `[n, R]` = Q'_i(τ_{t+1}, a*_i) (step 3's, 0 where i is not alive at t+1).
+    pub(super) fn individual_loss(
+        &self,
+        inp: &Inputs,
+        un: &OnlineUnroll,
+        boot: Tensor<2>,
+    ) -> Tensor<1> {
+        let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
+        let chosen =
+            un.q.clone()
+                .gather(2, inp.actions.clone())
+                .reshape([n, rows]); // [n, R]
+        // Alive agents at the loss-carrying steps. // [n, R]
+        let weight = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows])
+            * inp.step_mask.clone().reshape([1, rows]);
+        individual_td(
+            chosen,
+            boot,
+            inp.agent_reward.clone(),
+            Tensor::from_data(
+                TensorData::new(inp.host_not_terminal.clone(), [rows]),
+                &inp.team_reward.device(),
+            ),
+            weight,
+            self.train.td.gamma,
+            (self.train.td.loss, self.train.td.huber_delta),
+        )
+        .mul_scalar(self.train.td.individual)
     }
 
     /// Statistics of the Q branch in one download: `[TD loss, mean Q_tot, mean y, ‖Q_self‖,
@@ -639,6 +684,7 @@ impl Learner {
             grad_norm_q: norm_q,
             grad_norm_mixer: norm_m,
             coord_entropy: per_pair(entropy, 0.0),
+            individual_loss: grads.individual_loss,
             applied: true,
         }
     }
@@ -1232,6 +1278,37 @@ pub(super) struct QGrads {
     pub(super) norm_m: f32,
 }
 
+/// ℓ elementwise on TD errors: |δ|, δ² or Huber with `delta` (thesis eq. 3.7; `train.td.loss`).
+fn elementwise_loss<const D: usize>(td: Tensor<D>, loss: TdLoss, delta: f32) -> Tensor<D> {
+    match loss {
+        TdLoss::L1 => td.abs(),
+        TdLoss::Mse => td.square(),
+        TdLoss::Huber => {
+            let abs = td.abs();
+            let quad = abs.clone().clamp_max(delta);
+            quad.clone().square().mul_scalar(0.5) + (abs - quad).mul_scalar(delta)
+        }
+    }
+}
+
+/// The per-agent one-step TD loss (docs/design.md "Individual utilities"): the `weight`-ed mean
+/// of ℓ(Q_i − (r_i + γ (1 − terminal) boot_i)) over agents and rows. `chosen`, `boot`,
+/// `reward`, `weight` `[n, R]`; `not_terminal` `[R]`; `loss` = (ℓ, Huber's δ). // `[1]`
+pub(super) fn individual_td(
+    chosen: Tensor<2>,
+    boot: Tensor<2>,
+    reward: Tensor<2>,
+    not_terminal: Tensor<1>,
+    weight: Tensor<2>,
+    gamma: f32,
+    loss: (TdLoss, f32),
+) -> Tensor<1> {
+    let rows = not_terminal.dims()[0];
+    let y = reward + boot * not_terminal.reshape([1, rows]).mul_scalar(gamma); // [n, R]
+    let count = weight.clone().sum().clamp_min(1.0);
+    (elementwise_loss(chosen - y, loss.0, loss.1) * weight).sum() / count
+}
+
 /// Both branches' gradients and statistics, before any optimiser steps.
 pub(super) struct Grads {
     pub(super) q: QGrads,
@@ -1239,6 +1316,8 @@ pub(super) struct Grads {
     /// [`Learner::q_stats`]
     pub(super) stats: Vec<f32>,
     pub(super) n_step_len: f32,
+    /// [`Learner::individual_loss`]'s value (0 when off).
+    pub(super) individual_loss: f32,
 }
 
 impl Grads {
@@ -1250,6 +1329,7 @@ impl Grads {
             .map_or((0.0, 0.0), |c| (c.stats[0], c.norm));
         [
             self.stats[0],
+            self.individual_loss,
             coord_loss,
             self.q.norm_q,
             self.q.norm_m,

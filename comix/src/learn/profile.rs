@@ -249,13 +249,14 @@ impl Learner {
             Some(rest) => Tensor::cat(vec![r.hc_end.clone(), rest.clone()], 1),
             None => r.hc_end.clone(),
         });
-        let (y, n_step_len) = timed(times, Part::TdTargets, || {
+        let (y, n_step_len, boot) = timed(times, Part::TdTargets, || {
             self.td_targets(inp, &un, &online_plain, hc_end, target_q_all)
         })?;
-        let (stats, q) = timed(times, Part::QBackward, || {
+        let (stats, q, individual_loss) = timed(times, Part::QBackward, || {
             let td_loss = self.td_loss(inp, q_tot.clone(), y.clone());
             let stats = self.q_stats(inp, &un, &td_loss, q_tot, y, &present_now, k);
-            (stats, self.q_backward(td_loss))
+            let (loss, individual_loss) = self.q_loss(inp, &un, td_loss, boot);
+            (stats, self.q_backward(loss), individual_loss)
         });
         let coord = match (&self.online.coord, replayed) {
             (Some(coord), Some(replayed)) => Some(timed(times, Part::CoordBackward, || {
@@ -268,6 +269,7 @@ impl Learner {
             coord,
             stats,
             n_step_len,
+            individual_loss,
         })
     }
 }

@@ -422,6 +422,66 @@ fn a_dead_mixer_reports_zero_gain_and_starves_the_agents_unless_elu_or_skip() {
     }
 }
 
+/// The per-agent TD loss on hand-made numbers: y_i = r_i + γ (1 − terminal) boot_i, the
+/// weighted mean of ℓ(Q_i − y_i) over the weighted (agent, row) cells.
+#[test]
+fn the_individual_loss_regresses_each_agent_on_its_own_reward() {
+    let dev = default_device();
+    let t2 = |v: [f32; 4]| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [2, 2]), &dev);
+    let (gamma, not_terminal) = (0.5, [1.0f32, 0.0]);
+    // agent-major [n = 2, R = 2]
+    let chosen = [1.0f32, 2.0, 0.0, 4.0];
+    let boot = [2.0f32, 8.0, 6.0, 1.0];
+    let reward = [0.0f32, 1.0, 5.0, 0.0];
+    let weight = [1.0f32, 1.0, 0.0, 1.0]; // agent 1 dead at row 0
+    // y = [0 + 0.5·2, 1 + 0 (terminal), (not counted), 0 + 0] → errors 0, 1, ·, 4
+    let errors = [0.0f32, 1.0, 4.0];
+    for (loss, want) in [
+        (TdLoss::L1, errors.iter().sum::<f32>() / 3.0),
+        (TdLoss::Mse, errors.iter().map(|e| e * e).sum::<f32>() / 3.0),
+        // δ = 2: ½·0², ½·1², 2·(4 − 2) + ½·2²
+        (TdLoss::Huber, (0.0 + 0.5 + 6.0) / 3.0),
+    ] {
+        let got = super::learner::individual_td(
+            t2(chosen),
+            t2(boot),
+            t2(reward),
+            Tensor::<1>::from_data(TensorData::new(not_terminal.to_vec(), [2]), &dev),
+            t2(weight),
+            gamma,
+            (loss, 2.0),
+        );
+        let got = crate::model::to_vec(got)[0];
+        assert!((got - want).abs() < 1e-6, "{loss:?}: {got} vs {want}");
+    }
+}
+
+/// With `train.td.individual` the agents get a gradient of their own: a dead ReLU mixer,
+/// which starves them of the team's (the test above), no longer does, and the update reports
+/// the loss; at 0 the update is the thesis's, bit for bit.
+#[test]
+fn the_individual_loss_reaches_the_agents_through_a_dead_mixer_and_is_off_by_default() {
+    let base = config(false, Combine::Additive);
+    let batch = acted_batch(&base, &info(3), 3, 2, 4);
+    let off = Learner::new(&base, &info(3)).update(&batch).unwrap();
+    assert_eq!(off.individual_loss, 0.0);
+    let mut cfg = base.clone();
+    cfg.train.td.individual = 1.0;
+    let mut learner = Learner::new(&cfg, &info(3));
+    let on = Learner::new(&cfg, &info(3)).update(&batch).unwrap();
+    assert!(on.individual_loss > 0.0, "{on:?}");
+    assert_eq!(on.td_loss, off.td_loss, "the team's loss is the same");
+    assert!(on.grad_norm_q != off.grad_norm_q, "{on:?} vs {off:?}");
+    let dev = default_device().autodiff();
+    let (online, _) = learner.mixers_mut();
+    let [i, hm] = online.b1.weight.val().dims();
+    online.b1.weight = Param::from_data(TensorData::new(vec![0.0f32; i * hm], [i, hm]), &dev);
+    online.b1.bias = Param::from_data(TensorData::new(vec![-30.0f32; hm], [1, hm]), &dev);
+    let s = learner.update(&batch).unwrap();
+    assert_eq!((s.mixer_active, s.mixer_gain), (0.0, 0.0), "{s:?}");
+    assert!(s.grad_norm_q > 0.0 && s.individual_loss > 0.0, "{s:?}");
+}
+
 #[test]
 fn policy_bytes_round_trip_gives_identical_q() {
     let cfg = config(true, Combine::Additive);
