@@ -357,8 +357,7 @@ impl Learner {
     }
 
     /// Step 3: TD targets y_t = Σ_{k<m} γ^k r_{t+k} + γ^m (1 − terminated) Q'_tot(s_{t+m})
-    /// (`[R]`), the mean number of rewards they sum, and the per-agent bootstrap values
-    /// Q'_i(τ_{t+1}, a*_i) the mixer combined (`[n, R]`, 0 where i is not alive at t+1).
+    /// (`[R]`), the mean number of rewards they sum, and the per-agent targets' parts.
     /// `hc_end` is the Coordinator's state after step C−1 (double Q), `target_q_all` the
     /// target network's own unroll.
     pub(super) fn td_targets(
@@ -368,7 +367,7 @@ impl Learner {
         online_plain: &CoMixNet,
         hc_end: Option<Tensor<3>>,
         target_q_all: Tensor<3>,
-    ) -> Result<(Tensor<1>, f32, Tensor<2>), Error> {
+    ) -> Result<(Tensor<1>, f32, IndividualTargets), Error> {
         let (n, b, c) = (self.dims.n_agents, inp.b, inp.c);
         let rows = c * b;
         let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
@@ -427,11 +426,22 @@ impl Learner {
             (c, b),
             (self.train.td.gamma, self.train.td.n_step),
         );
-        if let Some(q_now) = target_q_now {
-            self.advantage_correction(inp, q_now, &mut y);
-        }
+        // The per-agent targets' reward part: r_i, less α·(Q'_i(τ_t, a*_i) − Q'_i(τ_t, a_t,i))
+        // with advantage learning (the same operator on each agent's own values).
+        let reward = inp.agent_reward.clone();
+        let reward = match target_q_now {
+            Some(q_now) => {
+                let agent_gap = self.advantage_correction(inp, q_now, &mut y);
+                reward - agent_gap.mul_scalar(self.train.td.advantage_alpha)
+            }
+            None => reward,
+        };
         let y = Tensor::<1>::from_data(TensorData::new(y, [rows]), &inp.team_reward.device());
-        Ok((y, n_step_len, target_chosen))
+        let individual = IndividualTargets {
+            reward,
+            boot: target_chosen,
+        };
+        Ok((y, n_step_len, individual))
     }
 
     /// Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the unroll
@@ -478,7 +488,9 @@ impl Learner {
     /// y ← y − α (Q'_tot(s_t, a*) − Q'_tot(s_t, a_t)), a* the target's greedy joint action,
     /// from the target's Q at steps 0..C−1 (`q_now [n, R, A]`). It keeps the greedy policy and
     /// widens the gap of every other action by 1/(1 − α) (docs/design.md, "Action gap").
-    fn advantage_correction(&self, inp: &Inputs, q_now: Tensor<3>, y: &mut [f32]) {
+    /// Returns each agent's own gap Q'_i(τ_t, a*_i) − Q'_i(τ_t, a_t,i) (`[n, R]`, 0 where i is
+    /// not alive), for the per-agent targets.
+    fn advantage_correction(&self, inp: &Inputs, q_now: Tensor<3>, y: &mut [f32]) -> Tensor<2> {
         let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
         let alive_t = inp.alive.clone().narrow(1, 0, rows).reshape([n, rows]);
         let chosen = q_now
@@ -490,13 +502,16 @@ impl Learner {
         let s_now = inp.states.clone().narrow(0, 0, rows);
         let gap = self
             .target_mixer
-            .forward(best.swap_dims(0, 1), s_now.clone())
-            - self.target_mixer.forward(chosen.swap_dims(0, 1), s_now); // [R]
+            .forward(best.clone().swap_dims(0, 1), s_now.clone())
+            - self
+                .target_mixer
+                .forward(chosen.clone().swap_dims(0, 1), s_now); // [R]
         let gap = model::to_vec(gap);
         let alpha = self.train.td.advantage_alpha;
         for (y, g) in y.iter_mut().zip(&gap) {
             *y -= alpha * g;
         }
+        best - chosen
     }
 
     /// Step 4a: the TD loss (thesis eq. 3.7), λ_q · the mean of ℓ(Q_tot − y) over the
@@ -525,10 +540,10 @@ impl Learner {
         inp: &Inputs,
         un: &OnlineUnroll,
         td_loss: Tensor<1>,
-        boot: Tensor<2>,
+        targets: IndividualTargets,
     ) -> (Tensor<1>, f32) {
         if self.train.td.individual > 0.0 {
-            let ind = self.individual_loss(inp, un, boot);
+            let ind = self.individual_loss(inp, un, targets);
             let value = model::to_vec(ind.clone().without_autodiff())[0];
             (td_loss + ind, value)
         } else {
@@ -537,13 +552,13 @@ impl Learner {
     }
 
     /// Step 4a′: the auxiliary per-agent TD loss (`train.td.individual` = λ; docs/design.md
-    /// "Individual utilities"), from the online unroll's chosen Q_i(τ_t, a_t,i) and `boot`
-    /// `[n, R]` = Q'_i(τ_{t+1}, a*_i) (step 3's, 0 where i is not alive at t+1).
+    /// "Individual utilities"), from the online unroll's chosen Q_i(τ_t, a_t,i) and step 3's
+    /// per-agent targets.
     pub(super) fn individual_loss(
         &self,
         inp: &Inputs,
         un: &OnlineUnroll,
-        boot: Tensor<2>,
+        targets: IndividualTargets,
     ) -> Tensor<1> {
         let (n, rows) = (self.dims.n_agents, inp.c * inp.b);
         let chosen =
@@ -555,8 +570,8 @@ impl Learner {
             * inp.step_mask.clone().reshape([1, rows]);
         individual_td(
             chosen,
-            boot,
-            inp.agent_reward.clone(),
+            targets.boot,
+            targets.reward,
             Tensor::from_data(
                 TensorData::new(inp.host_not_terminal.clone(), [rows]),
                 &inp.team_reward.device(),
@@ -1276,6 +1291,14 @@ pub(super) struct QGrads {
     pub(super) g_m: Vec<Option<Vec<f32>>>,
     pub(super) norm_q: f32,
     pub(super) norm_m: f32,
+}
+
+/// Step 3's parts of the per-agent targets r_i + γ (1 − terminal) Q'_i(τ_{t+1}, a*_i).
+pub(super) struct IndividualTargets {
+    /// `[n, R]` r_t,i, less α times the agent's own action gap with advantage learning
+    pub(super) reward: Tensor<2>,
+    /// `[n, R]` Q'_i(τ_{t+1}, a*_i), the values the mixer combined (0 where i is not alive at t+1)
+    pub(super) boot: Tensor<2>,
 }
 
 /// ℓ elementwise on TD errors: |δ|, δ² or Huber with `delta` (thesis eq. 3.7; `train.td.loss`).

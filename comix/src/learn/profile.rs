@@ -249,13 +249,13 @@ impl Learner {
             Some(rest) => Tensor::cat(vec![r.hc_end.clone(), rest.clone()], 1),
             None => r.hc_end.clone(),
         });
-        let (y, n_step_len, boot) = timed(times, Part::TdTargets, || {
+        let (y, n_step_len, individual) = timed(times, Part::TdTargets, || {
             self.td_targets(inp, &un, &online_plain, hc_end, target_q_all)
         })?;
         let (stats, q, individual_loss) = timed(times, Part::QBackward, || {
             let td_loss = self.td_loss(inp, q_tot.clone(), y.clone());
             let stats = self.q_stats(inp, &un, &td_loss, q_tot, y, &present_now, k);
-            let (loss, individual_loss) = self.q_loss(inp, &un, td_loss, boot);
+            let (loss, individual_loss) = self.q_loss(inp, &un, td_loss, individual);
             (stats, self.q_backward(loss), individual_loss)
         });
         let coord = match (&self.online.coord, replayed) {

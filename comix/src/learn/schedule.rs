@@ -67,13 +67,13 @@ impl Learner {
                 };
                 // ---- 3. TD targets, from the target network's unroll on the side thread.
                 let target_q_all = side.target()?;
-                let (y, n_step_len, boot) =
+                let (y, n_step_len, individual) =
                     self.td_targets(inp, &un, online_plain, hc_end, target_q_all)?;
                 // ---- 4. TD loss (and the per-agent one), the Q branch's statistics and
                 // backward; the Coordinator's.
                 let td_loss = self.td_loss(inp, q_tot.clone(), y.clone());
                 let stats = self.q_stats(inp, &un, &td_loss, q_tot, y, present_now, k);
-                let (loss, individual_loss) = self.q_loss(inp, &un, td_loss, boot);
+                let (loss, individual_loss) = self.q_loss(inp, &un, td_loss, individual);
                 let q = self.q_backward(loss);
                 let coord = match coord_branch {
                     Some(handle) => Some(handle.join().map_err(|_| side_failed())??),

@@ -1156,6 +1156,21 @@ fn advantage_learning_lowers_the_targets_of_non_greedy_actions_only() {
         with_al.target_mean,
         without.target_mean
     );
+    // The per-agent targets (`td.individual`) take the same correction with each agent's own
+    // gap: none on the greedy batch, some on the acted one.
+    let ind = |alpha: f32, batch: &Batch| {
+        let mut c = cfg.clone();
+        c.train.td.individual = 1.0;
+        c.train.td.advantage_alpha = alpha;
+        Learner::new(&c, &info(3))
+            .update(batch)
+            .unwrap()
+            .individual_loss
+    };
+    let (g_al, g_plain) = (ind(0.5, &greedy), ind(0.0, &greedy));
+    assert!((g_al - g_plain).abs() < 1e-5, "{g_al} vs {g_plain}");
+    let (a_al, a_plain) = (ind(0.5, &batch), ind(0.0, &batch));
+    assert!((a_al - a_plain).abs() > 1e-4, "{a_al} vs {a_plain}");
 }
 
 /// `batch` with every stored action replaced by the (fresh) target network's greedy action,
