@@ -376,7 +376,7 @@ pub struct TdConfig {
     /// utilities"): each agent's chosen Q_i(τ_i, a_i) regressed, with `loss`, on its own reward
     /// r_i + γ (1 − terminal) Q'_i(τ'_i, a*_i), a*_i the double-Q argmax (or the target's max).
     /// It ties each utility's scale and action preferences to what the agent is paid, which the
-    /// mixer's gain alone does not (docs/results.md "Predator-Prey-4"). 0 = off (the thesis).
+    /// mixer's gain alone does not (docs/results.md "Predator-Prey"). 0 = off (the thesis).
     pub individual: f32,
     /// TD loss on `Q_tot − y`: `l1` (default, thesis eq. 3.7), `mse` (the release) or `huber`.
     pub loss: TdLoss,

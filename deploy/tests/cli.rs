@@ -118,7 +118,7 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
 }
 
 /// configs/predator_prey_N.toml is the thesis's network shape (configs/predator_prey_N-thesis.toml)
-/// with the options docs/results.md "Predator-Prey-4" compares against it (shared weights, own
+/// with the options docs/results.md "Predator-Prey" compares against it (shared weights, own
 /// heads, a 64-wide Coordinator, L_C on 4 chunks): same environment and training, nothing else.
 #[test]
 fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
