@@ -119,7 +119,9 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
 
 /// configs/predator_prey_N.toml is the thesis's network shape (configs/predator_prey_N-thesis.toml)
 /// with the options docs/results.md "Predator-Prey" compares against it (shared weights, own
-/// heads, a 64-wide Coordinator, L_C on 4 chunks): same environment and training, nothing else.
+/// heads, a 64-wide Coordinator, L_C on 4 chunks) and the training values with which PP-4
+/// captures (tag 0.01, ELU mixer, Huber, 4-step cut targets, Adam 2.5e-4 without decay): the
+/// same environment otherwise, nothing else; the thesis files keep the thesis's values.
 #[test]
 fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
     let show = |args: &[&str]| -> toml::Table {
@@ -140,6 +142,13 @@ fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
             "agent.own_heads=true",
             "agent.coord_hidden=64",
             "train.coord.batch=4",
+            "env.tag_reward=0.01",
+            "agent.mixer_act=elu",
+            "train.td.loss=huber",
+            "train.td.n_step=4",
+            "train.td.n_step_cut=true",
+            "train.optim.lr=2.5e-4",
+            "train.optim.weight_decay=0",
             &name,
         ] {
             args.extend(["--set", kv]);
@@ -148,6 +157,8 @@ fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
         assert_eq!(tuned, show(&args), "{preset}");
         let thesis = show(&["config", "show", "--config", &thesis]);
         assert_eq!(thesis["agent"]["share"].as_str(), Some("none"), "{n}");
+        assert_eq!(thesis["train"]["td"]["loss"].as_str(), Some("l1"), "{n}");
+        assert_eq!(thesis["train"]["optim"]["lr"].as_float(), Some(7e-4), "{n}");
         assert_eq!(
             thesis["agent"]["coord_hidden"].as_integer(),
             Some(256),
