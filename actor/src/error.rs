@@ -30,6 +30,18 @@ pub enum Error {
         /// How long this actor waited for it to go (a killed predecessor's token expires).
         waited_s: u64,
     },
+    /// The learner never answered completely who is up, so this actor could not make sure
+    /// that no other process acts as its number.
+    #[error(
+        "actor {id} could not make sure it is alone in the run: the learner's list of who is up \
+         came back incomplete for {waited_s} s"
+    )]
+    ClaimUnconfirmed {
+        /// The actor number asked for.
+        id: u32,
+        /// How long this actor asked.
+        waited_s: u64,
+    },
     /// A key or message could not be built.
     #[error(transparent)]
     Proto(#[from] proto::ProtoError),

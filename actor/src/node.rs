@@ -99,6 +99,10 @@ fn new_epoch(id: u32) -> u64 {
 /// runs out (`transport/link/tx/lease`, 2 s; `proto::bus`).
 const CLAIM_WAIT: Duration = Duration::from_secs(10);
 
+/// How long a joining actor asks again when the learner's answer to who is up comes back
+/// incomplete (`Links::claim`) before it refuses to start.
+const CLAIM_CONFIRM: Duration = Duration::from_secs(30);
+
 /// How often at most a broadcast of another learner makes the actor ask the queryable which
 /// learner serves the run now.
 const FOREIGN_CHECK: Duration = Duration::from_secs(5);
@@ -167,44 +171,73 @@ impl Links {
         Ok(())
     }
 
-    /// Epochs of other processes up as this actor number now, besides `epoch`.
-    fn others_as_me(&self, epoch: u64) -> Vec<u64> {
-        self.session
-            .alive_now(keys::alive_all(&self.run), Duration::from_secs(2))
-            .into_iter()
-            .filter(|(role, _)| *role == Role::Actor)
-            .filter_map(|(_, id)| keys::parse_actor_token(&id))
-            .filter(|&(a, e)| a == self.id && e != epoch)
-            .map(|(_, e)| e)
-            .collect()
+    /// Epochs of other processes up as this actor number now, besides `epoch`; `None` when the
+    /// answer is not complete. The router answers a liveliness query with every token it knows
+    /// at once, so an answer without the token of `learner` (the learner whose weights this
+    /// actor holds, up as the router) is a query that ran out of time on a loaded machine,
+    /// not "nobody else": taken as empty it let a second actor 0 in.
+    fn others_as_me(&self, epoch: u64, learner: u64, timeout: Duration) -> Option<Vec<u64>> {
+        let up = self.session.alive_now(keys::alive_all(&self.run), timeout);
+        let learner_id = learner.to_string();
+        if !up
+            .iter()
+            .any(|(role, id)| *role == Role::Learner && *id == learner_id)
+        {
+            return None;
+        }
+        Some(
+            up.into_iter()
+                .filter(|(role, _)| *role == Role::Actor)
+                .filter_map(|(_, id)| keys::parse_actor_token(&id))
+                .filter(|&(a, e)| a == self.id && e != epoch)
+                .map(|(_, e)| e)
+                .collect(),
+        )
     }
 
     /// Make sure no other process acts as this actor number (a second `--id 0` would feed the
     /// learner a second stream under one name): wait up to [`CLAIM_WAIT`] for one that is up
-    /// to go (a killed predecessor), then refuse.
-    fn claim(&self, epoch: u64, stop: &AtomicBool) -> Result<(), Error> {
+    /// to go (a killed predecessor), then refuse. Incomplete answers are asked again, with a
+    /// longer timeout each time, for up to [`CLAIM_CONFIRM`]; then the actor refuses too.
+    fn claim(&self, epoch: u64, learner: u64, stop: &AtomicBool) -> Result<(), Error> {
         let start = Instant::now();
-        for round in 0.. {
-            let others = self.others_as_me(epoch);
+        let mut timeout = Duration::from_secs(2);
+        let mut first_seen = None;
+        loop {
+            let Some(others) = self.others_as_me(epoch, learner, timeout) else {
+                if start.elapsed() >= CLAIM_CONFIRM || stop.load(Ordering::Relaxed) {
+                    return Err(Error::ClaimUnconfirmed {
+                        id: self.id,
+                        waited_s: start.elapsed().as_secs(),
+                    });
+                }
+                warn!(
+                    actor = self.id,
+                    timeout_s = timeout.as_secs(),
+                    "the learner's list of who is up came back incomplete; asking again"
+                );
+                timeout = (timeout * 2).min(Duration::from_secs(8));
+                continue;
+            };
             let Some(&other) = others.first() else {
                 return Ok(());
             };
-            if start.elapsed() >= CLAIM_WAIT || stop.load(Ordering::Relaxed) {
-                return Err(Error::DuplicateId {
-                    id: self.id,
-                    epoch: other,
-                    waited_s: start.elapsed().as_secs(),
-                });
-            }
-            if round == 0 {
+            let since = *first_seen.get_or_insert_with(|| {
                 info!(
                     actor = self.id,
                     other, "another process is up as this actor; waiting for it to go"
                 );
+                Instant::now()
+            });
+            if since.elapsed() >= CLAIM_WAIT || stop.load(Ordering::Relaxed) {
+                return Err(Error::DuplicateId {
+                    id: self.id,
+                    epoch: other,
+                    waited_s: since.elapsed().as_secs(),
+                });
             }
             std::thread::sleep(Duration::from_millis(500));
         }
-        Ok(())
     }
 
     /// Poll the learner's queryable with backoff until weights come back (or stop / timeout).
@@ -412,7 +445,7 @@ impl<'a> ActorNode<'a> {
         let Some(first) = links.wait_for_weights(opts.join_timeout, stop) else {
             return Ok(Err(no_learner()));
         };
-        links.claim(epoch, stop)?;
+        links.claim(epoch, first.learner, stop)?;
         links.announce(epoch)?;
         let policy =
             Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(|e| Error::Weights {
