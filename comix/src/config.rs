@@ -296,6 +296,20 @@ pub enum CoordLoss {
     True,
 }
 
+/// What L_C does with a decision's gain (docs/design.md "The update").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CoordObjective {
+    /// π · gain (thesis eq. 3.8 weighted by the chosen option's probability π): the gradient
+    /// on the decision's logit is π(1 − π) · gain, nothing once π saturates.
+    #[default]
+    Expected,
+    /// −ln(1 − π) · gain: the cross-entropy of the alternative, weighted by the gain. The same
+    /// fixed point (every gain 0), but the gradient is π · gain: largest for a confident
+    /// decision that the flip would beat.
+    CrossEntropy,
+}
+
 /// The most env instances one process hosts (`train.n_envs`, `comix actor --envs`).
 pub const MAX_ENVS: usize = 4096;
 
@@ -514,6 +528,9 @@ pub struct CoordTrainConfig {
     /// Alternative masks L_C compares with (thesis eq. 3.8): `optout` (default, each decision
     /// flipped alone, thesis §3.2.1's per-agent refinement), `inverse` or `true`.
     pub loss: CoordLoss,
+    /// How a decision's gain enters L_C: `expected` (default, π · gain) or `cross_entropy`
+    /// (−ln(1 − π) · gain, whose gradient does not vanish when π saturates).
+    pub objective: CoordObjective,
     /// Chunks of each batch the Coordinator loss is computed on (the first k of the random
     /// sample); 0 = all B. Fewer cuts the update's most expensive part — the Coordinator's
     /// BiGRU with gradient — at the price of a noisier L_C (the release trains the
@@ -537,6 +554,7 @@ impl Default for CoordTrainConfig {
             lr_decay_end: 1.0,
             lr_final_frac: 1.0,
             loss: CoordLoss::Optout,
+            objective: CoordObjective::Expected,
             batch: 0,
             weights: true,
             mask_flip: 0.0,

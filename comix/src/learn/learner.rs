@@ -3,7 +3,7 @@
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::store::ModuleRecord;
-use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::activation::{log_sigmoid, relu, sigmoid};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::sync::mpsc::{Receiver, SyncSender};
@@ -18,7 +18,7 @@ use super::optim::{
 };
 use super::profile::{Part, update_costs};
 use crate::Error;
-use crate::config::{Config, CoordLoss, EmaFor, TargetUpdate, TdLoss, TrainConfig};
+use crate::config::{Config, CoordLoss, CoordObjective, EmaFor, TargetUpdate, TdLoss, TrainConfig};
 use crate::env::EnvInfo;
 use crate::fast::serial;
 use crate::model::{
@@ -809,11 +809,10 @@ impl Learner {
         let pair_mask = coord_pairs(inp, present_now, k); // [n, C·k, n]
         let chosen = sub(inp.listen.clone()); // [n, C·k, n] the option taken when acting
         // π_ik = softmax probability of the option chosen for pair (i, k).
-        let p_listen = sigmoid(logits.clone().narrow(3, 1, 1) - logits.narrow(3, 0, 1))
-            .reshape([n, rows_k, n]);
-        let p_listen_plain = p_listen.clone().without_autodiff();
-        let pi = chosen.clone() * p_listen.clone()
-            + (chosen.clone().neg() + 1.0) * (p_listen.neg() + 1.0);
+        // z = ℓ_1 − ℓ_0. // [n, C·k, n]
+        let z = (logits.clone().narrow(3, 1, 1) - logits.narrow(3, 0, 1)).reshape([n, rows_k, n]);
+        let p_listen_plain = sigmoid(z.clone()).without_autodiff();
+        let pi = decision_factor(z, chosen.clone(), self.train.coord.objective);
         let weight = match self.train.coord.loss {
             CoordLoss::Optout => pair_mask.clone(),
             // One alternative per receiver: its gain spread over its pairs (mean over k).
@@ -1182,6 +1181,26 @@ impl SidePlace {
             SidePlace::Caller
         } else {
             SidePlace::OwnThread
+        }
+    }
+}
+
+/// What multiplies each decision's gain in L_C (`train.coord.objective`), from the logit
+/// margin `z = ℓ_1 − ℓ_0` and the option chosen (`chosen`: 1 = listen), all `[n, R, n]`:
+/// `expected` π, the chosen option's probability (σ(z) or 1 − σ(z)); `cross_entropy`
+/// −ln(1 − π) = −ln σ(−s) with s = ±z the chosen option's margin.
+pub(super) fn decision_factor(
+    z: Tensor<3>,
+    chosen: Tensor<3>,
+    objective: CoordObjective,
+) -> Tensor<3> {
+    match objective {
+        CoordObjective::Expected => {
+            let p_listen = sigmoid(z);
+            chosen.clone() * p_listen.clone() + (chosen.neg() + 1.0) * (p_listen.neg() + 1.0)
+        }
+        CoordObjective::CrossEntropy => {
+            log_sigmoid((z * (chosen.mul_scalar(2.0) - 1.0)).neg()).neg()
         }
     }
 }

@@ -8,9 +8,12 @@ use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::batch::{Inputs, greedy_steps, n_step_targets};
+use super::learner::decision_factor;
 use super::*;
 use crate::Error;
-use crate::config::{AgentConfig, Combine, Config, CoordLoss, Share, TargetUpdate, TdLoss};
+use crate::config::{
+    AgentConfig, Combine, Config, CoordLoss, CoordObjective, Share, TargetUpdate, TdLoss,
+};
 use crate::env::EnvInfo;
 use crate::model::{Mixer, Policy, RecurrentState, default_device, mean_intent};
 
@@ -277,8 +280,15 @@ fn listen_probability(learner: &Learner, batch: &Batch) -> Vec<f32> {
 
 #[test]
 fn coordinator_loss_moves_a_planted_better_choice_up() {
+    for objective in [CoordObjective::Expected, CoordObjective::CrossEntropy] {
+        planted_better_choice_moves_up(objective);
+    }
+}
+
+fn planted_better_choice_moves_up(objective: CoordObjective) {
     let mut cfg = config(true, Combine::Additive);
     cfg.train.coord.lr = 1e-2;
+    cfg.train.coord.objective = objective;
     let n = 2;
     let mut batch = acted_batch(&cfg, &info(n), 4, 2, 9);
     // Nobody listened when acting.
@@ -338,13 +348,70 @@ fn coordinator_loss_moves_a_planted_better_choice_up() {
         let (b01, a01) = (before[r * n + 1], after[r * n + 1]);
         assert!(
             a01 > b01,
-            "row {r}: p(0 listens to 1) {b01} → {a01} must rise"
+            "{objective:?}, row {r}: p(0 listens to 1) {b01} → {a01} must rise"
         );
         let (b10, a10) = (before[(batch.b + r) * n], after[(batch.b + r) * n]);
         assert_eq!(
             a10, b10,
             "row {r}: receiver 1 had nothing to gain, its Coordinator is untouched"
         );
+    }
+}
+
+#[test]
+fn the_cross_entropy_objective_keeps_its_gradient_on_a_confident_wrong_decision() {
+    // z = ℓ_1 − ℓ_0 of four decisions, all "listen" chosen; the last two saturated.
+    let dev = default_device().autodiff();
+    let zs = [0.0f32, 2.0, 8.0, 20.0];
+    let sig = |z: f32| 1.0 / (1.0 + (-f64::from(z)).exp());
+    for objective in [CoordObjective::Expected, CoordObjective::CrossEntropy] {
+        let z =
+            Tensor::<3>::from_data(TensorData::new(zs.to_vec(), [1, 1, 4]), &dev).require_grad();
+        let chosen = Tensor::<3>::ones([1, 1, 4], &dev);
+        let f = decision_factor(z.clone(), chosen.clone(), objective);
+        let g: Vec<f32> = z
+            .grad(&f.clone().sum().backward())
+            .unwrap()
+            .into_data()
+            .try_into_vec()
+            .unwrap();
+        let f: Vec<f32> = f.into_data().try_into_vec().unwrap();
+        for (k, &zk) in zs.iter().enumerate() {
+            let p = sig(zk);
+            let (want, dwant) = match objective {
+                CoordObjective::Expected => (p, p * (1.0 - p)),
+                // −ln(1 − p) = softplus(z); its slope is p.
+                CoordObjective::CrossEntropy => ((1.0 + f64::from(zk).exp()).ln(), p),
+            };
+            assert!(
+                (f64::from(f[k]) - want).abs() < 1e-4 * want.max(1.0),
+                "{objective:?} factor at z = {zk}: {}",
+                f[k]
+            );
+            assert!(
+                (f64::from(g[k]) - dwant).abs() < 1e-5,
+                "{objective:?} slope at z = {zk}: {}",
+                g[k]
+            );
+        }
+        // The chosen "not listen" mirrors it: z → −z.
+        let ignore = decision_factor(z.clone().neg(), chosen.zeros_like(), objective);
+        let same: Vec<f32> = ignore.into_data().try_into_vec().unwrap();
+        assert!(
+            same.iter()
+                .zip(&f)
+                .all(|(a, b)| (a - b).abs() < 1e-5 * b.max(1.0)),
+            "{objective:?}: {same:?} vs {f:?}"
+        );
+        if objective == CoordObjective::CrossEntropy {
+            assert!(
+                g[3] > 0.99,
+                "a confident wrong decision keeps a slope of ≈ 1: {}",
+                g[3]
+            );
+        } else {
+            assert!(g[3] < 1e-8, "π(1 − π) vanishes: {}", g[3]);
+        }
     }
 }
 
