@@ -311,6 +311,14 @@ fn a_paced_actor_keeps_to_its_window_and_goes_on_as_the_learner_takes_data_in() 
         })
         .wait()
         .unwrap();
+    // Up as learner 0, the epoch of the weights above, as the learner announces itself
+    // (learner/src/node.rs): an actor joins only once the run's liveliness answer holds the
+    // token of the learner whose weights it took (`Links::claim`, actor/src/node.rs).
+    let _up = router
+        .liveliness()
+        .declare_token(keys::alive(&run, proto::Role::Learner, 0).unwrap())
+        .wait()
+        .unwrap();
     let received = Arc::new(AtomicU64::new(0));
     let counter = received.clone();
     let _chunks = router
