@@ -319,7 +319,7 @@ impl Learner {
         // h'_t = GRU_i(x_t, h_{t−1}) from the stored chunk-start state. // [n, R, h], [n, B, h]
         let (h_seq, h_t) = q_net.unroll(x_all.clone().narrow(1, 0, c * b), inp.h0.clone(), b);
         let q_self = q_net.q_self(h_seq.clone()); // [n, R, A]
-        // E_i's first layer for every sender; its last runs after the mean. // [n, R, n, h]
+        // E_i's first layer for every sender; its last runs after the mean. // [g, R, n, h]
         let intents = q_net.intents.as_ref().map(|e| e.hidden(inp.table.clone()));
         let (q, q_coord) = match (&intents, &q_net.intents) {
             (Some(u), Some(e)) => {
@@ -857,11 +857,11 @@ impl Learner {
         online: OnlinePlain,
     ) -> Tensor<3> {
         let d = self.dims;
-        let (n, b, c) = (d.n_agents, inp.b, inp.c);
+        let (b, c) = (inp.b, inp.c);
         let (rows, rows_k) = (c * b, c * k);
         let sub = |t: Tensor<3>| chunk_rows(t, c, b, 0, k);
-        let [_, _, senders, hd] = online.u.dims();
-        let u_k = sub(online.u.reshape([n, rows, senders * hd])).reshape([n, rows_k, senders, hd]);
+        let [g, _, senders, hd] = online.u.dims(); // g: 1 with a shared E, else n
+        let u_k = sub(online.u.reshape([g, rows, senders * hd])).reshape([g, rows_k, senders, hd]);
         let states_k = inp
             .states
             .clone()
@@ -1246,7 +1246,7 @@ impl SidePasses {
 
 /// The Q branch's plain outputs that L_C's gains re-run the combination from.
 pub(super) struct OnlinePlain {
-    /// `[n, R, n, h]` intents
+    /// `[g, R, n, h]` intents' first layer ([`crate::model::IntentNet::hidden`]: g = 1 shared)
     u: Tensor<4>,
     /// `[n, R, A]`
     q_self: Tensor<3>,
@@ -1284,7 +1284,8 @@ pub(super) struct OnlineUnroll {
     h_seq: Tensor<3>,
     /// `[n, R, A]`
     q_self: Tensor<3>,
-    /// `[n, R, n, h]` intents of the stored messages (`None` without comm).
+    /// `[g, R, n, h]` E's first layer on the stored messages (g = 1 with a shared E; `None`
+    /// without comm).
     intents: Option<Tensor<4>>,
     /// `[n, R, A]` Q_i with the stored masks.
     q: Tensor<3>,

@@ -214,13 +214,20 @@ impl IntentNet {
     }
 
     /// The first layer for every receiver i and sender j, `relu(l1_i(m_j))`: `table [rows, n, P]`
-    /// → `[n, rows, n, h]`. The last layer is linear, so it runs after the mean over the
-    /// listened senders ([`Self::listened`]): n times fewer rows.
+    /// → `[g, rows, n, h]` with g = n receivers, or g = 1 for one shared E (`share = all`):
+    /// every receiver's copy is the same, so it is kept once, not n times (docs/design.md
+    /// "Speed"); [`mean_intent`] reads either. The last layer is linear, so it runs after the
+    /// mean over the listened senders ([`Self::listened`]): n times fewer rows.
     pub fn hidden(&self, table: Tensor<3>) -> Tensor<4> {
-        let [rows, n, _] = table.dims();
-        let u = self.per_receiver(table, |x| relu(self.l1.forward(x))); // [n, rows·n, h]
-        let h = u.dims()[2];
-        u.reshape([n, rows, n, h])
+        let [rows, n, p] = table.dims();
+        let x = table.reshape([1, rows * n, p]);
+        let u = if self.l1.slots() == 1 {
+            relu(self.l1.forward(x)) // [1, rows·n, h]
+        } else {
+            relu(self.l1.forward(x.expand([n, rows * n, p]))) // [n, rows·n, h]
+        };
+        let [g, _, h] = u.dims();
+        u.reshape([g, rows, n, h])
     }
 
     /// The mean listened intent ū_i = mean_j E_i(m_j) = l2_i(mean_j hidden_ij) (l2 is linear), 0
@@ -462,9 +469,10 @@ impl QNet {
             let (mean, any) = e.listened_alternatives(u, listen);
             return self.combine_alternatives(q_self, h, mean, any, k);
         }
-        let [n, rows, senders, hd] = u.dims();
+        let [_, rows, senders, hd] = u.dims();
+        let n = listen.dims()[0];
         let l2_w = e.l2.weight.val(); // [1, h, h]
-        // Every sender's hidden once (the receivers' copies are equal): [1, rows·n, h].
+        // Every sender's hidden once (a shared E keeps one copy): [1, rows·n, h].
         let u1 = u.narrow(0, 0, 1).reshape([1, rows * senders, hd]);
         let z = grouped_matmul(grouped_matmul(u1, l2_w), w.clone()); // [1, rows·n, m]
         let m = z.dims()[2];
@@ -539,25 +547,46 @@ fn repeat_rows(t: Tensor<3>, k: usize) -> Tensor<3> {
 /// Mean of the listened intents: `u [n, rows, n, h]`, `listen [n, rows, n]` (0/1) →
 /// (`ū [n, rows, h]`, `any [n, rows, 1]`).
 pub fn mean_intent(u: Tensor<4>, listen: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
-    let [n, rows, senders, h] = u.dims();
+    let [g, rows, senders, h] = u.dims();
+    let n = listen.dims()[0];
     let count = listen.clone().sum_dim(2); // [n, rows, 1]
-    let sum = listen
-        .reshape([n * rows, 1, senders])
-        .matmul(u.reshape([n * rows, senders, h])) // [n·rows, 1, h]
-        .reshape([n, rows, h]);
+    let sum = if g == 1 && n > 1 {
+        // One copy for every receiver ([`IntentNet::hidden`] of a shared E): per row, one
+        // product of all receivers' masks with it. [rows, n, senders]·[rows, senders, h]
+        listen
+            .swap_dims(0, 1)
+            .matmul(u.reshape([rows, senders, h])) // [rows, n, h]
+            .swap_dims(0, 1)
+    } else {
+        listen
+            .reshape([n * rows, 1, senders])
+            .matmul(u.reshape([n * rows, senders, h])) // [n·rows, 1, h]
+            .reshape([n, rows, h])
+    };
     (sum / count.clone().clamp_min(1.0), count.clamp_max(1.0))
 }
 
 /// The same for `k` alternative masks per receiver and row: `listen [n, rows, k, n]` →
 /// (`ū [n, rows·k, h]`, `any [n, rows·k, 1]`).
 pub fn mean_intent_alternatives(u: Tensor<4>, listen: Tensor<4>) -> (Tensor<3>, Tensor<3>) {
-    let [n, rows, senders, h] = u.dims();
-    let k = listen.dims()[2];
+    let [g, rows, senders, h] = u.dims();
+    let [n, _, k, _] = listen.dims();
     let count = listen.clone().sum_dim(3).reshape([n, rows * k, 1]);
-    let sum = listen
-        .reshape([n * rows, k, senders])
-        .matmul(u.reshape([n * rows, senders, h])) // [n·rows, k, h]
-        .reshape([n, rows * k, h]);
+    let sum = if g == 1 && n > 1 {
+        // One copy for every receiver, as in [`mean_intent`].
+        listen
+            .swap_dims(0, 1) // [rows, n, k, senders]
+            .reshape([rows, n * k, senders])
+            .matmul(u.reshape([rows, senders, h])) // [rows, n·k, h]
+            .reshape([rows, n, k, h])
+            .swap_dims(0, 1)
+            .reshape([n, rows * k, h])
+    } else {
+        listen
+            .reshape([n * rows, k, senders])
+            .matmul(u.reshape([n * rows, senders, h])) // [n·rows, k, h]
+            .reshape([n, rows * k, h])
+    };
     (sum / count.clone().clamp_min(1.0), count.clamp_max(1.0))
 }
 
@@ -886,32 +915,76 @@ pub(crate) mod tests {
 
     #[test]
     fn the_listened_mean_equals_the_mean_of_every_intent() {
-        let dev = default_device();
-        let d = NetDims {
-            n_agents: 4,
-            ..dims(true, Combine::Additive, false, 2)
-        };
-        let net = with_random_biases(CoMixNet::new(d, 8, &dev), 2);
-        let e = net.q.intents.as_ref().unwrap();
-        let (n, rows) = (d.n_agents, 3);
-        let mut init = Init::new(5);
-        let table = random(&mut init, [rows, n, d.msg_dim()], &dev);
-        // Row 0: nobody listened to (ū must be 0, not l2's bias); the others mixed.
+        for share in [Share::None, Share::All] {
+            let dev = default_device();
+            let d = NetDims {
+                n_agents: 4,
+                share,
+                ..dims(true, Combine::Additive, false, 2)
+            };
+            let net = with_random_biases(CoMixNet::new(d, 8, &dev), 2);
+            let e = net.q.intents.as_ref().unwrap();
+            let (n, rows) = (d.n_agents, 3);
+            let mut init = Init::new(5);
+            let table = random(&mut init, [rows, n, d.msg_dim()], &dev);
+            let listen = mixed_listen(n, rows, &dev);
+            // A shared E keeps one copy of its first layer for every receiver.
+            let want_g = if share == Share::All { 1 } else { n };
+            assert_eq!(e.hidden(table.clone()).dims()[0], want_g, "{share:?}");
+            let (want, want_any) = mean_intent(e.forward(table.clone()), listen.clone());
+            let (got, any) = e.listened(e.hidden(table.clone()), listen.clone());
+            assert_close(&data(got), &data(want), 1e-5, "ū");
+            assert_eq!(data(any), data(want_any));
+            let alt = listen.reshape([n, rows, 1, n]).expand([n, rows, 2, n]);
+            let (want, _) = mean_intent_alternatives(e.forward(table.clone()), alt.clone());
+            let (got, _) = e.listened_alternatives(e.hidden(table), alt);
+            assert_close(&data(got), &data(want), 1e-5, "ū of alternatives");
+        }
+    }
+
+    /// Row 0: nobody listened to (ū must be 0, not l2's bias); the others mixed. `[n, rows, n]`
+    fn mixed_listen(n: usize, rows: usize, dev: &Device) -> Tensor<3> {
         let listen_v: Vec<f32> = (0..n * rows * n)
             .map(|x| {
                 let (i, r, j) = (x / (rows * n), (x / n) % rows, x % n);
                 f32::from(u8::from(r > 0 && i != j && (i + j + r) % 2 == 0))
             })
             .collect();
-        let listen = Tensor::<3>::from_data(TensorData::new(listen_v, [n, rows, n]), &dev);
-        let (want, want_any) = mean_intent(e.forward(table.clone()), listen.clone());
-        let (got, any) = e.listened(e.hidden(table.clone()), listen.clone());
-        assert_close(&data(got), &data(want), 1e-5, "ū");
-        assert_eq!(data(any), data(want_any));
-        let alt = listen.reshape([n, rows, 1, n]).expand([n, rows, 2, n]);
-        let (want, _) = mean_intent_alternatives(e.forward(table.clone()), alt.clone());
-        let (got, _) = e.listened_alternatives(e.hidden(table), alt);
-        assert_close(&data(got), &data(want), 1e-5, "ū of alternatives");
+        Tensor::<3>::from_data(TensorData::new(listen_v, [n, rows, n]), dev)
+    }
+
+    #[test]
+    fn one_copy_of_the_intents_gives_the_means_and_gradients_of_n_copies() {
+        // `mean_intent` of u [1, rows, n, h] against the same u repeated for every receiver.
+        let dev = default_device().autodiff();
+        let (n, rows, h) = (4, 3, 5);
+        let mut init = Init::new(9);
+        let listen = mixed_listen(n, rows, &dev);
+        let alt = listen
+            .clone()
+            .reshape([n, rows, 1, n])
+            .expand([n, rows, 2, n]);
+        let u1 = random(&mut init, [1, rows * n, h], &dev).reshape([1, rows, n, h]);
+        let weights = random(&mut init, [n, rows * 2, h], &dev);
+        for (name, alternatives) in [("mean", false), ("alternatives", true)] {
+            let run = |u: Tensor<4>| {
+                let (mean, _) = if alternatives {
+                    mean_intent_alternatives(u, alt.clone())
+                } else {
+                    mean_intent(u, listen.clone())
+                };
+                let w = weights.clone().narrow(1, 0, mean.dims()[1]);
+                (mean.clone(), (mean * w).sum())
+            };
+            let one = u1.clone().require_grad();
+            let (mean_one, loss_one) = run(one.clone());
+            let g_one = data(one.grad(&loss_one.backward()).expect("grad of one copy"));
+            let many = u1.clone().require_grad();
+            let (mean_many, loss_many) = run(many.clone().expand([n, rows, n, h]));
+            let g_many = data(many.grad(&loss_many.backward()).expect("grad of n copies"));
+            assert_close(&data(mean_one), &data(mean_many), 1e-5, name);
+            assert_close(&g_one, &g_many, 1e-5, name);
+        }
     }
 
     /// Naive BiGRU of receiver i over an explicit (shortened) sender list, one row.

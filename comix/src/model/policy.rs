@@ -421,7 +421,7 @@ impl Policy {
 
         // Intents u_ij = E_i(m_j), mean over the listened peers (E_i's last layer after the
         // mean, `IntentNet::listened`), combination.
-        let u = intent_net.hidden(table); // [n, E, n, h]
+        let u = intent_net.hidden(table); // [g, E, n, h]
         let listen_t = Tensor::<3>::from_data(TensorData::new(listen_f, [n, rows, n]), dev);
         let (mean, any) = intent_net.listened(u, listen_t);
         let q_t = self
