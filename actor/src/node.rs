@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use bus::topic::Next;
 use bus::wire::{Origin, chunk_to_wire, episode_stats};
-use bus::{Presence, Qos, Queue, Receiver, Sender, Session, Token};
+use bus::{Presence, PresenceEvent, Qos, Queue, Receiver, Sender, Session, Token};
 use comix::config::Config;
 use comix::explore::ActionSelection;
 use comix::model::Policy;
@@ -272,27 +272,32 @@ impl Links {
     }
 }
 
-/// Learner presence as seen through liveliness tokens.
+/// Learner presence as seen through liveliness tokens: the learner tokens present, by id.
+/// A set, not a count: after a network cut the router can announce a token again that this
+/// actor never saw go, and a count would then stay above 0 when the learner dies.
 #[derive(Default)]
 struct LearnerWatch {
-    present: u32,
+    present: std::collections::BTreeSet<String>,
     lost: bool,
 }
 
 impl LearnerWatch {
     fn poll(&mut self, presence: &Presence) {
         while let Some(ev) = presence.try_next() {
-            if ev.role != Role::Learner {
-                continue;
-            }
-            if ev.joined {
-                self.present += 1;
-            } else {
-                self.present = self.present.saturating_sub(1);
-                if self.present == 0 {
-                    self.lost = true;
-                }
-            }
+            self.take(ev);
+        }
+    }
+
+    /// One presence change: lost when a learner token goes and none is left.
+    fn take(&mut self, ev: PresenceEvent) {
+        if ev.role != Role::Learner {
+            return;
+        }
+        if ev.joined {
+            self.present.insert(ev.id);
+        } else {
+            self.present.remove(&ev.id);
+            self.lost |= self.present.is_empty();
         }
     }
 }
@@ -822,6 +827,34 @@ impl<'a> ActorNode<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn event(role: Role, id: &str, joined: bool) -> PresenceEvent {
+        PresenceEvent {
+            role,
+            id: id.into(),
+            joined,
+        }
+    }
+
+    #[test]
+    fn a_learner_announced_twice_is_lost_when_its_token_goes_once() {
+        let mut watch = LearnerWatch::default();
+        watch.take(event(Role::Learner, "1", true));
+        // Announced again after a network cut, never seen to go in between.
+        watch.take(event(Role::Learner, "1", true));
+        watch.take(event(Role::Actor, "0-7", false));
+        assert!(!watch.lost, "an actor's token is not the learner's");
+        watch.take(event(Role::Learner, "1", false));
+        assert!(watch.lost, "the learner's one token went");
+        // A second learner's token keeps it found.
+        let mut watch = LearnerWatch::default();
+        watch.take(event(Role::Learner, "1", true));
+        watch.take(event(Role::Learner, "2", true));
+        watch.take(event(Role::Learner, "1", false));
+        assert!(!watch.lost, "learner 2 is still there");
+        watch.take(event(Role::Learner, "2", false));
+        assert!(watch.lost);
+    }
 
     #[test]
     fn a_broadcast_is_believed_one_bounded_step_ahead_only() {
