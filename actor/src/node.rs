@@ -6,18 +6,21 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use bus::topic::Next;
-use bus::wire::{Origin, chunk_to_wire, episode_stats};
+use bus::wire::{Origin, batch_to_wire, chunk_to_wire, episode_stats};
 use bus::{Presence, PresenceEvent, Qos, Queue, Receiver, Sender, Session, Token};
-use comix::config::Config;
+use comix::config::{Algo, Config};
 use comix::explore::ActionSelection;
 use comix::model::Policy;
 use comix::runner::{Runner, StepReport, heard_over_bus};
 use proto::bus::SessionSettings;
-use proto::{Control, EpisodeStats, Role, RunId, Status, TransitionChunk, Weights, keys};
+use proto::{
+    Control, EpisodeBatch, EpisodeStats, Role, RunId, Status, TransitionChunk, Weights, keys,
+};
 use tracing::{info, warn};
 
 use crate::Error;
 use crate::agent::{Agent, Inbox, InboxCounters, StepId};
+use crate::ic3net::{Ic3Report, Ic3Side};
 use crate::pace::Pacer;
 
 /// How this actor joins the run.
@@ -113,6 +116,8 @@ struct Links {
     run: RunId,
     id: u32,
     transitions: Sender<TransitionChunk>,
+    /// The IC3Net baseline's batches, on the same topic (an actor's training data).
+    batches: Sender<EpisodeBatch>,
     episodes: Sender<EpisodeStats>,
     weights: Receiver<Weights>,
     control: Receiver<Control>,
@@ -149,6 +154,7 @@ impl Links {
     fn on(session: Session, run: &RunId, id: u32) -> Result<Self, Error> {
         Ok(Self {
             transitions: session.sender(keys::transitions(run, id), Qos::RELIABLE)?,
+            batches: session.sender(keys::transitions(run, id), Qos::RELIABLE)?,
             episodes: session.sender(keys::episodes(run, id), Qos::RELIABLE)?,
             weights: session.receiver(keys::weights(run), Queue::Fifo(8))?,
             control: session.receiver(keys::control(run), Queue::Fifo(64))?,
@@ -342,6 +348,46 @@ struct Slot {
     missing_pairs: u64,
 }
 
+/// What acts: CoMix's policy and runner, or the IC3Net baseline's on-policy side.
+// One per actor process, built once and never moved in a loop: the variants' sizes do not matter.
+#[allow(clippy::large_enum_variant)]
+enum Engine {
+    Comix { policy: Policy, runner: Runner },
+    Ic3(Ic3Side),
+}
+
+impl Engine {
+    /// The env rows hosted.
+    fn n_envs(&self) -> usize {
+        match self {
+            Engine::Comix { runner, .. } => runner.n_envs(),
+            Engine::Ic3(side) => side.n_envs(),
+        }
+    }
+
+    /// Load a weights record of a newer version.
+    fn load(&mut self, record: &[u8]) -> Result<(), comix::Error> {
+        match self {
+            Engine::Comix { policy, .. } => policy.load_bytes(record),
+            Engine::Ic3(side) => side.load(record),
+        }
+    }
+
+    /// Drop what is open (a rejoin: a new epoch never splices onto the old one).
+    fn discard_open(&mut self) {
+        match self {
+            Engine::Comix { runner, .. } => runner.discard_open_chunks(),
+            Engine::Ic3(side) => side.restart_batch(),
+        }
+    }
+}
+
+/// What one step produced.
+enum Stepped {
+    Comix(StepReport),
+    Ic3(Box<Ic3Report>),
+}
+
 /// Whether the actor may step now (see [`Pacer`]).
 enum Pace {
     Go,
@@ -356,8 +402,7 @@ struct ActorNode<'a> {
     links: Links,
     agents: Vec<Agent>,
     inbox: Inbox,
-    policy: Policy,
-    runner: Runner,
+    engine: Engine,
     /// The actor's epoch: new on every (re)join, so sequences never splice across one.
     epoch: u64,
     /// The epoch of the learner joined: only its weights and control are taken.
@@ -452,11 +497,29 @@ impl<'a> ActorNode<'a> {
         };
         links.claim(epoch, first.learner, stop)?;
         links.announce(epoch)?;
-        let policy =
-            Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(|e| Error::Weights {
-                version: first.version,
-                message: e.to_string(),
-            })?;
+        let weights_error = |e: comix::Error| Error::Weights {
+            version: first.version,
+            message: e.to_string(),
+        };
+        let mut cfg_env = cfg.clone();
+        if let Some(e) = opts.n_envs {
+            cfg_env.train.n_envs = e;
+        }
+        let seed = cfg.seed ^ (u64::from(opts.id) + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ epoch;
+        let (engine, p) = match cfg.agent.algo {
+            Algo::Ic3net => {
+                let side = Ic3Side::new(cfg, &first.record, cfg_env.train.n_envs, seed)?;
+                let p = side.msg_dim();
+                (Engine::Ic3(side), p)
+            }
+            _ => {
+                let policy =
+                    Policy::from_bytes(&cfg.agent, &info, &first.record).map_err(weights_error)?;
+                let runner = Runner::for_training(&cfg_env, &policy, seed);
+                let p = policy.msg_dim();
+                (Engine::Comix { policy, runner }, p)
+            }
+        };
         info!(
             actor = opts.id,
             epoch,
@@ -464,13 +527,7 @@ impl<'a> ActorNode<'a> {
             learner = first.learner,
             "joined the learner"
         );
-        let mut cfg_env = cfg.clone();
-        if let Some(e) = opts.n_envs {
-            cfg_env.train.n_envs = e;
-        }
-        let seed = cfg.seed ^ (u64::from(opts.id) + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ epoch;
-        let runner = Runner::for_training(&cfg_env, &policy, seed);
-        let (e_count, n, p) = (runner.n_envs(), info.n_agents, policy.msg_dim());
+        let (e_count, n) = (engine.n_envs(), info.n_agents);
         let mut pacer = Pacer::new(cfg, e_count);
         pacer.learner_ingested(first.env_steps, 0);
         pacer.reopen();
@@ -481,8 +538,7 @@ impl<'a> ActorNode<'a> {
             links,
             agents,
             inbox,
-            policy,
-            runner,
+            engine,
             epoch,
             learner: first.learner,
             foreign_seen: false,
@@ -572,7 +628,7 @@ impl<'a> ActorNode<'a> {
                 }
                 continue;
             }
-            match self.policy.load_bytes(&w.record) {
+            match self.engine.load(&w.record) {
                 Ok(()) => {
                     self.version = w.version;
                     self.learner_env_steps = w.env_steps;
@@ -621,7 +677,7 @@ impl<'a> ActorNode<'a> {
             epoch = self.epoch,
             "learner vanished; waiting to rejoin"
         );
-        self.runner.discard_open_chunks();
+        self.engine.discard_open();
         self.epoch = new_epoch(self.opts.id);
         self.seq = 0;
         self.links.announce(self.epoch)?;
@@ -638,12 +694,10 @@ impl<'a> ActorNode<'a> {
             };
             return Ok(Some(reason.into()));
         };
-        self.policy
-            .load_bytes(&w.record)
-            .map_err(|e| Error::Weights {
-                version: w.version,
-                message: e.to_string(),
-            })?;
+        self.engine.load(&w.record).map_err(|e| Error::Weights {
+            version: w.version,
+            message: e.to_string(),
+        })?;
         self.version = w.version;
         self.learner = w.learner;
         self.learner_env_steps = w.env_steps;
@@ -664,6 +718,25 @@ impl<'a> ActorNode<'a> {
     fn pace(&mut self) -> Pace {
         if let Some(ingested) = self.view.poll(&mut self.links.status) {
             self.pacer.learner_ingested(ingested, self.view.actors);
+        }
+        if let Engine::Ic3(side) = &self.engine {
+            // On-policy: after a batch, the next version (or, past the wait, more episodes of
+            // this one for a learner still short of its batch).
+            let wait = Duration::from_millis(self.cfg.cluster.pace_wait_ms);
+            if side.waiting(self.version, wait) {
+                self.paused_since.get_or_insert_with(|| {
+                    self.summary.pace_waits += 1;
+                    Instant::now()
+                });
+                return Pace::Wait;
+            }
+            if let Some(since) = self.paused_since.take() {
+                self.summary.pace_wait_s += since.elapsed().as_secs_f64();
+                if side.sent_version() >= Some(self.version) {
+                    self.summary.pace_timeouts += 1; // no newer weights: one more batch
+                }
+            }
+            return Pace::Go;
         }
         if self.pacer.must_wait(self.view.actors) {
             let since = *self.paused_since.get_or_insert_with(|| {
@@ -698,22 +771,39 @@ impl<'a> ActorNode<'a> {
         }
     }
 
-    /// One step: phase 1 → intents out over the bus → peers' intents in → phase 2 → env.
-    fn step(&mut self) -> Result<StepReport, Error> {
+    /// One step: phase 1 → intents out over the bus → peers' intents in → phase 2 → env (the
+    /// IC3Net baseline: its messages out and in, then its network and the envs).
+    fn step(&mut self) -> Result<Stepped, Error> {
         let at = StepId {
             actor: self.opts.id,
             epoch: self.epoch,
             step: self.step,
         };
-        let (e_count, n, p) = (
-            self.runner.n_envs(),
-            self.agents.len(),
-            self.policy.msg_dim(),
-        );
+        let deadline = Duration::from_millis(self.cfg.cluster.step_deadline_ms);
+        let (policy, runner) = match &mut self.engine {
+            Engine::Comix { policy, runner } => (policy, runner),
+            Engine::Ic3(side) => {
+                let report = side.step(
+                    at,
+                    self.version,
+                    &mut self.agents,
+                    &mut self.inbox,
+                    deadline,
+                )?;
+                for (slot, m) in self.slots.iter_mut().zip(&report.missing) {
+                    slot.missing_pairs += m;
+                    slot.steps += 1;
+                }
+                self.step += 1;
+                self.summary.env_steps += report.env_steps;
+                return Ok(Stepped::Ic3(Box::new(report)));
+            }
+        };
+        let (e_count, n, p) = (runner.n_envs(), self.agents.len(), policy.msg_dim());
         // burn's kernels inline on this thread (see `comix::fast::serial`): the actors share
         // the cores with each other and the learner.
-        let own = comix::fast::serial(|| self.runner.begin_step(&self.policy));
-        let alive = self.runner.alive_before().to_vec();
+        let own = comix::fast::serial(|| runner.begin_step(policy));
+        let alive = runner.alive_before().to_vec();
         for agent in &mut self.agents {
             // An agent done in every env publishes nothing, and nobody waits for it.
             agent.publish_intent(at, self.version, n, own.messages(), own.greedy(), &alive)?;
@@ -721,7 +811,6 @@ impl<'a> ActorNode<'a> {
         let expect: Vec<bool> = (0..n)
             .map(|j| (0..e_count).any(|e| alive[e * n + j]))
             .collect();
-        let deadline = Duration::from_millis(self.cfg.cluster.step_deadline_ms);
         let got = self
             .inbox
             .collect(at, &expect, e_count, p, deadline, &mut self.table);
@@ -743,25 +832,35 @@ impl<'a> ActorNode<'a> {
         );
         let sampling = self.cfg.agent.coord_sampling;
         let report = comix::fast::serial(|| {
-            self.runner.finish_step(
-                &self.policy,
-                &own,
-                &self.table,
-                &self.present,
-                how,
-                sampling,
-            )
+            runner.finish_step(policy, &own, &self.table, &self.present, how, sampling)
         });
         self.step += 1;
         self.summary.env_steps += e_count as u64;
         self.pacer.sent(e_count as u64);
-        Ok(report)
+        Ok(Stepped::Comix(report))
     }
 
-    /// Stream the step's finished chunks and episode summaries to the learner.
-    fn publish(&mut self, report: StepReport) -> Result<(), Error> {
+    /// Stream the step's finished chunks (or batch) and episode summaries to the learner.
+    fn publish(&mut self, stepped: Stepped) -> Result<(), Error> {
+        let finished = match stepped {
+            Stepped::Comix(report) => {
+                self.publish_chunks(report.chunks);
+                report.finished
+            }
+            Stepped::Ic3(report) => {
+                if let Some(batch) = &report.batch {
+                    self.publish_batch(batch);
+                }
+                report.finished
+            }
+        };
+        self.publish_episodes(finished);
+        Ok(())
+    }
+
+    fn publish_chunks(&mut self, chunks: Vec<(usize, comix::replay::Chunk)>) {
         let n_actions = self.cfg.env.info().n_actions;
-        for (env_slot, chunk) in report.chunks {
+        for (env_slot, chunk) in chunks {
             let slot = self.slots[env_slot];
             let t0 = slot.steps.saturating_sub(chunk.len as u64) as u32;
             let msg = chunk_to_wire(&chunk, self.origin(env_slot), self.seq, t0, n_actions);
@@ -771,7 +870,33 @@ impl<'a> ActorNode<'a> {
                 Err(e) => warn!(error = %e, "could not publish a chunk"),
             }
         }
-        for ep in report.finished {
+    }
+
+    /// An IC3Net batch, acted with the version it was begun with.
+    fn publish_batch(&mut self, batch: &comix::baseline::ic3net_train::Rollout) {
+        let Engine::Ic3(side) = &self.engine else {
+            return;
+        };
+        let from = Origin {
+            policy_version: side.sent_version().unwrap_or(self.version),
+            ..self.origin(0)
+        };
+        let msg = batch_to_wire(
+            batch,
+            side.dims(),
+            from,
+            self.seq,
+            self.cfg.ic3net.detach_gap,
+        );
+        self.seq += 1;
+        match self.links.batches.put(&msg) {
+            Ok(()) => self.summary.chunks_sent += 1,
+            Err(e) => warn!(error = %e, "could not publish an episode batch"),
+        }
+    }
+
+    fn publish_episodes(&mut self, finished: Vec<comix::runner::FinishedEpisode>) {
+        for ep in finished {
             let stats = episode_stats(
                 &ep,
                 self.origin(ep.env_slot),
@@ -788,7 +913,6 @@ impl<'a> ActorNode<'a> {
                 warn!(error = %e, "could not publish episode stats");
             }
         }
-        Ok(())
     }
 
     fn origin(&self, env_slot: usize) -> Origin {

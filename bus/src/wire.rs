@@ -1,11 +1,14 @@
 //! Conversions between what the `comix` library produces and what travels on the bus: a
 //! replay [`Chunk`] ↔ a [`TransitionChunk`], a [`FinishedEpisode`] → [`EpisodeStats`]. Written
 //! once here; the actor sends with [`chunk_to_wire`] and [`episode_stats`], the learner takes
-//! chunks in with [`chunk_from_wire`].
+//! chunks in with [`chunk_from_wire`]; the IC3Net baseline's on-policy [`Rollout`] ↔ an
+//! [`EpisodeBatch`] ([`batch_to_wire`], [`batch_from_wire`]).
 
+use comix::baseline::ic3net::Ic3Dims;
+use comix::baseline::ic3net_train::Rollout;
 use comix::replay::Chunk;
 use comix::runner::FinishedEpisode;
-use proto::{EpisodeStats, TransitionChunk};
+use proto::{EpisodeBatch, EpisodeStats, TransitionChunk};
 
 /// Where a chunk or an episode comes from: the actor process, its epoch, the weights it acted
 /// with, and the env row.
@@ -133,6 +136,117 @@ pub fn episode_stats(ep: &FinishedEpisode, from: Origin, late: u64, missing: u64
     }
 }
 
+/// An actor's rollout (heard over the bus) for the wire: `from` the actor, its epoch and the
+/// weights version every step was acted with; `window` the BPTT window the rollout was cut by.
+pub fn batch_to_wire(
+    r: &Rollout,
+    dims: Ic3Dims,
+    from: Origin,
+    seq: u64,
+    window: usize,
+) -> EpisodeBatch {
+    let flags = |v: &[f32]| v.iter().map(|&x| u8::from(x > 0.5)).collect::<Vec<u8>>();
+    let (e, n) = (r.envs, dims.n_agents);
+    let heard = match &r.heard {
+        Some(h) => flags(h),
+        None => (0..r.steps_t * e * n * n)
+            .map(|k| u8::from((k / n) % n != k % n))
+            .collect(),
+    };
+    EpisodeBatch {
+        actor: from.actor,
+        epoch: from.epoch,
+        seq,
+        policy_version: from.policy_version,
+        n_envs: e as u16,
+        n_agents: n as u16,
+        obs_dim: dims.obs_dim as u16,
+        n_actions: dims.n_actions as u16,
+        hidden: dims.hidden as u32,
+        steps: r.steps_t as u32,
+        window: window as u32,
+        env_steps: r.env_steps as u64,
+        talk_rate: r.talk_rate.clamp(0.0, 1.0),
+        obs: r.obs.clone(),
+        alive: flags(&r.alive),
+        moves: r.moves.iter().map(|&m| m as u8).collect(),
+        gates: r.gates.iter().map(|&g| u8::from(g > 0)).collect(),
+        returns: r.ret.clone(),
+        heard,
+        window_h: r.window_starts.iter().flat_map(|w| w.0.clone()).collect(),
+        window_c: r.window_starts.iter().flat_map(|w| w.1.clone()).collect(),
+        window_gates: flags(
+            &r.window_starts
+                .iter()
+                .flat_map(|w| w.2.clone())
+                .collect::<Vec<_>>(),
+        ),
+    }
+}
+
+/// A validated wire batch as a rollout, checking it fits this run's network (`dims`) and BPTT
+/// window.
+pub fn batch_from_wire(m: &EpisodeBatch, dims: Ic3Dims, window: usize) -> Result<Rollout, String> {
+    let want = (
+        dims.n_agents,
+        dims.obs_dim,
+        dims.n_actions,
+        dims.hidden,
+        window,
+    );
+    let got = (
+        usize::from(m.n_agents),
+        usize::from(m.obs_dim),
+        usize::from(m.n_actions),
+        m.hidden as usize,
+        m.window as usize,
+    );
+    if got != want {
+        return Err(format!(
+            "(agents, obs_dim, actions, hidden, window) = {got:?}, the run's are {want:?}"
+        ));
+    }
+    let floats = |v: &[u8]| v.iter().map(|&x| f32::from(x)).collect::<Vec<f32>>();
+    let (e, n, h) = (usize::from(m.n_envs), dims.n_agents, dims.hidden);
+    let windows = (m.steps as usize).div_ceil(window.max(1));
+    let window_starts = (0..windows)
+        .map(|w| {
+            let (sh, sg) = (
+                w * e * n * h..(w + 1) * e * n * h,
+                w * e * n..(w + 1) * e * n,
+            );
+            (
+                m.window_h[sh.clone()].to_vec(),
+                m.window_c[sh].to_vec(),
+                floats(&m.window_gates[sg]),
+            )
+        })
+        .collect();
+    let r = Rollout {
+        envs: e,
+        steps_t: m.steps as usize,
+        obs: m.obs.clone(),
+        alive: floats(&m.alive),
+        moves: m.moves.iter().map(|&x| i64::from(x)).collect(),
+        gates: m.gates.iter().map(|&x| i64::from(x)).collect(),
+        ret: m.returns.clone(),
+        heard: Some(floats(&m.heard)),
+        window_starts,
+        env_steps: m.env_steps as usize,
+        episodes: Vec::new(),
+        talk_rate: m.talk_rate,
+    };
+    r.check(dims, window)?;
+    if r.env_steps == 0 || r.env_steps > r.steps_t * e {
+        // The loss's divisor: at least one step, at most one per env row and step.
+        return Err(format!(
+            "env_steps is {}, with {} steps of {e} envs",
+            r.env_steps, r.steps_t
+        ));
+    }
+    Ok(r)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -201,5 +315,67 @@ mod tests {
         };
         let err = chunk_from_wire(&m, other).unwrap_err();
         assert!(err.contains("P=4") && err.contains("P=6"), "{err}");
+    }
+
+    /// A tiny Switch's IC3Net batch.
+    fn batch() -> (Rollout, Ic3Dims) {
+        use comix::baseline::ic3net_train::{Ic3Learner, Ic3Settings, make_envs, sampler};
+        use comix::env::{EnvConfig, SwitchConfig};
+        let env = EnvConfig::Switch(SwitchConfig {
+            n_agents: 2,
+            horizon: 12,
+            ..SwitchConfig::default()
+        });
+        let dims = Ic3Dims::of(&env.info(), 4, 1);
+        let learner = Ic3Learner::new(dims, Ic3Settings::default(), 1);
+        let r = learner.play(&mut make_envs(&env, 2, 3), false, &mut sampler(2));
+        (r, dims)
+    }
+
+    #[test]
+    fn an_episode_batch_survives_the_wire_and_one_of_another_network_is_refused() {
+        let (r, dims) = batch();
+        let m = batch_to_wire(&r, dims, origin(), 5, 10);
+        let frame = proto::encode(&m).unwrap();
+        let back: EpisodeBatch = proto::decode(&frame).expect("a valid frame");
+        assert_eq!(
+            (back.actor, back.epoch, back.seq, back.policy_version),
+            (3, 9, 5, 12)
+        );
+        let again = batch_from_wire(&back, dims, 10).expect("fits the run");
+        assert_eq!(
+            (again.envs, again.steps_t, again.env_steps),
+            (r.envs, r.steps_t, r.env_steps)
+        );
+        assert_eq!(
+            (&again.obs, &again.moves, &again.gates),
+            (&r.obs, &r.moves, &r.gates)
+        );
+        assert_eq!((&again.alive, &again.ret), (&r.alive, &r.ret));
+        assert_eq!(again.window_starts, r.window_starts);
+        // One process heard every talker: the wire says so pair by pair.
+        let n = dims.n_agents;
+        let heard = again.heard.expect("a mask");
+        assert!(
+            heard
+                .iter()
+                .enumerate()
+                .all(|(k, &x)| x == f32::from((k / n) % n != k % n))
+        );
+        let other = Ic3Dims { hidden: 8, ..dims };
+        assert!(
+            batch_from_wire(&back, other, 10)
+                .unwrap_err()
+                .contains("hidden")
+        );
+        assert!(
+            batch_from_wire(&back, dims, 5).is_err(),
+            "another BPTT window"
+        );
+        // A frame whose lengths disagree with its shape is refused at decoding.
+        let mut cut = m.clone();
+        cut.returns.pop();
+        let bad = proto::encode(&cut).unwrap();
+        assert!(proto::decode::<EpisodeBatch>(&bad).is_err());
     }
 }

@@ -402,11 +402,11 @@ fn the_clusters_children_stop_cleanly_when_the_launcher_is_killed() {
     assert!(run.join("checkpoint.bin").exists());
 }
 
-/// The actor's closing line in `actor-0.log`: (weights version, applied, rejected).
+/// The actor's closing line in `actor-K.log`: (weights version, applied, rejected).
 fn actor_weights(log: &str) -> (u64, u64, u64) {
     let line = log
         .lines()
-        .find(|l| l.starts_with("actor 0:"))
+        .find(|l| l.starts_with("actor ") && l.contains(" env steps, "))
         .unwrap_or_else(|| panic!("no closing line in {log}"));
     let after = line.split("weights v").nth(1).unwrap();
     let version = after.split(' ').next().unwrap().parse().unwrap();
@@ -863,4 +863,115 @@ fn an_atoc_run_resumes_from_its_checkpoint_with_a_larger_budget() {
         "atoc",
         "[atoc]\nthought = 8\nwarmup_steps = 100\nbatch_size = 4\nchunk_len = 4\nratio = 0.1\n",
     );
+}
+
+/// IC3Net through the cluster (docs/design.md "IC3Net through the cluster"): two actors share
+/// the update's `train.n_envs` episodes, their agents' messages over the bus; every batch the
+/// learner takes is of the version it published last, every update publishes a new version
+/// that both actors act with, and the run ends with its final evaluation. ATOC is refused
+/// with a message that says where it trains.
+#[test]
+fn ic3net_trains_through_the_cluster_on_policy_and_atoc_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cfg = TINY
+        .replace("name = \"tiny\"", "name = \"tiny-ic3-cluster\"")
+        .replace("[agent]\n", "[agent]\nalgo = \"ic3net\"\n")
+        + "[ic3net]\nhidden = 8\n";
+    std::fs::write(d.join("tiny.toml"), &cfg).unwrap();
+    let ep = free_endpoint();
+    let run = comix_bounded(
+        d,
+        &[
+            "train",
+            "--actors",
+            "2",
+            "--config",
+            "tiny.toml",
+            "--listen",
+            &ep,
+            "--quiet",
+        ],
+        Duration::from_secs(180),
+    );
+    let (out, err) = (
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr),
+    );
+    assert!(run.status.success(), "{out}\n{err}");
+    assert!(env_steps_done(&out) >= 800, "{out}");
+    let run_dir = d.join("runs/tiny-ic3-cluster");
+    let (steps, updates) = summary_counts(&run_dir);
+    // Each update is two whole episodes of ≤ 20 steps: at least 20 updates for 800 steps.
+    assert!(
+        steps >= 800 && updates >= 20,
+        "{steps} env steps, {updates} updates"
+    );
+    let ingest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("ingest.json")).unwrap())
+            .unwrap();
+    let used = ingest["chunks_used"].as_u64().unwrap();
+    assert!(
+        used >= 2 * updates,
+        "two batches (one per actor) an update: {ingest}"
+    );
+    for k in [
+        "decode_errors",
+        "shape_errors",
+        "unknown_epoch",
+        "future_version",
+    ] {
+        assert_eq!(ingest[k].as_u64(), Some(0), "{k}: {ingest}");
+    }
+    assert!(
+        ingest["episodes_received"].as_u64().unwrap() >= 2 * updates,
+        "{ingest}"
+    );
+    for k in 0..2 {
+        let log = std::fs::read_to_string(run_dir.join(format!("actor-{k}.log"))).unwrap();
+        let (_, applied, rejected) = actor_weights(&log);
+        assert!(applied + 5 >= updates && rejected == 0, "actor {k}: {log}");
+    }
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    assert!(
+        metrics.contains("ic3net/talk_rate") && metrics.contains("\"eval\""),
+        "{metrics}"
+    );
+    assert!(out.contains("final policy"), "{out}");
+    // `--overwrite` starts the run over (the learner replaces the checkpoint it finds).
+    let again = comix_bounded(
+        d,
+        &[
+            "train",
+            "--actors",
+            "2",
+            "--config",
+            "tiny.toml",
+            "--listen",
+            &ep,
+            "--quiet",
+            "--overwrite",
+            "--set",
+            "train.env_steps=200",
+        ],
+        Duration::from_secs(120),
+    );
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{err}");
+    let (steps, _) = summary_counts(&run_dir);
+    assert!(
+        (200..800).contains(&steps),
+        "a new run of 200 env steps: {steps}"
+    );
+
+    let atoc = cfg.replace("algo = \"ic3net\"", "algo = \"atoc\"");
+    std::fs::write(d.join("atoc.toml"), atoc).unwrap();
+    let refused = comix_bounded(
+        d,
+        &["train", "--actors", "1", "--config", "atoc.toml", "--quiet"],
+        Duration::from_secs(30),
+    );
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{err}");
+    assert!(err.contains("--local"), "{err}");
 }

@@ -41,6 +41,12 @@ pub enum Error {
         /// Why it cannot be used.
         reason: String,
     },
+    /// A setting this process cannot run with, e.g. a method that trains in one process only.
+    #[error("{message}")]
+    Config {
+        /// What is not supported, and what to do instead.
+        message: String,
+    },
 }
 
 impl Error {

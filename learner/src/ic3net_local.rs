@@ -131,7 +131,7 @@ pub fn train(cfg: &Config, opts: &LocalOptions, stop: &AtomicBool) -> Result<Tra
 }
 
 /// `checkpoint.bin` (counters, RNG, the learner's state) and `policy.bin`, each atomically.
-fn checkpoint(
+pub(crate) fn checkpoint(
     run_dir: &std::path::Path,
     learner: &Ic3Learner,
     st: &TrainerState,
@@ -150,7 +150,7 @@ fn checkpoint(
 
 /// Evaluate the current weights (`eval.episodes` on the evaluation env seed), log it, and
 /// keep a new best in `best/`.
-fn evaluate_now(
+pub(crate) fn evaluate_now(
     cfg: &Config,
     learner: &Ic3Learner,
     dims: Ic3Dims,

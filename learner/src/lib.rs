@@ -8,7 +8,8 @@
 //! Start reading at [`local::train`] (the whole training loop top to bottom) and
 //! [`node::run`] (the same over the bus); [`core::Core`] is what they share (it trains; [`record::Recorder`] records), [`checkpoint`]
 //! what resume restores, [`eval::evaluate`] the greedy evaluation. The baselines train in
-//! [`ic3net_local`] and [`atoc_local`], each writing the same files as a CoMix run.
+//! [`ic3net_local`] and [`atoc_local`], each writing the same files as a CoMix run; IC3Net
+//! also through the learner process ([`ic3net_node`]).
 
 #![warn(missing_docs)]
 
@@ -18,6 +19,7 @@ pub mod core;
 mod error;
 pub mod eval;
 pub mod ic3net_local;
+pub mod ic3net_node;
 pub mod local;
 pub mod metrics;
 pub mod node;

@@ -12,16 +12,137 @@ use std::time::{Duration, Instant};
 
 use bus::wire::{ChunkShape, chunk_from_wire};
 use bus::{Encoded, Frame, LatestServer, Presence, Qos, Queue, Receiver, Sender, Session, Token};
-use comix::config::Config;
-use comix::replay::Chunk;
+use comix::config::{Algo, Config};
 use proto::bus::SessionSettings;
-use proto::{Control, EpisodeStats, Role, RunId, Status, TransitionChunk, Weights, keys};
+use proto::{
+    Control, EpisodeBatch, EpisodeStats, Message, Role, RunId, Status, TransitionChunk, Weights,
+    keys,
+};
 use serde::Serialize;
 use tracing::{info, warn};
 
 use crate::Error;
 use crate::core::{Core, TrainSummary};
+use crate::ic3net_node::Ic3Core;
 use crate::record::EpisodeRecord;
+
+/// What the learner process trains: CoMix's [`Core`] (replay, QMIX updates) or the IC3Net
+/// baseline's on-policy [`Ic3Core`]. The process around it — bus, presence, intake checks,
+/// weights, status, stop — is the same ([`LearnerNode`]).
+pub(crate) trait Trainer: Sized {
+    /// The training data an actor sends on its transitions topic.
+    type Data: Message + Sent;
+    /// `(updates, env_steps, resumes)`.
+    fn counters(&self) -> (u64, u64, u64);
+    /// Seconds of training so far.
+    fn wall(&self) -> f64;
+    /// The last episode's team return.
+    fn last_return(&self) -> Option<f64>;
+    /// `train.env_steps` reached.
+    fn budget_spent(&self) -> bool;
+    /// An update is owed now.
+    fn update_due(&self) -> bool;
+    /// One update; `true` when new weights are to be published now.
+    fn update_once(&mut self) -> Result<bool, Error>;
+    /// Take in one admitted message acted `lag` versions ago; `Err` (shape) drops it.
+    fn take(&mut self, m: &Self::Data, lag: u64) -> Result<(), String>;
+    /// The policy lag past which data is dropped as too old.
+    fn max_lag(&self) -> u64;
+    /// Log a finished episode (and evaluate on the schedule).
+    fn record_episode(&mut self, ep: &EpisodeRecord, extra: &[(&str, f64)]) -> Result<(), Error>;
+    /// The acting weights' record for the actors.
+    fn acting_bytes(&self) -> Result<Vec<u8>, Error>;
+    /// A `system` metrics record.
+    fn log_system(&mut self, values: &[(&str, f64)]) -> Result<(), Error>;
+    /// The progress line on its period.
+    fn maybe_progress(&mut self, extra: &str);
+    /// Final checkpoint, evaluation and summary.
+    fn finish(self, interrupted: bool) -> Result<TrainSummary, Error>;
+}
+
+/// Where a message of an actor's training data comes from (the intake's checks).
+pub(crate) trait Sent {
+    /// Actor number, epoch, sequence number, weights version acted with.
+    fn sent(&self) -> (u32, u64, u64, u64);
+    /// Env steps it carries.
+    fn env_steps(&self) -> u64;
+}
+
+impl Sent for TransitionChunk {
+    fn sent(&self) -> (u32, u64, u64, u64) {
+        (self.actor, self.epoch, self.seq, self.policy_version)
+    }
+    fn env_steps(&self) -> u64 {
+        u64::from(self.len)
+    }
+}
+
+impl Sent for EpisodeBatch {
+    fn sent(&self) -> (u32, u64, u64, u64) {
+        (self.actor, self.epoch, self.seq, self.policy_version)
+    }
+    fn env_steps(&self) -> u64 {
+        self.env_steps
+    }
+}
+
+/// CoMix's learner in the process: chunks into the replay at the replay ratio.
+struct ComixTrainer {
+    core: Core,
+    shape: ChunkShape,
+}
+
+impl Trainer for ComixTrainer {
+    type Data = TransitionChunk;
+
+    fn counters(&self) -> (u64, u64, u64) {
+        let st = &self.core.st;
+        (st.updates, st.env_steps, st.resumes)
+    }
+    fn wall(&self) -> f64 {
+        self.core.wall()
+    }
+    fn last_return(&self) -> Option<f64> {
+        self.core.rec.last_return
+    }
+    fn budget_spent(&self) -> bool {
+        self.core.budget_spent()
+    }
+    fn update_due(&self) -> bool {
+        self.core.update_due()
+    }
+    fn update_once(&mut self) -> Result<bool, Error> {
+        let every = self.core.cfg.cluster.weights_every;
+        Ok(self.core.update_once()?.is_some() && self.core.st.updates.is_multiple_of(every))
+    }
+    fn take(&mut self, m: &TransitionChunk, _lag: u64) -> Result<(), String> {
+        let chunk = chunk_from_wire(m, self.shape)?;
+        let steps = chunk.len as u64;
+        // One stream per actor epoch and env row: its chunks arrive in episode order.
+        let stream = (u64::from(m.actor) << 48) ^ (m.epoch << 16) ^ u64::from(m.env_slot);
+        self.core.push_chunk(stream, chunk);
+        self.core.add_env_steps(steps);
+        Ok(())
+    }
+    fn max_lag(&self) -> u64 {
+        self.core.cfg.cluster.max_policy_lag
+    }
+    fn record_episode(&mut self, ep: &EpisodeRecord, extra: &[(&str, f64)]) -> Result<(), Error> {
+        self.core.record_episode(ep, extra)
+    }
+    fn acting_bytes(&self) -> Result<Vec<u8>, Error> {
+        Ok(self.core.learner.acting_bytes()?)
+    }
+    fn log_system(&mut self, values: &[(&str, f64)]) -> Result<(), Error> {
+        self.core.log_system(values)
+    }
+    fn maybe_progress(&mut self, extra: &str) {
+        self.core.maybe_progress(extra);
+    }
+    fn finish(self, interrupted: bool) -> Result<TrainSummary, Error> {
+        self.core.finish(interrupted)
+    }
+}
 
 /// How the learner process runs.
 #[derive(Clone, Debug)]
@@ -98,10 +219,10 @@ struct ActorInfo {
     chunks: u64,
 }
 
-/// The learner's topics on the bus.
-struct Links {
+/// The learner's topics on the bus; `M` is the kind of training data actors send.
+struct Links<M: Message> {
     session: Session,
-    transitions: Receiver<TransitionChunk>,
+    transitions: Receiver<M>,
     episodes: Receiver<EpisodeStats>,
     presence: Presence,
     control_in: Receiver<Control>,
@@ -120,7 +241,7 @@ struct Links {
 const TRANSITIONS_QUEUE: usize = 4096;
 const EPISODES_QUEUE: usize = 4096;
 
-impl Links {
+impl<M: Message> Links<M> {
     fn open(
         run: &RunId,
         listen: &str,
@@ -154,7 +275,6 @@ const STAGING_BYTES: usize = 256 << 20;
 /// The ingest path: arrivals staged at once, then checked one by one (known actor epoch, the
 /// actor's own key, policy lag, shape, sequence) before they enter the replay.
 struct Intake {
-    shape: ChunkShape,
     max_policy_lag: u64,
     counters: IngestCounters,
     actors: BTreeMap<u32, ActorInfo>,
@@ -167,9 +287,8 @@ struct Intake {
 }
 
 impl Intake {
-    fn new(shape: ChunkShape, max_policy_lag: u64) -> Self {
+    fn new(max_policy_lag: u64) -> Self {
         Self {
-            shape,
             max_policy_lag,
             counters: IngestCounters::default(),
             actors: BTreeMap::new(),
@@ -269,88 +388,87 @@ impl Intake {
         }
     }
 
-    /// Check one staged chunk against the run at weights `version`: the replay stream and
-    /// chunk it makes, or `None` (counted and logged) when it must be dropped.
-    fn admit(
+    /// Check one staged message against the run at weights `version` and hand it to
+    /// `trainer`; dropped (counted and logged) when it fails a check.
+    fn admit<T: Trainer>(
         &mut self,
         frame: &Frame,
-        rx: &mut Receiver<TransitionChunk>,
+        rx: &mut Receiver<T::Data>,
         version: u64,
-    ) -> Option<(u64, Chunk)> {
+        trainer: &mut T,
+    ) {
         self.counters.chunks_received += 1;
         let Some(m) = rx.decode(frame) else {
             self.counters.decode_errors += 1;
-            return None;
+            return;
         };
-        let known = self.known(m.actor, m.epoch);
+        let (actor, epoch, seq, policy_version) = m.sent();
+        let known = self.known(actor, epoch);
         let c = &mut self.counters;
-        if keys::parse_actor_from_transitions(frame.key()) != Some(m.actor) {
+        if keys::parse_actor_from_transitions(frame.key()) != Some(actor) {
             c.shape_errors += 1;
             if c.shape_errors.is_power_of_two() {
-                warn!(key = %frame.key(), actor = m.actor, count = c.shape_errors,
-                    "chunk published under another actor's key");
+                warn!(key = %frame.key(), actor, count = c.shape_errors,
+                    "{} published under another actor's key", T::Data::NAME);
             }
-            return None;
+            return;
         }
         if !known {
             c.unknown_epoch += 1;
             if c.unknown_epoch.is_power_of_two() {
                 warn!(
-                    actor = m.actor,
-                    epoch = m.epoch,
+                    actor,
+                    epoch,
                     count = c.unknown_epoch,
-                    "dropped a chunk from an unknown actor epoch"
+                    "dropped a {} from an unknown actor epoch",
+                    T::Data::NAME
                 );
             }
-            return None;
+            return;
         }
-        if self.superseded(m.actor, m.epoch) {
-            self.drop_superseded(m.actor, m.epoch);
-            return None;
+        if self.superseded(actor, epoch) {
+            self.drop_superseded(actor, epoch);
+            return;
         }
         let c = &mut self.counters;
-        if m.policy_version > version {
+        if policy_version > version {
             c.future_version += 1;
             if c.future_version.is_power_of_two() {
                 warn!(
-                    actor = m.actor,
-                    policy_version = m.policy_version,
+                    actor,
+                    policy_version,
                     version,
                     count = c.future_version,
-                    "dropped a chunk acted with weights not published yet"
+                    "dropped a {} acted with weights not published yet",
+                    T::Data::NAME
                 );
             }
-            return None;
+            return;
         }
-        let lag = version - m.policy_version;
+        let lag = version - policy_version;
         if lag > self.max_policy_lag {
             c.too_old += 1;
-            return None;
+            return;
         }
-        let chunk = match chunk_from_wire(&m, self.shape) {
-            Ok(chunk) => chunk,
-            Err(reason) => {
-                c.shape_errors += 1;
-                if c.shape_errors.is_power_of_two() {
-                    warn!(actor = m.actor, %reason, count = c.shape_errors,
-                        "dropped a chunk that does not fit");
-                }
-                return None;
+        if let Err(reason) = trainer.take(&m, lag) {
+            c.shape_errors += 1;
+            if c.shape_errors.is_power_of_two() {
+                warn!(actor, %reason, count = c.shape_errors,
+                    "dropped a {} that does not fit", T::Data::NAME);
             }
-        };
-        let info = self.actors.entry(m.actor).or_default();
-        let next = info.next_seq.entry(m.epoch).or_insert(0);
-        if m.seq > *next {
-            c.seq_gaps += m.seq - *next;
+            return;
         }
-        *next = m.seq + 1;
-        info.env_steps += chunk.len as u64;
-        info.chunks += 1;
+        let (steps, chunks) = (m.env_steps(), 1);
+        let info = self.actors.entry(actor).or_default();
+        let next = info.next_seq.entry(epoch).or_insert(0);
+        if seq > *next {
+            c.seq_gaps += seq - *next;
+        }
+        *next = seq + 1;
+        info.env_steps += steps;
+        info.chunks += chunks;
         self.lags.push(lag);
         c.chunks_used += 1;
-        // One stream per actor epoch and env row: its chunks arrive in episode order.
-        let stream = (u64::from(m.actor) << 48) ^ (m.epoch << 16) ^ u64::from(m.env_slot);
-        Some((stream, chunk))
     }
 
     /// `(min, mean, max)` of the lags since the last system record.
@@ -377,12 +495,13 @@ impl Intake {
     }
 }
 
-/// The learner process: its [`Core`] (replay, updates, records), bus links and intake.
-struct LearnerNode<'a> {
+/// The learner process: its [`Trainer`] (CoMix's replay and updates, or a baseline's),
+/// bus links and intake.
+struct LearnerNode<'a, T: Trainer> {
     cfg: &'a Config,
     opts: &'a NodeOptions,
-    core: Core,
-    links: Links,
+    core: T,
+    links: Links<T::Data>,
     intake: Intake,
     /// Version of the weights last published.
     version: u64,
@@ -390,9 +509,39 @@ struct LearnerNode<'a> {
     last_system: Instant,
 }
 
-/// Run the learner until its budget is spent, `Control::Stop` arrives, or `stop` is raised.
+/// Run the learner until its budget is spent, `Control::Stop` arrives, or `stop` is raised:
+/// CoMix, or the IC3Net baseline (`agent.algo`); ATOC trains in one process only so far.
 pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainSummary, Error> {
-    let mut node = LearnerNode::start(cfg, opts)?;
+    match cfg.agent.algo {
+        Algo::Comix => {
+            let core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
+            let dims = core.learner.dims();
+            let shape = ChunkShape {
+                n_agents: dims.n_agents,
+                obs_dim: dims.obs_dim,
+                msg_dim: dims.msg_dim(),
+                hidden_len: dims.hidden_len(),
+            };
+            serve(cfg, opts, stop, ComixTrainer { core, shape })
+        }
+        Algo::Ic3net => {
+            let core = Ic3Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
+            serve(cfg, opts, stop, core)
+        }
+        Algo::Atoc => Err(Error::Config {
+            message: "agent.algo = atoc trains in one process only so far (`comix train --local`)"
+                .into(),
+        }),
+    }
+}
+
+fn serve<T: Trainer>(
+    cfg: &Config,
+    opts: &NodeOptions,
+    stop: &AtomicBool,
+    trainer: T,
+) -> Result<TrainSummary, Error> {
+    let mut node = LearnerNode::start(cfg, opts, trainer)?;
     let reason = loop {
         if stop.load(Ordering::Relaxed) {
             break "interrupted".to_string();
@@ -414,29 +563,21 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
     node.finish(reason)
 }
 
-impl<'a> LearnerNode<'a> {
-    /// Open (or resume) the run, join the bus as its router and publish the first weights.
-    fn start(cfg: &'a Config, opts: &'a NodeOptions) -> Result<Self, Error> {
+impl<'a, T: Trainer> LearnerNode<'a, T> {
+    /// Join the bus as the run's router and publish the first weights.
+    fn start(cfg: &'a Config, opts: &'a NodeOptions, core: T) -> Result<Self, Error> {
         let run = RunId::new(cfg.name.clone()).map_err(|e| Error::RunDir {
             path: opts.run_dir.clone(),
             reason: e.to_string(),
         })?;
-        let core = Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
         let links = Links::open(&run, &opts.listen, &opts.security)?;
-        let dims = core.learner.dims();
-        let shape = ChunkShape {
-            n_agents: dims.n_agents,
-            obs_dim: dims.obs_dim,
-            msg_dim: dims.msg_dim(),
-            hidden_len: dims.hidden_len(),
-        };
         let mut node = Self {
             cfg,
             opts,
-            version: weights_version(&core),
+            version: weights_version(core.counters()),
+            intake: Intake::new(core.max_lag()),
             core,
             links,
-            intake: Intake::new(shape, cfg.cluster.max_policy_lag),
             last_status: Instant::now(),
             last_system: Instant::now(),
         };
@@ -536,29 +677,21 @@ impl<'a> LearnerNode<'a> {
         self.intake.counters.arrivals_dropped = self.links.transitions.dropped();
     }
 
-    /// Updates owed by the replay ratio come first; otherwise take in one staged chunk, or
-    /// wait briefly for one. `Some(reason)` when the bus closed.
+    /// Updates owed (by the replay ratio, or a full on-policy batch) come first; otherwise
+    /// take in one staged message, or wait briefly for one. `Some(reason)` when the bus closed.
     fn work(&mut self) -> Result<Option<String>, Error> {
         if self.core.update_due() {
-            if self.core.update_once()?.is_some()
-                && self
-                    .core
-                    .st
-                    .updates
-                    .is_multiple_of(self.cfg.cluster.weights_every)
-            {
-                self.version = weights_version(&self.core);
+            if self.core.update_once()? {
+                self.version = weights_version(self.core.counters());
                 self.publish_weights()?;
             }
         } else if let Some(frame) = self.intake.unstage() {
-            let admitted = self
-                .intake
-                .admit(&frame, &mut self.links.transitions, self.version);
-            if let Some((stream, chunk)) = admitted {
-                let steps = chunk.len as u64;
-                self.core.push_chunk(stream, chunk);
-                self.core.add_env_steps(steps);
-            }
+            self.intake.admit(
+                &frame,
+                &mut self.links.transitions,
+                self.version,
+                &mut self.core,
+            );
         } else {
             match self
                 .links
@@ -604,9 +737,9 @@ impl<'a> LearnerNode<'a> {
 
     /// Encode the acting policy once; publish it and serve it to joining actors.
     fn publish_weights(&mut self) -> Result<(), Error> {
-        let record = self.core.learner.acting_bytes()?;
-        let st = &self.core.st;
-        let w = Weights::new(self.version, st.updates, st.env_steps, record).by(self.links.epoch);
+        let record = self.core.acting_bytes()?;
+        let (updates, env_steps, _) = self.core.counters();
+        let w = Weights::new(self.version, updates, env_steps, record).by(self.links.epoch);
         let frame = Encoded::new(&w)?;
         self.links.latest.set(&frame);
         Ok(self.links.weights.put_encoded(&frame)?)
@@ -616,17 +749,18 @@ impl<'a> LearnerNode<'a> {
         let (lag_min, lag_mean, lag_max) = self.intake.lag_stats();
         let core = &self.core;
         let wall = core.wall().max(1e-9);
+        let (updates, env_steps, _) = core.counters();
         Status {
-            updates: core.st.updates,
-            env_steps: core.st.env_steps,
+            updates,
+            env_steps,
             weights_version: self.version,
             actors: self.intake.live_actors() as u32,
             lag_min,
             lag_mean,
             lag_max,
-            env_steps_per_s: (core.st.env_steps as f64 / wall) as f32,
-            updates_per_s: (core.st.updates as f64 / wall) as f32,
-            last_return: core.rec.last_return.map(|r| r as f32),
+            env_steps_per_s: (env_steps as f64 / wall) as f32,
+            updates_per_s: (updates as f64 / wall) as f32,
+            last_return: core.last_return().map(|r| r as f32),
             chunks_dropped: self.intake.dropped(),
             decode_errors: self.intake.counters.decode_errors,
             // Owed no update and nothing staged to take in: the next data is wanted now.
@@ -681,7 +815,7 @@ impl<'a> LearnerNode<'a> {
     /// Tell every process to stop, write the last records and the ingest counters, evaluate
     /// and leave the bus.
     fn finish(mut self, reason: String) -> Result<TrainSummary, Error> {
-        info!(reason = %reason, updates = self.core.st.updates, "learner stopping");
+        info!(reason = %reason, updates = self.core.counters().0, "learner stopping");
         let stop = Control::Stop {
             learner: self.links.epoch,
             reason,
@@ -703,8 +837,8 @@ impl<'a> LearnerNode<'a> {
 /// The version of the weights after the current update: the update count plus one, with the
 /// learner's restart count in the high bits, so versions only grow, also across a resume
 /// from an older checkpoint. Policy lag is therefore measured in updates.
-fn weights_version(core: &Core) -> u64 {
-    (core.st.resumes << 40) + core.st.updates + 1
+fn weights_version((updates, _, resumes): (u64, u64, u64)) -> u64 {
+    (resumes << 40) + updates + 1
 }
 
 #[cfg(test)]
@@ -712,13 +846,7 @@ mod tests {
     use super::*;
 
     fn intake() -> Intake {
-        let shape = ChunkShape {
-            n_agents: 2,
-            obs_dim: 3,
-            msg_dim: 4,
-            hidden_len: 5,
-        };
-        Intake::new(shape, 10)
+        Intake::new(10)
     }
 
     #[test]

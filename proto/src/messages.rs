@@ -252,6 +252,135 @@ impl Message for TransitionChunk {
     }
 }
 
+/// One actor's batch of whole episodes for an on-policy update (the IC3Net baseline,
+/// docs/design.md "Baselines"): every env row of the actor played one episode with weights
+/// `policy_version`, time-major `[T, E, n, …]`, T the longest episode, zeros (and `alive` 0)
+/// after an episode's end. The per-episode figures travel as [`EpisodeStats`].
+///
+/// Topic: [`keys::transitions`](crate::keys::transitions) (an actor's training data), actor →
+/// learner; a learner of the baseline takes this kind there instead of [`TransitionChunk`].
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct EpisodeBatch {
+    /// Actor process that played it.
+    pub actor: u32,
+    /// Epoch of the actor process.
+    pub epoch: u64,
+    /// Batch counter of this actor and epoch.
+    pub seq: u64,
+    /// Weights version every step was acted with.
+    pub policy_version: u64,
+    /// Env rows `E` (≥ 1).
+    pub n_envs: u16,
+    /// Agents `n` (≥ 1).
+    pub n_agents: u16,
+    /// Observation length per agent.
+    pub obs_dim: u16,
+    /// Moves, `1..=MAX_ACTIONS`.
+    pub n_actions: u16,
+    /// Length H of the recurrent state and message.
+    pub hidden: u32,
+    /// Steps `T` (≥ 1).
+    pub steps: u32,
+    /// Steps per BPTT window; a window starts at every multiple (≥ 1).
+    pub window: u32,
+    /// Env steps played (Σ of the episodes' lengths).
+    pub env_steps: u64,
+    /// Share of alive agent-steps with the gate on, in [0, 1].
+    pub talk_rate: f32,
+    /// `[T, E, n, obs_dim]`.
+    pub obs: Vec<f32>,
+    /// `[T, E, n]` 0/1.
+    #[serde(with = "crate::wire::bytes")]
+    pub alive: Vec<u8>,
+    /// `[T, E, n]` moves sampled, each `< n_actions`.
+    #[serde(with = "crate::wire::bytes")]
+    pub moves: Vec<u8>,
+    /// `[T, E, n]` gates sampled, 0/1.
+    #[serde(with = "crate::wire::bytes")]
+    pub gates: Vec<u8>,
+    /// `[T, E, n]` per-agent returns.
+    pub returns: Vec<f32>,
+    /// `[T, E, n, n]` 1 where receiver i got sender j's message at the step.
+    #[serde(with = "crate::wire::bytes")]
+    pub heard: Vec<u8>,
+    /// `[W, E, n, hidden]` the LSTM's h at each window's first step, W = ⌈T / window⌉.
+    pub window_h: Vec<f32>,
+    /// `[W, E, n, hidden]` the LSTM's cell there.
+    pub window_c: Vec<f32>,
+    /// `[W, E, n]` the gates in force there, 0/1.
+    #[serde(with = "crate::wire::bytes")]
+    pub window_gates: Vec<u8>,
+}
+
+impl sealed::Sealed for EpisodeBatch {}
+impl Message for EpisodeBatch {
+    const KIND: u8 = 7;
+    const NAME: &'static str = "EpisodeBatch";
+    const MAX_BYTES: usize = 64 * MIB;
+
+    fn validate(&self) -> Result<(), ProtoError> {
+        let c = Check(Self::NAME);
+        c.at_least("n_envs", self.n_envs.into(), 1)?;
+        c.at_least("n_agents", self.n_agents.into(), 1)?;
+        c.at_least("n_actions", self.n_actions.into(), 1)?;
+        c.at_least("steps", self.steps as usize, 1)?;
+        c.at_least("window", self.window as usize, 1)?;
+        if self.n_actions > MAX_ACTIONS {
+            return Err(c.invalid(format!(
+                "n_actions is {}, over MAX_ACTIONS = {MAX_ACTIONS}",
+                self.n_actions
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.talk_rate) {
+            return Err(c.invalid(format!("talk_rate is {}, not in [0, 1]", self.talk_rate)));
+        }
+        let (t, e, n) = (
+            self.steps as usize,
+            usize::from(self.n_envs),
+            usize::from(self.n_agents),
+        );
+        let (d, h) = (usize::from(self.obs_dim), self.hidden as usize);
+        let w = t.div_ceil(self.window as usize);
+        c.len("obs", self.obs.len(), &[t, e, n, d], "[T, E, n, obs_dim]")?;
+        for (field, got) in [
+            ("alive", self.alive.len()),
+            ("moves", self.moves.len()),
+            ("gates", self.gates.len()),
+            ("returns", self.returns.len()),
+        ] {
+            c.len(field, got, &[t, e, n], "[T, E, n]")?;
+        }
+        c.len("heard", self.heard.len(), &[t, e, n, n], "[T, E, n, n]")?;
+        c.len(
+            "window_h",
+            self.window_h.len(),
+            &[w, e, n, h],
+            "[W, E, n, hidden]",
+        )?;
+        c.len(
+            "window_c",
+            self.window_c.len(),
+            &[w, e, n, h],
+            "[W, E, n, hidden]",
+        )?;
+        c.len(
+            "window_gates",
+            self.window_gates.len(),
+            &[w, e, n],
+            "[W, E, n]",
+        )?;
+        c.below("moves", &self.moves, self.n_actions)?;
+        c.flags("alive", &self.alive)?;
+        c.flags("gates", &self.gates)?;
+        c.flags("heard", &self.heard)?;
+        c.flags("window_gates", &self.window_gates)?;
+        c.finite("obs", &self.obs)?;
+        c.finite("returns", &self.returns)?;
+        c.finite("window_h", &self.window_h)?;
+        c.finite("window_c", &self.window_c)
+    }
+}
+
 /// One version of the policy weights, as opaque record bytes.
 ///
 /// Topics: [`keys::weights`](crate::keys::weights) (learner → actors, every K updates) and the
@@ -554,6 +683,7 @@ mod tests {
             EpisodeStats::KIND,
             Status::KIND,
             Control::KIND,
+            EpisodeBatch::KIND,
         ];
         kinds.sort_unstable();
         assert!(kinds.windows(2).all(|w| w[0] != w[1]), "{kinds:?}");

@@ -146,22 +146,26 @@ impl Harness {
     /// Spawn actor `id` connected to the learner's endpoint, logging to
     /// `<dir>/actor-<id>-K.log`; to restart one, `kill_actor(id)` first.
     pub fn start_actor(&mut self, id: u32) {
+        self.start_actor_with(id, &[]);
+    }
+
+    /// [`Harness::start_actor`] with more arguments, e.g. `["--envs", "1"]`.
+    pub fn start_actor_with(&mut self, id: u32, extra: &[&str]) {
         let n = self.actors.len() + usize::from(self.restarts as u16);
         let log = self.dir.path().join(format!("actor-{id}-{n}.log"));
         let cfg = self.config.to_string_lossy().into_owned();
         let id_s = id.to_string();
-        let child = self.spawn(
-            &[
-                "actor",
-                "--config",
-                &cfg,
-                "--learner",
-                &self.endpoint,
-                "--id",
-                &id_s,
-            ],
-            &log,
-        );
+        let mut args = vec![
+            "actor",
+            "--config",
+            &cfg,
+            "--learner",
+            &self.endpoint,
+            "--id",
+            &id_s,
+        ];
+        args.extend_from_slice(extra);
+        let child = self.spawn(&args, &log);
         self.restarts += 1;
         self.actors.insert(id, Proc { child, log });
     }

@@ -161,6 +161,66 @@ fn a_killed_actor_leaves_the_learner_running_and_a_restarted_one_rejoins() {
     h.wait_all(Duration::from_secs(60));
 }
 
+/// The IC3Net baseline through the cluster (docs/design.md "IC3Net through the cluster"): two
+/// actors of one env row each share an update's `train.n_envs = 2` episodes. With one actor
+/// killed the other, once `cluster.pace_wait_ms` passes without new weights, plays the rest of
+/// the batch itself and the learner keeps updating; a restarted actor rejoins and streams.
+#[test]
+fn ic3net_goes_on_with_one_actor_killed_and_takes_the_restarted_one_back() {
+    let _serial = serial();
+    let cfg = TINY.replace("[agent]\n", "[agent]\nalgo = \"ic3net\"\n") + "[ic3net]\nhidden = 8\n";
+    let cfg = cfg.replace(
+        "step_deadline_ms = 200",
+        "step_deadline_ms = 200\npace_wait_ms = 300",
+    );
+    let mut h = Harness::new(std::path::Path::new(EXE), &cfg);
+    let updates = |h: &Harness| {
+        h.last_system()
+            .and_then(|m| m["updates"].as_f64())
+            .unwrap_or(0.0)
+    };
+    h.start_learner(false);
+    h.start_actor_with(0, &["--envs", "1"]);
+    h.start_actor_with(1, &["--envs", "1"]);
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 0, 0.0)
+            && streaming(h, 1, 0.0)
+            && updates(h) > 3.0),
+        "{:?}",
+        h.last_system()
+    );
+    h.kill_actor(1);
+    let (steps0, done) = (h.system("system/actor_0_env_steps"), updates(&h));
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 0, steps0 + 100.0)
+            && updates(h) > done + 3.0),
+        "the learner stalled with one actor: {:?}",
+        h.last_system()
+    );
+    let steps1 = h.system("system/actor_1_env_steps");
+    h.start_actor_with(1, &["--envs", "1"]);
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 1, steps1 + 40.0)),
+        "the restarted actor never streamed: {:?}",
+        h.last_system()
+    );
+    stop(&h);
+    let (learner_log, actors) = h.wait_all(Duration::from_secs(60));
+    let actor0 = &actors[&0];
+    let ran_out = actor0
+        .lines()
+        .find(|l| l.starts_with("actor 0:"))
+        .and_then(|l| number_after(l, "times ("))
+        .unwrap_or(0);
+    assert!(ran_out > 0, "actor 0 never played on alone:\n{actor0}");
+    let ingest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(h.run_dir().join("ingest.json")).unwrap())
+            .unwrap();
+    for k in ["decode_errors", "shape_errors", "future_version"] {
+        assert_eq!(ingest[k].as_u64(), Some(0), "{k}: {ingest}\n{learner_log}");
+    }
+}
+
 #[test]
 fn garbage_on_every_topic_is_counted_and_ignored() {
     let _serial = serial();

@@ -193,8 +193,21 @@ impl Ic3Net {
             .map_err(|e| err(e.to_string()))
     }
 
-    /// One env step: `obs [E, n, d]`, `alive [E, n]` (1/0) → log π, log q, V and the state.
+    /// One env step: `obs [E, n, d]`, `alive [E, n]` (1/0) → log π, log q, V and the state;
+    /// every talking peer is heard (one process).
     pub fn step(&self, obs: Tensor<3>, alive: Tensor<2>, state: Ic3State) -> Ic3Step {
+        self.step_heard(obs, alive, state, None)
+    }
+
+    /// [`Ic3Net::step`] where only some messages arrived (the cluster: they travel over the
+    /// bus, docs/design.md "Baselines"): `heard` as [`Heard`] says; `None` hears every talker.
+    pub fn step_heard(
+        &self,
+        obs: Tensor<3>,
+        alive: Tensor<2>,
+        state: Ic3State,
+        heard: Option<Heard>,
+    ) -> Ic3Step {
         let [envs, n, d] = obs.dims();
         let rows = envs * n;
         let h_size = self.hidden;
@@ -204,7 +217,13 @@ impl Ic3Net {
         let m = alive * state.gate.clone();
         let (mut h, mut s) = (state.h, state.s);
         for comm in &self.comm {
-            let c = messages(comm, h.clone(), m.clone());
+            let c = match &heard {
+                None => messages(comm, h.clone(), m.clone()),
+                Some(w) => {
+                    let sent = w.rows.clone().unwrap_or_else(|| h.clone());
+                    messages_heard(comm, sent, m.clone(), w.mask.clone())
+                }
+            };
             let x = e.clone() + c.reshape([rows, h_size]);
             let (h2, s2) = self.lstm(x, h.reshape([rows, h_size]), s.reshape([rows, h_size]));
             h = h2.reshape([envs, n, h_size]);
@@ -333,6 +352,28 @@ pub(crate) fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().try_into_vec::<f32>().unwrap_or_default()
 }
 
+/// Which messages reached whom at a step, for [`Ic3Net::step_heard`].
+#[derive(Clone, Debug)]
+pub struct Heard {
+    /// `[E, n(receiver), n(sender)]` 1/0: receiver i got sender j's message (i ≠ j).
+    pub mask: Tensor<3>,
+    /// `[E, n, H]`: the rows that arrived (zeros where none did); `None` = each sender's own
+    /// h (the learner's replay, which recomputes them).
+    pub rows: Option<Tensor<3>>,
+}
+
+/// [`messages`] with only the messages in `heard [E, n, n]` delivered:
+/// `c_i = C( m_i / (n − 1) · Σ_j heard_ij m_j h_j )`, `sent [E, n, H]` the senders' h.
+/// With `heard_ij = [i ≠ j]` it is [`messages`] up to the order of the float sums.
+fn messages_heard(comm: &Dense, sent: Tensor<3>, m: Tensor<2>, heard: Tensor<3>) -> Tensor<3> {
+    let [envs, n, hs] = sent.dims();
+    let receiver = m.clone().unsqueeze_dim::<3>(2); // m_i   [E, n, 1]
+    let sender = m.unsqueeze_dim::<3>(1); // m_j   [E, 1, n]
+    let w = heard * sender * receiver / (n.max(2) - 1) as f32; // [E, n, n]
+    comm.forward(w.matmul(sent).reshape([envs * n, hs]))
+        .reshape([envs, n, hs])
+}
+
 /// Every agent's communication input `c_i = C( m_i / (n − 1) · Σ_{j≠i} m_j h_j )`:
 /// `h [E, n, H]`, `m [E, n]` → `[E, n, H]`. The divisor is n − 1 whoever talks and C's bias is
 /// added even when nothing is heard, as in the authors' `CommNetMLP.forward` (`comm_mode avg`).
@@ -453,6 +494,42 @@ mod tests {
         let m = t2(vec![1.0, 0.0, 1.0], [1, n], &dev);
         let c = data(messages(&comm, h, m));
         assert_eq!(c, vec![50.0, 100.0, 0.0, 0.0, 0.5, 1.0]);
+    }
+
+    /// Delivering every message through the heard mask gives [`messages`]; a message that
+    /// did not arrive is missing from its receiver's sum only.
+    #[test]
+    fn the_heard_mask_delivers_what_arrived_and_nothing_else() {
+        let dev = default_device();
+        let (n, hs) = (3, 2);
+        let comm = dense_of(vec![1.0, 0.5, -0.25, 2.0], vec![0.1, -0.2], hs, hs, &dev);
+        let h = Tensor::<3>::from_data(
+            TensorData::new(vec![1.0, 2.0, 10.0, 20.0, 100.0, 200.0], [1, n, hs]),
+            &dev,
+        );
+        let m = t2(vec![1.0, 0.0, 1.0], [1, n], &dev);
+        let all: Vec<f32> = (0..n * n).map(|k| f32::from(k / n != k % n)).collect();
+        let mask = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [1, n, n]), &dev);
+        let want = data(messages(&comm, h.clone(), m.clone()));
+        let got = data(messages_heard(
+            &comm,
+            h.clone(),
+            m.clone(),
+            mask(all.clone()),
+        ));
+        for (a, b) in want.iter().zip(&got) {
+            assert!((a - b).abs() < 1e-5, "{want:?} vs {got:?}");
+        }
+        // Agent 2's message lost on the way to agent 0: agent 0 hears nothing (agent 1 is
+        // silent), so it gets C's bias only; agent 2 still hears agent 0.
+        let mut lost = all;
+        lost[2] = 0.0;
+        let got = data(messages_heard(&comm, h, m, mask(lost)));
+        assert!(
+            (got[0] - 0.1).abs() < 1e-6 && (got[1] + 0.2).abs() < 1e-6,
+            "{got:?}"
+        );
+        assert!((got[4] - want[4]).abs() < 1e-5 && (got[5] - want[5]).abs() < 1e-5);
     }
 
     /// The gate learns through REINFORCE: with a positive advantage the loss's gradient raises

@@ -11,7 +11,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 
-use super::ic3net::{Ic3Dims, Ic3Net, Ic3State, Reinforce, returns, sample, to_vec};
+use super::ic3net::{Heard, Ic3Dims, Ic3Net, Ic3State, Reinforce, returns, sample, to_vec};
 use crate::Error;
 use crate::env::{AnyEnv, EnvConfig, EpisodeSummary, MultiAgentEnv, make_env, slot_seed};
 use crate::learn::optim::{
@@ -19,6 +19,7 @@ use crate::learn::optim::{
 };
 use crate::model::default_device;
 use crate::model::{decode_sections, encode_sections, section};
+use crate::runner::FinishedEpisode;
 
 /// IC3Net's training values (`[ic3net]`; the authors' flags in brackets).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -57,27 +58,406 @@ impl Default for Ic3Settings {
     }
 }
 
-/// One update's episodes, time-major `[T, E, n, …]`, T the longest episode.
+/// One update's episodes, time-major `[T, E, n, …]`, T the longest episode. The fields are
+/// public for the wire (`bus::wire`), which checks their lengths against [`Rollout::check`].
 #[derive(Clone, Debug, Default)]
 pub struct Rollout {
-    envs: usize,
-    steps_t: usize,
+    /// E.
+    pub envs: usize,
+    /// T.
+    pub steps_t: usize,
     /// Observations acted on `[T, E, n, d]` (zeros once an env's episode is over).
-    obs: Vec<f32>,
+    pub obs: Vec<f32>,
     /// 1 while the agent is in the episode, `[T, E, n]`.
-    alive: Vec<f32>,
-    moves: Vec<i64>,
-    gates: Vec<i64>,
+    pub alive: Vec<f32>,
+    /// Moves sampled `[T, E, n]`.
+    pub moves: Vec<i64>,
+    /// Gates sampled `[T, E, n]` (1 = talk at the next step).
+    pub gates: Vec<i64>,
     /// Per-agent returns `[T, E, n]`.
-    ret: Vec<f32>,
+    pub ret: Vec<f32>,
+    /// `[T, E, n(receiver), n(sender)]` 1/0: whose message arrived at each step (an actor's
+    /// rollout, its messages over the bus); `None`: every talker was heard (one process).
+    pub heard: Option<Vec<f32>>,
     /// The recurrent state at each window's first step: `(h, s)` `[E, n, H]`, gates `[E, n]`.
-    window_starts: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>,
+    pub window_starts: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)>,
     /// Env steps played (the loss's divisor).
     pub env_steps: usize,
-    /// The episodes, one per env.
+    /// The episodes, one per env (not on the wire: an actor sends them as episode stats).
     pub episodes: Vec<EpisodeSummary>,
     /// Share of agent-steps with the gate on (the authors' `comm_action`).
     pub talk_rate: f32,
+}
+
+impl Rollout {
+    /// Whether every field has the length `dims` and `gap` (the BPTT window) give it:
+    /// `Err(field)` names the first that does not.
+    pub fn check(&self, dims: Ic3Dims, gap: usize) -> Result<(), String> {
+        let (t, e, n) = (self.steps_t, self.envs, dims.n_agents);
+        let rows = t * e * n;
+        let w = t.div_ceil(gap.max(1));
+        let bad = |f: &str, got: usize, want: usize| {
+            (got != want).then(|| format!("{f} has {got} values, not {want}"))
+        };
+        let mut errs = vec![
+            bad("obs", self.obs.len(), rows * dims.obs_dim),
+            bad("alive", self.alive.len(), rows),
+            bad("moves", self.moves.len(), rows),
+            bad("gates", self.gates.len(), rows),
+            bad("returns", self.ret.len(), rows),
+            bad("windows", self.window_starts.len(), w),
+        ];
+        if let Some(h) = &self.heard {
+            errs.push(bad("heard", h.len(), rows * n));
+        }
+        for (h, s, g) in &self.window_starts {
+            errs.push(bad("window h", h.len(), e * n * dims.hidden));
+            errs.push(bad("window s", s.len(), e * n * dims.hidden));
+            errs.push(bad("window gates", g.len(), e * n));
+        }
+        if self
+            .moves
+            .iter()
+            .any(|&m| m < 0 || m as usize >= dims.n_actions)
+        {
+            errs.push(Some(format!("a move ≥ {} actions", dims.n_actions)));
+        }
+        match errs.into_iter().flatten().next() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// The rollouts of several actors as one batch of `Σ E` envs (the learner's update on
+    /// `train.n_envs` episodes): T the longest, the shorter ones padded with absent agents,
+    /// the heard masks kept (every talker heard where a part has none).
+    pub fn concat(parts: &[Rollout], dims: Ic3Dims, gap: usize) -> Rollout {
+        let (n, d, hs) = (dims.n_agents, dims.obs_dim, dims.hidden);
+        let t_max = parts.iter().map(|p| p.steps_t).max().unwrap_or(0);
+        let envs: usize = parts.iter().map(|p| p.envs).sum();
+        let windows = t_max.div_ceil(gap.max(1));
+        let any_heard = parts.iter().any(|p| p.heard.is_some());
+        let mut out = Rollout {
+            envs,
+            steps_t: t_max,
+            env_steps: parts.iter().map(|p| p.env_steps).sum(),
+            episodes: parts.iter().flat_map(|p| p.episodes.clone()).collect(),
+            heard: any_heard.then(Vec::new),
+            ..Rollout::default()
+        };
+        for t in 0..t_max {
+            for p in parts {
+                let (k, here) = (p.envs * n, t < p.steps_t);
+                let rows = t * k..(t + 1) * k;
+                let take = |v: &[f32], w: usize| -> Vec<f32> {
+                    if here {
+                        v[rows.start * w..rows.end * w].to_vec()
+                    } else {
+                        vec![0.0; k * w]
+                    }
+                };
+                let take_i = |v: &[i64]| -> Vec<i64> {
+                    if here {
+                        v[rows.clone()].to_vec()
+                    } else {
+                        vec![0; k]
+                    }
+                };
+                out.obs.extend(take(&p.obs, d));
+                out.alive.extend(take(&p.alive, 1));
+                out.ret.extend(take(&p.ret, 1));
+                out.moves.extend(take_i(&p.moves));
+                out.gates.extend(take_i(&p.gates));
+                if let Some(h) = out.heard.as_mut() {
+                    match &p.heard {
+                        Some(v) if here => h.extend_from_slice(&v[rows.start * n..rows.end * n]),
+                        _ => h.extend(all_heard(p.envs, n)),
+                    }
+                }
+            }
+        }
+        for w in 0..windows {
+            let (mut h, mut s, mut g) = (Vec::new(), Vec::new(), Vec::new());
+            for p in parts {
+                match p.window_starts.get(w) {
+                    Some((ph, ps, pg)) => {
+                        h.extend_from_slice(ph);
+                        s.extend_from_slice(ps);
+                        g.extend_from_slice(pg);
+                    }
+                    None => {
+                        h.extend(std::iter::repeat_n(0.0, p.envs * n * hs));
+                        s.extend(std::iter::repeat_n(0.0, p.envs * n * hs));
+                        g.extend(std::iter::repeat_n(0.0, p.envs * n));
+                    }
+                }
+            }
+            out.window_starts.push((h, s, g));
+        }
+        let agent_steps: f32 = parts.iter().map(|p| p.alive.iter().sum::<f32>()).sum();
+        let talked: f32 = parts
+            .iter()
+            .map(|p| p.talk_rate * p.alive.iter().sum::<f32>())
+            .sum();
+        out.talk_rate = talked / agent_steps.max(1.0);
+        out
+    }
+}
+
+/// `[E, n, n]` with every ordered pair of distinct agents heard.
+fn all_heard(envs: usize, n: usize) -> impl Iterator<Item = f32> {
+    (0..envs * n * n).map(move |k| f32::from((k / n) % n != k % n))
+}
+
+/// What the agents of one env row send at a step over the bus: each agent's h `[E, n, H]`
+/// and whether it talks there `[E·n]` (alive and its gate of the step before on).
+pub struct Outgoing {
+    /// `[E, n, H]` the LSTM's h before the step.
+    pub h: Vec<f32>,
+    /// `[E·n]` m_j = alive_j · g_j^{t−1}.
+    pub talking: Vec<bool>,
+}
+
+/// The messages that reached each receiver at a step: `mask [E, n(receiver), n(sender)]`
+/// and the rows that arrived, `rows [E, n, H]` (zeros where none did).
+pub struct Delivered<'a> {
+    /// Receiver i got sender j's message (i ≠ j).
+    pub mask: &'a [bool],
+    /// The senders' rows as they arrived.
+    pub rows: &'a [f32],
+}
+
+/// E envs each playing one whole episode, step by step, for one on-policy update (IC3Net's
+/// acting; docs/design.md "Baselines"). In one process [`Ic3Learner::play`] hears every
+/// talker; an actor sends [`Ic3Acting::outgoing`] over the bus and steps with what arrived.
+pub struct Ic3Acting {
+    dims: Ic3Dims,
+    gap: usize,
+    gamma: f32,
+    device: Device,
+    state: Ic3State,
+    /// The env's episode is still running.
+    live: Vec<bool>,
+    r: Rollout,
+    rewards: Vec<f32>,
+    ends: Vec<Vec<bool>>,
+    /// `(listened, alive)` ordered pairs of each env's running episode.
+    pairs: Vec<(u64, u64)>,
+    talk: usize,
+    agent_steps: usize,
+    t: usize,
+}
+
+impl Ic3Acting {
+    /// A batch of `envs` episodes about to start (the envs freshly reset).
+    pub fn new(dims: Ic3Dims, settings: &Ic3Settings, envs: usize) -> Self {
+        let device = default_device();
+        Self {
+            state: Ic3State::start(envs, dims.n_agents, dims.hidden, &device),
+            dims,
+            gap: settings.detach_gap.max(1),
+            gamma: settings.gamma,
+            device,
+            live: vec![true; envs],
+            r: Rollout {
+                envs,
+                ..Rollout::default()
+            },
+            rewards: Vec::new(),
+            ends: vec![Vec::new(); envs],
+            pairs: vec![(0, 0); envs],
+            talk: 0,
+            agent_steps: 0,
+            t: 0,
+        }
+    }
+
+    /// Env steps played in this batch so far.
+    pub fn env_steps(&self) -> usize {
+        self.r.env_steps
+    }
+
+    /// Whether every env's episode has ended (the batch is complete).
+    pub fn over(&self) -> bool {
+        !self.live.iter().any(|&l| l)
+    }
+
+    /// Alive flags `[E·n]` now (false in an env whose episode ended).
+    pub fn alive(&self, envs: &[AnyEnv]) -> Vec<bool> {
+        let n = self.dims.n_agents;
+        let mut alive = vec![false; envs.len() * n];
+        for (e, env) in envs.iter().enumerate().filter(|&(e, _)| self.live[e]) {
+            for (i, &done) in env.done().iter().enumerate() {
+                alive[e * n + i] = !done;
+            }
+        }
+        alive
+    }
+
+    /// This step's messages: every agent's h and whether it talks.
+    pub fn outgoing(&self, envs: &[AnyEnv]) -> Outgoing {
+        let gates = host(self.state.gate.clone());
+        let talking = self
+            .alive(envs)
+            .iter()
+            .zip(&gates)
+            .map(|(&a, &g)| a && g > 0.0)
+            .collect();
+        Outgoing {
+            h: host(self.state.h.clone()),
+            talking,
+        }
+    }
+
+    /// One step of every env whose episode runs: the network on what arrived (`None`: every
+    /// talker heard), moves and gates sampled (`greedy`: argmax). Returns the episodes that
+    /// ended (their envs reset, not stepped again in this batch).
+    pub fn step(
+        &mut self,
+        net: &Ic3Net,
+        envs: &mut [AnyEnv],
+        delivered: Option<Delivered<'_>>,
+        greedy: bool,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Vec<FinishedEpisode> {
+        let Ic3Dims {
+            n_agents: n,
+            obs_dim: d,
+            n_actions: a,
+            hidden: h,
+            ..
+        } = self.dims;
+        let e_count = envs.len();
+        let dev = self.device.clone();
+        if self.t.is_multiple_of(self.gap) {
+            self.r.window_starts.push((
+                host(self.state.h.clone()),
+                host(self.state.s.clone()),
+                host(self.state.gate.clone()),
+            ));
+        }
+        // This step's inputs `[E, n, d]`, `[E, n]`.
+        let mut obs = vec![0.0f32; e_count * n * d];
+        for (e, env) in envs.iter().enumerate().filter(|&(e, _)| self.live[e]) {
+            obs[e * n * d..(e + 1) * n * d].copy_from_slice(env.obs());
+        }
+        let alive_b = self.alive(envs);
+        let alive: Vec<f32> = alive_b.iter().map(|&x| f32::from(u8::from(x))).collect();
+        let gates_before = host(self.state.gate.clone());
+        let heard = delivered.as_ref().map(|w| {
+            let mask: Vec<f32> = w.mask.iter().map(|&x| f32::from(u8::from(x))).collect();
+            let rows = Tensor::from_data(TensorData::new(w.rows.to_vec(), [e_count, n, h]), &dev);
+            (mask, rows)
+        });
+        self.count_pairs(&alive_b, &gates_before, heard.as_ref().map(|(m, _)| &m[..]));
+        let state = std::mem::replace(&mut self.state, Ic3State::start(e_count, n, h, &dev));
+        let out = net.step_heard(
+            Tensor::from_data(TensorData::new(obs.clone(), [e_count, n, d]), &dev),
+            Tensor::from_data(TensorData::new(alive.clone(), [e_count, n]), &dev),
+            state,
+            heard.as_ref().map(|(mask, rows)| Heard {
+                mask: Tensor::from_data(TensorData::new(mask.clone(), [e_count, n, n]), &dev),
+                rows: Some(rows.clone()),
+            }),
+        );
+        self.keep_heard(heard.map(|(m, _)| m), e_count);
+        let move_logp = host(out.move_logp);
+        let gate_logp = host(out.gate_logp);
+        let mut moves = vec![0usize; e_count * n];
+        let mut gates = vec![0.0f32; e_count * n];
+        for row in 0..e_count * n {
+            moves[row] = pick(&move_logp[row * a..(row + 1) * a], greedy, rng);
+            gates[row] = pick(&gate_logp[row * 2..(row + 1) * 2], greedy, rng) as f32;
+            if alive[row] > 0.0 {
+                self.talk += gates[row] as usize;
+                self.agent_steps += 1;
+            }
+        }
+        let mut step_rewards = vec![0.0f32; e_count * n];
+        let mut ended = Vec::new();
+        for (e, env) in envs.iter_mut().enumerate() {
+            if !self.live[e] {
+                continue;
+            }
+            let outcome = env.step(&moves[e * n..(e + 1) * n]);
+            step_rewards[e * n..(e + 1) * n].copy_from_slice(outcome.rewards);
+            let over = outcome.episode_over();
+            self.r.env_steps += 1;
+            self.ends[e].push(over);
+            if over {
+                let summary = env.episode_summary();
+                self.r.episodes.push(summary.clone());
+                let (listened_pairs, alive_pairs) = std::mem::take(&mut self.pairs[e]);
+                ended.push(FinishedEpisode {
+                    env_slot: e,
+                    summary,
+                    listened_pairs,
+                    alive_pairs,
+                });
+                env.reset(None);
+                self.live[e] = false;
+            }
+        }
+        self.r.obs.extend_from_slice(&obs);
+        self.r.alive.extend_from_slice(&alive);
+        self.r.moves.extend(moves.iter().map(|&m| m as i64));
+        self.r.gates.extend(gates.iter().map(|&g| g as i64));
+        self.rewards.extend_from_slice(&step_rewards);
+        self.state = Ic3State {
+            gate: Tensor::from_data(TensorData::new(gates, [e_count, n]), &dev),
+            ..out.state
+        };
+        self.t += 1;
+        ended
+    }
+
+    /// The batch as a rollout (returns computed); `self` starts a new batch of as many envs.
+    pub fn finish(&mut self) -> Rollout {
+        let (e_count, n) = (self.r.envs, self.dims.n_agents);
+        let settings = Ic3Settings {
+            detach_gap: self.gap,
+            gamma: self.gamma,
+            ..Ic3Settings::default()
+        };
+        let fresh = Self::new(self.dims, &settings, e_count);
+        let done = std::mem::replace(self, fresh);
+        let mut r = done.r;
+        r.steps_t = done.t;
+        r.ret = episode_returns(&done.rewards, &done.ends, done.t, e_count, n, done.gamma);
+        r.talk_rate = done.talk as f32 / done.agent_steps.max(1) as f32;
+        r
+    }
+
+    /// Listened and alive ordered pairs of this step into each env's episode: i heard j when
+    /// both are alive and talking (the gates of the step before) and j's message arrived.
+    fn count_pairs(&mut self, alive: &[bool], gates: &[f32], mask: Option<&[f32]>) {
+        let n = self.dims.n_agents;
+        for (e, pairs) in self.pairs.iter_mut().enumerate() {
+            let on = |j: usize| alive[e * n + j] && gates[e * n + j] > 0.0;
+            for i in 0..n {
+                for j in (0..n).filter(|&j| j != i && alive[e * n + i] && alive[e * n + j]) {
+                    let arrived = mask.is_none_or(|m| m[(e * n + i) * n + j] > 0.0);
+                    pairs.0 += u64::from(on(i) && on(j) && arrived);
+                    pairs.1 += 1;
+                }
+            }
+        }
+    }
+
+    /// The step's heard mask into the rollout (a batch heard over the bus keeps one per step).
+    fn keep_heard(&mut self, mask: Option<Vec<f32>>, e_count: usize) {
+        let n = self.dims.n_agents;
+        match (mask, self.r.heard.as_mut()) {
+            (Some(m), Some(h)) => h.extend(m),
+            (Some(m), None) => {
+                let mut h: Vec<f32> = (0..self.t).flat_map(|_| all_heard(e_count, n)).collect();
+                h.extend(m);
+                self.r.heard = Some(h);
+            }
+            (None, Some(h)) => h.extend(all_heard(e_count, n)),
+            (None, None) => {}
+        }
+    }
 }
 
 /// What an update did.
@@ -162,93 +542,19 @@ impl Ic3Learner {
     }
 
     /// One whole episode in each env, from its current reset state; moves and gates sampled
-    /// (`greedy`: argmax of both). Every env is reset for its next episode afterwards.
+    /// (`greedy`: argmax of both), every message heard. Every env is reset for its next
+    /// episode afterwards.
     pub fn play(&self, envs: &mut [AnyEnv], greedy: bool, rng: &mut Xoshiro256PlusPlus) -> Rollout {
-        let Ic3Dims {
-            n_agents: n,
-            obs_dim: d,
-            n_actions: a,
-            hidden: h,
-            ..
-        } = self.dims;
-        let e_count = envs.len();
-        let mut r = Rollout {
-            envs: e_count,
-            ..Rollout::default()
-        };
-        let mut state = Ic3State::start(e_count, n, h, &self.device);
-        let mut live = vec![true; e_count];
-        let mut rewards: Vec<f32> = Vec::new();
-        let mut ends: Vec<Vec<bool>> = vec![Vec::new(); e_count];
-        let (mut talk, mut agent_steps) = (0usize, 0usize);
-        let mut t = 0;
-        while live.iter().any(|&l| l) {
-            if t % self.settings.detach_gap.max(1) == 0 {
-                r.window_starts.push((
-                    host(state.h.clone()),
-                    host(state.s.clone()),
-                    host(state.gate.clone()),
-                ));
-            }
-            // This step's inputs `[E, n, d]`, `[E, n]`.
-            let mut obs = vec![0.0f32; e_count * n * d];
-            let mut alive = vec![0.0f32; e_count * n];
-            for (e, env) in envs.iter().enumerate() {
-                if live[e] {
-                    obs[e * n * d..(e + 1) * n * d].copy_from_slice(env.obs());
-                    for (i, &done) in env.done().iter().enumerate() {
-                        alive[e * n + i] = if done { 0.0 } else { 1.0 };
-                    }
-                }
-            }
-            let out = self.acting.step(
-                Tensor::from_data(TensorData::new(obs.clone(), [e_count, n, d]), &self.device),
-                Tensor::from_data(TensorData::new(alive.clone(), [e_count, n]), &self.device),
-                state,
-            );
-            let move_logp = host(out.move_logp);
-            let gate_logp = host(out.gate_logp);
-            let mut moves = vec![0usize; e_count * n];
-            let mut gates = vec![0.0f32; e_count * n];
-            for row in 0..e_count * n {
-                moves[row] = pick(&move_logp[row * a..(row + 1) * a], greedy, rng);
-                gates[row] = pick(&gate_logp[row * 2..(row + 1) * 2], greedy, rng) as f32;
-                if alive[row] > 0.0 {
-                    talk += gates[row] as usize;
-                    agent_steps += 1;
-                }
-            }
-            let mut step_rewards = vec![0.0f32; e_count * n];
-            for (e, env) in envs.iter_mut().enumerate() {
-                if !live[e] {
-                    continue;
-                }
-                let outcome = env.step(&moves[e * n..(e + 1) * n]);
-                step_rewards[e * n..(e + 1) * n].copy_from_slice(outcome.rewards);
-                let over = outcome.episode_over();
-                r.env_steps += 1;
-                ends[e].push(over);
-                if over {
-                    r.episodes.push(env.episode_summary());
-                    env.reset(None);
-                    live[e] = false;
-                }
-            }
-            r.obs.extend_from_slice(&obs);
-            r.alive.extend_from_slice(&alive);
-            r.moves.extend(moves.iter().map(|&m| m as i64));
-            r.gates.extend(gates.iter().map(|&g| g as i64));
-            rewards.extend_from_slice(&step_rewards);
-            state = Ic3State {
-                gate: Tensor::from_data(TensorData::new(gates, [e_count, n]), &self.device),
-                ..out.state
-            };
-            t += 1;
+        let mut acting = Ic3Acting::new(self.dims, &self.settings, envs.len());
+        while !acting.over() {
+            acting.step(&self.acting, envs, None, greedy, rng);
         }
-        r.steps_t = t;
-        r.ret = episode_returns(&rewards, &ends, t, e_count, n, self.settings.gamma);
-        r.talk_rate = talk as f32 / agent_steps.max(1) as f32;
-        r
+        acting.finish()
+    }
+
+    /// The settings this learner trains with.
+    pub fn settings(&self) -> &Ic3Settings {
+        &self.settings
     }
 
     /// One RMSprop step on the REINFORCE loss of `r`, window by window.
@@ -363,10 +669,21 @@ fn replay(net: &Ic3Net, dims: Ic3Dims, r: &Rollout, w: usize, gap: usize, dev: &
     let (mut move_lp, mut gate_lp, mut values) = (Vec::new(), Vec::new(), Vec::new());
     for t in t0..t1 {
         let obs = r.obs[t * e_count * n * d..(t + 1) * e_count * n * d].to_vec();
-        let out = net.step(
+        let heard = r.heard.as_ref().map(|m| Heard {
+            mask: Tensor::from_data(
+                TensorData::new(
+                    m[row(t).start * n..row(t).end * n].to_vec(),
+                    [e_count, n, n],
+                ),
+                dev,
+            ),
+            rows: None,
+        });
+        let out = net.step_heard(
             Tensor::from_data(TensorData::new(obs, [e_count, n, d]), dev),
             Tensor::from_data(TensorData::new(r.alive[row(t)].to_vec(), [e_count, n]), dev),
             state,
+            heard,
         );
         move_lp.push(out.move_logp.reshape([e_count * n, a]));
         gate_lp.push(out.gate_logp.reshape([e_count * n, 2]));
@@ -502,6 +819,90 @@ mod tests {
         let totals: f32 = r1.episodes.iter().map(|e| e.team_return).sum();
         assert!((firsts - totals).abs() < 1e-3, "{firsts} vs {totals}");
         assert!((0.0..=1.0).contains(&r.talk_rate));
+    }
+
+    /// Stepping with the messages delivered as an actor delivers them over the bus (rows of
+    /// the talkers, a heard mask) plays the same batch as one process; a batch heard so
+    /// replays to the same likelihood under the learner.
+    #[test]
+    fn messages_delivered_over_the_bus_play_and_replay_as_in_one_process() {
+        let cfg = tiny_switch();
+        let d = dims(&cfg, 16);
+        let learner = Ic3Learner::new(d, Ic3Settings::default(), 3);
+        let local = learner.play(&mut make_envs(&cfg, 3, 5), false, &mut sampler(1));
+        let mut envs = make_envs(&cfg, 3, 5);
+        let mut rng = sampler(1);
+        let mut acting = Ic3Acting::new(d, learner.settings(), 3);
+        let (n, h) = (d.n_agents, d.hidden);
+        while !acting.over() {
+            let out = acting.outgoing(&envs);
+            let alive = acting.alive(&envs);
+            let mut rows = vec![0.0f32; 3 * n * h];
+            let mut mask = vec![false; 3 * n * n];
+            for e in 0..3 {
+                for j in 0..n {
+                    let r = (e * n + j) * h..(e * n + j + 1) * h;
+                    if out.talking[e * n + j] {
+                        rows[r.clone()].copy_from_slice(&out.h[r]);
+                    }
+                    for i in (0..n).filter(|&i| i != j) {
+                        mask[(e * n + i) * n + j] = alive[e * n + i] && out.talking[e * n + j];
+                    }
+                }
+            }
+            let delivered = Delivered {
+                mask: &mask,
+                rows: &rows,
+            };
+            acting.step(
+                learner.policy(),
+                &mut envs,
+                Some(delivered),
+                false,
+                &mut rng,
+            );
+        }
+        let bus = acting.finish();
+        assert_eq!(bus.moves, local.moves);
+        assert_eq!(bus.gates, local.gates);
+        assert_eq!(bus.obs, local.obs);
+        assert_eq!(bus.env_steps, local.env_steps);
+        assert!(bus.heard.is_some() && local.heard.is_none());
+        bus.check(d, 10).unwrap();
+        let (a, b) = (learner.log_likelihood(&local), learner.log_likelihood(&bus));
+        assert!((a - b).abs() < 1e-3 * a.abs().max(1.0), "{a} vs {b}");
+    }
+
+    /// Batches of several actors joined into one: T the longest, envs and env steps summed,
+    /// every agent-step's likelihood kept (padding is absent agents), shapes consistent.
+    #[test]
+    fn joined_batches_keep_every_agent_step_and_nothing_else() {
+        let cfg = tiny_switch();
+        let d = dims(&cfg, 16);
+        let learner = Ic3Learner::new(d, Ic3Settings::default(), 3);
+        let r1 = learner.play(&mut make_envs(&cfg, 2, 5), false, &mut sampler(1));
+        let r2 = learner.play(&mut make_envs(&cfg, 1, 9), false, &mut sampler(2));
+        let both = Rollout::concat(&[r1.clone(), r2.clone()], d, 10);
+        both.check(d, 10).unwrap();
+        assert_eq!(both.envs, 3);
+        assert_eq!(both.steps_t, r1.steps_t.max(r2.steps_t));
+        assert_eq!(both.env_steps, r1.env_steps + r2.env_steps);
+        assert_eq!(both.episodes.len(), 3);
+        let alive = |r: &Rollout| r.alive.iter().sum::<f32>();
+        assert_eq!(alive(&both), alive(&r1) + alive(&r2));
+        let (l1, l2, l) = (
+            learner.log_likelihood(&r1),
+            learner.log_likelihood(&r2),
+            learner.log_likelihood(&both),
+        );
+        assert!(
+            (l - (l1 + l2)).abs() < 1e-3 * l.abs().max(1.0),
+            "{l} vs {l1} + {l2}"
+        );
+        // A wrong length is named.
+        let mut bad = both.clone();
+        bad.ret.pop();
+        assert!(bad.check(d, 10).unwrap_err().contains("returns"));
     }
 
     /// An update moves the weights, and with a positive return everywhere a repeated update on

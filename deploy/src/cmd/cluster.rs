@@ -24,7 +24,7 @@ fn endpoint_or(cfg_endpoint: &str, given: Option<&String>) -> anyhow::Result<Str
 
 pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
     let config = crate::load_config(args.cfg.config.as_deref(), &args.cfg.set)?;
-    comix_only(&config)?;
+    cluster_algo(&config)?;
     let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
     let run_dir = args.runs.join(&config.name);
     let stop = stop_flag()?;
@@ -68,7 +68,7 @@ pub(crate) fn run_learner(args: LearnerArgs) -> anyhow::Result<()> {
 
 pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     let config = crate::load_config(args.cfg.config.as_deref(), &args.cfg.set)?;
-    comix_only(&config)?;
+    cluster_algo(&config)?;
     let learner = endpoint_or(&config.cluster.learner_endpoint, args.learner.as_ref())?;
     if let Some(e) = args.envs {
         let max = comix::config::MAX_ENVS;
@@ -125,14 +125,30 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The learner and actor processes run CoMix only: a baseline trains with `--local` so far.
-fn comix_only(cfg: &comix::config::Config) -> anyhow::Result<()> {
+/// The learner and actor processes run CoMix and the IC3Net baseline; ATOC trains with
+/// `--local` so far. IC3Net sends one message per env step, so only one communication pass.
+fn cluster_algo(cfg: &comix::config::Config) -> anyhow::Result<()> {
+    use comix::config::Algo;
     anyhow::ensure!(
-        cfg.agent.algo == comix::config::Algo::Comix,
-        "agent.algo = {}: the baselines train in one process only so far (`comix train --local`); the cluster runs CoMix",
-        cfg.agent.algo.name()
+        cfg.agent.algo != Algo::Atoc,
+        "agent.algo = atoc: ATOC trains in one process only so far (`comix train --local`); the cluster runs CoMix and IC3Net"
+    );
+    anyhow::ensure!(
+        cfg.agent.algo != Algo::Ic3net || cfg.ic3net.comm_passes == 1,
+        "ic3net.comm_passes = {}: through the cluster IC3Net sends one message per env step (comm_passes = 1); more passes train with `comix train --local`",
+        cfg.ic3net.comm_passes
     );
     Ok(())
+}
+
+/// The env rows actor `k` of `n_actors` hosts: CoMix's actors each host `train.n_envs` (the
+/// config's), IC3Net's share the update's `train.n_envs` episodes, so that one version's
+/// batches make one update.
+fn actor_envs(cfg: &comix::config::Config, k: usize, n_actors: usize) -> Option<usize> {
+    (cfg.agent.algo == comix::config::Algo::Ic3net).then(|| {
+        let e = cfg.train.n_envs;
+        (e / n_actors + usize::from(k < e % n_actors)).max(1)
+    })
 }
 
 /// Send SIGINT (a clean stop) to a child.
@@ -230,7 +246,7 @@ fn cluster_run(args: &TrainArgs) -> anyhow::Result<(comix::config::Config, PathB
 pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<()> {
     anyhow::ensure!((1..=64).contains(&n_actors), "--actors must be in 1..=64");
     let (config, run_dir, runs_root) = cluster_run(args)?;
-    comix_only(&config)?;
+    cluster_algo(&config)?;
     let resume = args.resume.is_some();
     let listen = endpoint_or(&config.cluster.learner_endpoint, args.listen.as_ref())?;
     let connect = listen.replace("0.0.0.0", "127.0.0.1");
@@ -287,6 +303,9 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
     }
     if resume {
         learner_args.push("--resume".into());
+    } else if args.overwrite {
+        // The outputs are cleared above; the learner replaces the checkpoint it finds.
+        learner_args.push("--overwrite".into());
     }
     let mut learner = spawn(&exe, &learner_args, None)?;
     let mut actors: Vec<Child> = Vec::new();
@@ -303,6 +322,10 @@ pub(crate) fn run_cluster(args: &TrainArgs, n_actors: usize) -> anyhow::Result<(
             "--secrets".into(),
             secrets_arg.clone(),
         ];
+        let mut a = a;
+        if let Some(e) = actor_envs(&config, k, n_actors) {
+            a.extend(["--envs".into(), e.to_string()]);
+        }
         actors.push(spawn(&exe, &a, Some(&log))?);
     }
     info!(actors = n_actors, %listen, run = %config.name, "local cluster started");
