@@ -938,6 +938,31 @@ fn ic3net_trains_through_the_cluster_on_policy_and_atoc_is_refused() {
         "{metrics}"
     );
     assert!(out.contains("final policy"), "{out}");
+    // `--resume` continues the cluster run from its checkpoint with a larger budget.
+    let resumed = comix_bounded(
+        d,
+        &[
+            "train",
+            "--actors",
+            "2",
+            "--resume",
+            "runs/tiny-ic3-cluster",
+            "--listen",
+            &ep,
+            "--quiet",
+            "--set",
+            "train.env_steps=1200",
+        ],
+        Duration::from_secs(120),
+    );
+    let err = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "{err}");
+    assert!(err.contains("resumed from checkpoint"), "{err}");
+    let (steps_resumed, updates_resumed) = summary_counts(&run_dir);
+    assert!(
+        steps_resumed >= 1200 && updates_resumed > updates,
+        "{steps_resumed} env steps, {updates_resumed} updates after {updates}"
+    );
     // `--overwrite` starts the run over (the learner replaces the checkpoint it finds).
     let again = comix_bounded(
         d,
