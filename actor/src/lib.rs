@@ -11,12 +11,13 @@
 //!
 //! Start reading at [`node::run`] (the process loop), then [`agent`] (the agent's boundary:
 //! observation rows in, intent out, peers' intents in, action out) and [`pace`] (how an actor
-//! keeps to its share of what the learner consumes). The IC3Net baseline acts through
-//! [`ic3net`] in the same process loop.
+//! keeps to its share of what the learner consumes). The baselines act through [`ic3net`]
+//! and [`atoc`] in the same process loop.
 
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod atoc;
 mod error;
 pub mod ic3net;
 pub mod node;

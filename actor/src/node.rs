@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use bus::topic::Next;
-use bus::wire::{Origin, batch_to_wire, chunk_to_wire, episode_stats};
+use bus::wire::{Origin, batch_to_wire, chunk_to_wire, episode_stats, grouped_to_wire};
 use bus::{Presence, PresenceEvent, Qos, Queue, Receiver, Sender, Session, Token};
 use comix::config::{Algo, Config};
 use comix::explore::ActionSelection;
@@ -14,12 +14,14 @@ use comix::model::Policy;
 use comix::runner::{Runner, StepReport, heard_over_bus};
 use proto::bus::SessionSettings;
 use proto::{
-    Control, EpisodeBatch, EpisodeStats, Role, RunId, Status, TransitionChunk, Weights, keys,
+    Control, EpisodeBatch, EpisodeStats, GroupedChunk, Role, RunId, Status, TransitionChunk,
+    Weights, keys,
 };
 use tracing::{info, warn};
 
 use crate::Error;
 use crate::agent::{Agent, Inbox, InboxCounters, StepId};
+use crate::atoc::{AtocReport, AtocSide};
 use crate::ic3net::{Ic3Report, Ic3Side};
 use crate::pace::Pacer;
 
@@ -118,6 +120,8 @@ struct Links {
     transitions: Sender<TransitionChunk>,
     /// The IC3Net baseline's batches, on the same topic (an actor's training data).
     batches: Sender<EpisodeBatch>,
+    /// The ATOC baseline's chunks, on the same topic.
+    grouped: Sender<GroupedChunk>,
     episodes: Sender<EpisodeStats>,
     weights: Receiver<Weights>,
     control: Receiver<Control>,
@@ -155,6 +159,7 @@ impl Links {
         Ok(Self {
             transitions: session.sender(keys::transitions(run, id), Qos::RELIABLE)?,
             batches: session.sender(keys::transitions(run, id), Qos::RELIABLE)?,
+            grouped: session.sender(keys::transitions(run, id), Qos::RELIABLE)?,
             episodes: session.sender(keys::episodes(run, id), Qos::RELIABLE)?,
             weights: session.receiver(keys::weights(run), Queue::Fifo(8))?,
             control: session.receiver(keys::control(run), Queue::Fifo(64))?,
@@ -348,12 +353,13 @@ struct Slot {
     missing_pairs: u64,
 }
 
-/// What acts: CoMix's policy and runner, or the IC3Net baseline's on-policy side.
+/// What acts: CoMix's policy and runner, the IC3Net baseline's on-policy side, or ATOC's.
 // One per actor process, built once and never moved in a loop: the variants' sizes do not matter.
 #[allow(clippy::large_enum_variant)]
 enum Engine {
     Comix { policy: Policy, runner: Runner },
     Ic3(Ic3Side),
+    Atoc(AtocSide),
 }
 
 impl Engine {
@@ -362,6 +368,7 @@ impl Engine {
         match self {
             Engine::Comix { runner, .. } => runner.n_envs(),
             Engine::Ic3(side) => side.n_envs(),
+            Engine::Atoc(side) => side.n_envs(),
         }
     }
 
@@ -370,6 +377,7 @@ impl Engine {
         match self {
             Engine::Comix { policy, .. } => policy.load_bytes(record),
             Engine::Ic3(side) => side.load(record),
+            Engine::Atoc(side) => side.load(record),
         }
     }
 
@@ -378,6 +386,7 @@ impl Engine {
         match self {
             Engine::Comix { runner, .. } => runner.discard_open_chunks(),
             Engine::Ic3(side) => side.restart_batch(),
+            Engine::Atoc(side) => side.discard_open(),
         }
     }
 }
@@ -386,6 +395,7 @@ impl Engine {
 enum Stepped {
     Comix(StepReport),
     Ic3(Box<Ic3Report>),
+    Atoc(Box<AtocReport>),
 }
 
 /// Whether the actor may step now (see [`Pacer`]).
@@ -511,6 +521,11 @@ impl<'a> ActorNode<'a> {
                 let side = Ic3Side::new(cfg, &first.record, cfg_env.train.n_envs, seed)?;
                 let p = side.msg_dim();
                 (Engine::Ic3(side), p)
+            }
+            Algo::Atoc => {
+                let side = AtocSide::new(cfg, &first.record, cfg_env.train.n_envs, seed)?;
+                let p = side.msg_dim();
+                (Engine::Atoc(side), p)
             }
             _ => {
                 let policy =
@@ -798,6 +813,30 @@ impl<'a> ActorNode<'a> {
                 self.summary.env_steps += report.env_steps;
                 return Ok(Stepped::Ic3(Box::new(report)));
             }
+            Engine::Atoc(side) => {
+                let how = ActionSelection::training(
+                    &self.cfg.agent,
+                    self.learner_env_steps,
+                    self.cfg.train.env_steps,
+                );
+                let report = side.step(
+                    at,
+                    self.version,
+                    how,
+                    &mut self.agents,
+                    &mut self.inbox,
+                    deadline,
+                )?;
+                for (slot, m) in self.slots.iter_mut().zip(&report.missing) {
+                    slot.missing_pairs += m;
+                    slot.steps += 1;
+                }
+                let e_count = side.n_envs() as u64;
+                self.step += 1;
+                self.summary.env_steps += e_count;
+                self.pacer.sent(e_count);
+                return Ok(Stepped::Atoc(Box::new(report)));
+            }
         };
         let (e_count, n, p) = (runner.n_envs(), self.agents.len(), policy.msg_dim());
         // burn's kernels inline on this thread (see `comix::fast::serial`): the actors share
@@ -853,6 +892,7 @@ impl<'a> ActorNode<'a> {
                 }
                 report.finished
             }
+            Stepped::Atoc(report) => self.publish_grouped(*report),
         };
         self.publish_episodes(finished);
         Ok(())
@@ -893,6 +933,35 @@ impl<'a> ActorNode<'a> {
             Ok(()) => self.summary.chunks_sent += 1,
             Err(e) => warn!(error = %e, "could not publish an episode batch"),
         }
+    }
+
+    /// ATOC's chunks, each ending episode's labelled thoughts with its last chunk; the
+    /// episodes as the other engines' for their summaries.
+    fn publish_grouped(&mut self, report: AtocReport) -> Vec<comix::runner::FinishedEpisode> {
+        let n_actions = self.cfg.env.info().n_actions;
+        for (e, chunk) in &report.chunks {
+            let labelled = report
+                .episodes
+                .iter()
+                .find(|ep| ep.env_slot == *e)
+                .map_or(&[][..], |ep| &ep.labelled[..]);
+            let msg = grouped_to_wire(chunk, labelled, n_actions, self.origin(*e), self.seq);
+            self.seq += 1;
+            match self.links.grouped.put(&msg) {
+                Ok(()) => self.summary.chunks_sent += 1,
+                Err(err) => warn!(error = %err, "could not publish a chunk"),
+            }
+        }
+        report
+            .episodes
+            .into_iter()
+            .map(|ep| comix::runner::FinishedEpisode {
+                env_slot: ep.env_slot,
+                summary: ep.summary,
+                listened_pairs: ep.listened_pairs,
+                alive_pairs: ep.alive_pairs,
+            })
+            .collect()
     }
 
     fn publish_episodes(&mut self, finished: Vec<comix::runner::FinishedEpisode>) {

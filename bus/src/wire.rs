@@ -2,13 +2,18 @@
 //! replay [`Chunk`] ↔ a [`TransitionChunk`], a [`FinishedEpisode`] → [`EpisodeStats`]. Written
 //! once here; the actor sends with [`chunk_to_wire`] and [`episode_stats`], the learner takes
 //! chunks in with [`chunk_from_wire`]; the IC3Net baseline's on-policy [`Rollout`] ↔ an
-//! [`EpisodeBatch`] ([`batch_to_wire`], [`batch_from_wire`]).
+//! [`EpisodeBatch`] ([`batch_to_wire`], [`batch_from_wire`]); the ATOC baseline's chunk and
+//! an ended episode's labelled thoughts ↔ a [`GroupedChunk`] ([`grouped_to_wire`],
+//! [`grouped_from_wire`]).
 
+use comix::baseline::atoc::AtocDims;
+use comix::baseline::atoc_groups::from_stored;
+use comix::baseline::atoc_replay::{AtocChunk, Labelled};
 use comix::baseline::ic3net::Ic3Dims;
 use comix::baseline::ic3net_train::Rollout;
 use comix::replay::Chunk;
 use comix::runner::FinishedEpisode;
-use proto::{EpisodeBatch, EpisodeStats, TransitionChunk};
+use proto::{EpisodeBatch, EpisodeStats, GroupedChunk, TransitionChunk};
 
 /// Where a chunk or an episode comes from: the actor process, its epoch, the weights it acted
 /// with, and the env row.
@@ -247,6 +252,92 @@ pub fn batch_from_wire(m: &EpisodeBatch, dims: Ic3Dims, window: usize) -> Result
     Ok(r)
 }
 
+/// An ATOC chunk for the wire, with the labelled thoughts `(h [H], label)` of the episode it
+/// ends (none otherwise); `seq` numbers the actor epoch's chunks.
+pub fn grouped_to_wire(
+    c: &AtocChunk,
+    labelled: &[Labelled],
+    n_actions: usize,
+    from: Origin,
+    seq: u64,
+) -> GroupedChunk {
+    GroupedChunk {
+        actor: from.actor,
+        epoch: from.epoch,
+        seq,
+        policy_version: from.policy_version,
+        env_slot: from.env_slot as u32,
+        n_agents: c.n_agents as u16,
+        obs_dim: c.obs_dim as u16,
+        n_actions: n_actions as u16,
+        thought: c.thought as u32,
+        len: c.len as u32,
+        obs: c.obs.clone(),
+        alive: c.alive.clone(),
+        ranks: c.ranks.clone(),
+        order: c.order.clone(),
+        actions: c.actions.clone(),
+        rewards: c.rewards.clone(),
+        terminated: c.terminated.clone(),
+        truncated: c.truncated.clone(),
+        start: c.start.clone(),
+        label_thoughts: labelled.iter().flat_map(|(h, _)| h.clone()).collect(),
+        labels: labelled.iter().map(|(_, y)| *y).collect(),
+    }
+}
+
+/// A validated wire chunk as an ATOC chunk and its labelled thoughts, checking it fits this
+/// run's network (`dims`) and that every state's groups decode (each a distinct initiator
+/// followed by its members in order).
+pub fn grouped_from_wire(
+    m: &GroupedChunk,
+    dims: AtocDims,
+) -> Result<(AtocChunk, Vec<Labelled>), String> {
+    let want = (dims.n_agents, dims.obs_dim, dims.n_actions, dims.thought);
+    let got = (
+        usize::from(m.n_agents),
+        usize::from(m.obs_dim),
+        usize::from(m.n_actions),
+        m.thought as usize,
+    );
+    if got != want {
+        return Err(format!(
+            "(agents, obs_dim, actions, thought) = {got:?}, the run's are {want:?}"
+        ));
+    }
+    let (n, h) = (dims.n_agents, dims.thought);
+    for t in 0..=m.len as usize {
+        from_stored(
+            &m.ranks[t * n * n..(t + 1) * n * n],
+            &m.order[t * n..(t + 1) * n],
+            n,
+        )
+        .map_err(|e| format!("state {t}: {e}"))?;
+    }
+    let chunk = AtocChunk {
+        len: m.len as usize,
+        n_agents: n,
+        obs_dim: dims.obs_dim,
+        thought: h,
+        obs: m.obs.clone(),
+        alive: m.alive.clone(),
+        ranks: m.ranks.clone(),
+        order: m.order.clone(),
+        actions: m.actions.clone(),
+        rewards: m.rewards.clone(),
+        terminated: m.terminated.clone(),
+        truncated: m.truncated.clone(),
+        start: m.start.clone(),
+    };
+    let labelled = m
+        .label_thoughts
+        .chunks_exact(h.max(1))
+        .zip(&m.labels)
+        .map(|(x, &y)| (x.to_vec(), y))
+        .collect();
+    Ok((chunk, labelled))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -377,5 +468,76 @@ mod tests {
         cut.returns.pop();
         let bad = proto::encode(&cut).unwrap();
         assert!(proto::decode::<EpisodeBatch>(&bad).is_err());
+    }
+
+    /// An ATOC chunk that ends an episode, with its labelled thoughts (a tiny Switch,
+    /// everyone initiating).
+    fn grouped() -> (AtocChunk, Vec<(Vec<f32>, f32)>, AtocDims) {
+        use comix::baseline::atoc::AtocNet;
+        use comix::baseline::atoc_train::{AtocActing, AtocSettings};
+        use comix::env::{EnvConfig, SwitchConfig};
+        use comix::explore::ActionSelection;
+        let env = EnvConfig::Switch(SwitchConfig {
+            n_agents: 2,
+            horizon: 10,
+            ..SwitchConfig::default()
+        });
+        let s = AtocSettings {
+            thought: 4,
+            chunk_len: 4,
+            group_every: 3,
+            threshold: 0.0,
+            ..AtocSettings::default()
+        };
+        let dims = AtocDims::of(&env.info(), s.thought);
+        let net = AtocNet::new(dims, 1, &comix::model::default_device());
+        let mut acting = AtocActing::new(&env, &s, 1, 2, &net);
+        loop {
+            let r = acting.step(&net, ActionSelection::EpsilonGreedy(1.0));
+            if let Some(ep) = r.episodes.into_iter().next() {
+                let (_, c) = r
+                    .chunks
+                    .into_iter()
+                    .next()
+                    .expect("the episode's last chunk");
+                return (c, ep.labelled, dims);
+            }
+        }
+    }
+
+    #[test]
+    fn a_grouped_chunk_survives_the_wire_with_its_labels_and_bad_groups_are_refused() {
+        let (c, labelled, dims) = grouped();
+        assert!(!labelled.is_empty() && (0..=c.len).any(|t| !c.groups(t).is_empty()));
+        let m = grouped_to_wire(&c, &labelled, dims.n_actions, origin(), 4);
+        let frame = proto::encode(&m).unwrap();
+        let back: GroupedChunk = proto::decode(&frame).expect("a valid frame");
+        assert_eq!((back.actor, back.seq, back.env_slot), (3, 4, 1));
+        let (again, labels) = grouped_from_wire(&back, dims).expect("fits the run");
+        assert_eq!((again, labels), (c.clone(), labelled.clone()));
+        let other = AtocDims { thought: 8, ..dims };
+        assert!(
+            grouped_from_wire(&back, other)
+                .unwrap_err()
+                .contains("thought")
+        );
+        // Groups that name an initiator with no sequence: the run's shapes, refused by name.
+        let mut bad = back.clone();
+        let n = dims.n_agents;
+        bad.order[..n].fill(0);
+        bad.order[0] = 1;
+        bad.ranks[..n * n].fill(0);
+        assert!(
+            grouped_from_wire(&bad, dims)
+                .unwrap_err()
+                .contains("state 0")
+        );
+        // A label outside [0, 1] or lengths that disagree are refused at decoding.
+        let mut off = m.clone();
+        off.labels[0] = 1.5;
+        assert!(proto::decode::<GroupedChunk>(&proto::encode(&off).unwrap()).is_err());
+        let mut cut = m;
+        cut.label_thoughts.pop();
+        assert!(proto::decode::<GroupedChunk>(&proto::encode(&cut).unwrap()).is_err());
     }
 }

@@ -868,10 +868,9 @@ fn an_atoc_run_resumes_from_its_checkpoint_with_a_larger_budget() {
 /// IC3Net through the cluster (docs/design.md "IC3Net through the cluster"): two actors share
 /// the update's `train.n_envs` episodes, their agents' messages over the bus; every batch the
 /// learner takes is of the version it published last, every update publishes a new version
-/// that both actors act with, and the run ends with its final evaluation. ATOC is refused
-/// with a message that says where it trains.
+/// that both actors act with, and the run ends with its final evaluation.
 #[test]
-fn ic3net_trains_through_the_cluster_on_policy_and_atoc_is_refused() {
+fn ic3net_trains_through_the_cluster_on_policy() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let cfg = TINY
@@ -988,15 +987,108 @@ fn ic3net_trains_through_the_cluster_on_policy_and_atoc_is_refused() {
         (200..800).contains(&steps),
         "a new run of 200 env steps: {steps}"
     );
+}
 
-    let atoc = cfg.replace("algo = \"ic3net\"", "algo = \"atoc\"");
-    std::fs::write(d.join("atoc.toml"), atoc).unwrap();
-    let refused = comix_bounded(
+/// ATOC through the cluster (docs/design.md "ATOC through the cluster"): two actors, their
+/// agents' thoughts, attention and cells over the bus, chunks with their groups and the
+/// episodes' labelled thoughts to the learner, which updates off-policy and publishes weights
+/// both actors apply; every chunk fits, the attention unit is trained, the run ends with its
+/// final evaluation and `--resume` continues it.
+#[test]
+fn atoc_trains_through_the_cluster_with_its_groups_and_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let cfg = TINY
+        .replace("name = \"tiny\"", "name = \"tiny-atoc-cluster\"")
+        .replace("[agent]\n", "[agent]\nalgo = \"atoc\"\n")
+        + "[atoc]\nthought = 8\ngroup_every = 3\nthreshold = 0.0\nbatch_size = 4\n\
+           chunk_len = 4\nwarmup_steps = 100\nratio = 0.05\nattention_batch = 8\n";
+    std::fs::write(d.join("tiny.toml"), &cfg).unwrap();
+    let ep = free_endpoint();
+    let run = comix_bounded(
         d,
-        &["train", "--actors", "1", "--config", "atoc.toml", "--quiet"],
-        Duration::from_secs(30),
+        &[
+            "train",
+            "--actors",
+            "2",
+            "--config",
+            "tiny.toml",
+            "--listen",
+            &ep,
+            "--quiet",
+        ],
+        Duration::from_secs(180),
     );
-    let err = String::from_utf8_lossy(&refused.stderr);
-    assert!(!refused.status.success(), "{err}");
-    assert!(err.contains("--local"), "{err}");
+    let (out, err) = (
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr),
+    );
+    assert!(run.status.success(), "{out}\n{err}");
+    let run_dir = d.join("runs/tiny-atoc-cluster");
+    let (steps, updates) = summary_counts(&run_dir);
+    // 0.05 updates per env step after 100: about 35 for 800 steps.
+    assert!(
+        steps >= 800 && updates >= 20,
+        "{steps} env steps, {updates} updates"
+    );
+    let ingest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("ingest.json")).unwrap())
+            .unwrap();
+    // Chunks of ≤ 4 steps: at least 200 of them for 800 env steps.
+    assert!(ingest["chunks_used"].as_u64().unwrap() >= 200, "{ingest}");
+    for k in [
+        "decode_errors",
+        "shape_errors",
+        "unknown_epoch",
+        "future_version",
+    ] {
+        assert_eq!(ingest[k].as_u64(), Some(0), "{k}: {ingest}");
+    }
+    for k in 0..2 {
+        let log = std::fs::read_to_string(run_dir.join(format!("actor-{k}.log"))).unwrap();
+        let (_, applied, rejected) = actor_weights(&log);
+        assert!(applied >= 1 && rejected == 0, "actor {k}: {log}");
+    }
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    assert!(
+        metrics.contains("losses/attention_bce") && metrics.contains("\"eval\""),
+        "{metrics}"
+    );
+    // Threshold 0: every alive agent initiates at every decision, so the episodes' agents
+    // listened to each other (pairs in a common group, as the actors counted them).
+    let listened = metrics
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "episode")
+        .filter_map(|v| v["coord/episode_rate"].as_f64())
+        .collect::<Vec<_>>();
+    assert!(
+        !listened.is_empty() && listened.iter().all(|&r| r > 0.5),
+        "{listened:?}"
+    );
+    assert!(out.contains("final policy"), "{out}");
+    let resumed = comix_bounded(
+        d,
+        &[
+            "train",
+            "--actors",
+            "2",
+            "--resume",
+            "runs/tiny-atoc-cluster",
+            "--listen",
+            &ep,
+            "--quiet",
+            "--set",
+            "train.env_steps=1200",
+        ],
+        Duration::from_secs(120),
+    );
+    let err = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "{err}");
+    assert!(err.contains("resumed from checkpoint"), "{err}");
+    let (steps_resumed, updates_resumed) = summary_counts(&run_dir);
+    assert!(
+        steps_resumed >= 1200 && updates_resumed > updates,
+        "{steps_resumed} env steps, {updates_resumed} updates after {updates}"
+    );
 }

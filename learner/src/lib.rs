@@ -8,11 +8,12 @@
 //! Start reading at [`local::train`] (the whole training loop top to bottom) and
 //! [`node::run`] (the same over the bus); [`core::Core`] is what they share (it trains; [`record::Recorder`] records), [`checkpoint`]
 //! what resume restores, [`eval::evaluate`] the greedy evaluation. The baselines train in
-//! [`ic3net_local`] and [`atoc_local`], each writing the same files as a CoMix run; IC3Net
-//! also through the learner process ([`ic3net_node`]).
+//! [`ic3net_local`] and [`atoc_local`], each writing the same files as a CoMix run, and
+//! through the learner process too ([`ic3net_node`], [`atoc_core`]).
 
 #![warn(missing_docs)]
 
+pub mod atoc_core;
 pub mod atoc_local;
 pub mod checkpoint;
 pub mod core;

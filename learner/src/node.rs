@@ -15,13 +15,14 @@ use bus::{Encoded, Frame, LatestServer, Presence, Qos, Queue, Receiver, Sender, 
 use comix::config::{Algo, Config};
 use proto::bus::SessionSettings;
 use proto::{
-    Control, EpisodeBatch, EpisodeStats, Message, Role, RunId, Status, TransitionChunk, Weights,
-    keys,
+    Control, EpisodeBatch, EpisodeStats, GroupedChunk, Message, Role, RunId, Status,
+    TransitionChunk, Weights, keys,
 };
 use serde::Serialize;
 use tracing::{info, warn};
 
 use crate::Error;
+use crate::atoc_core::AtocCore;
 use crate::core::{Core, TrainSummary};
 use crate::ic3net_node::Ic3Core;
 use crate::record::EpisodeRecord;
@@ -69,6 +70,15 @@ pub(crate) trait Sent {
 }
 
 impl Sent for TransitionChunk {
+    fn sent(&self) -> (u32, u64, u64, u64) {
+        (self.actor, self.epoch, self.seq, self.policy_version)
+    }
+    fn env_steps(&self) -> u64 {
+        u64::from(self.len)
+    }
+}
+
+impl Sent for GroupedChunk {
     fn sent(&self) -> (u32, u64, u64, u64) {
         (self.actor, self.epoch, self.seq, self.policy_version)
     }
@@ -528,10 +538,10 @@ pub fn run(cfg: &Config, opts: &NodeOptions, stop: &AtomicBool) -> Result<TrainS
             let core = Ic3Core::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
             serve(cfg, opts, stop, core)
         }
-        Algo::Atoc => Err(Error::Config {
-            message: "agent.algo = atoc trains in one process only so far (`comix train --local`)"
-                .into(),
-        }),
+        Algo::Atoc => {
+            let core = AtocCore::new(cfg, &opts.run_dir, opts.resume, opts.progress)?;
+            serve(cfg, opts, stop, core)
+        }
     }
 }
 

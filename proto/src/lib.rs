@@ -59,8 +59,8 @@ pub use codec::{HEADER_LEN, MAGIC, decode, encode, peek_header};
 pub use error::ProtoError;
 pub use keys::{Role, RunId};
 pub use messages::{
-    Control, EpisodeBatch, EpisodeStats, Intent, MAX_ACTIONS, Message, Status, TransitionChunk,
-    Weights, checksum64,
+    Control, EpisodeBatch, EpisodeStats, GroupedChunk, Intent, MAX_ACTIONS, Message, Status,
+    TransitionChunk, Weights, checksum64,
 };
 
 /// Version of the wire format, in every frame header; [`decode`] rejects any other.

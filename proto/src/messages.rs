@@ -381,6 +381,123 @@ impl Message for EpisodeBatch {
     }
 }
 
+/// One chunk of the ATOC baseline's transitions (docs/design.md "ATOC through the cluster"):
+/// at most C consecutive steps of one env row, all agents, with the groups in force at every
+/// state, and — on the chunk that ends an episode — the episode's labelled thoughts for the
+/// attention unit. The per-episode figures travel as [`EpisodeStats`].
+///
+/// Topic: [`keys::transitions`](crate::keys::transitions) (an actor's training data), actor →
+/// learner; a learner of the baseline takes this kind there instead of [`TransitionChunk`].
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct GroupedChunk {
+    /// Actor process that played it.
+    pub actor: u32,
+    /// Epoch of the actor process.
+    pub epoch: u64,
+    /// Chunk counter of this actor and epoch.
+    pub seq: u64,
+    /// Weights version the chunk's first step was acted with.
+    pub policy_version: u64,
+    /// Env row of the actor.
+    pub env_slot: u32,
+    /// Agents `n` (≥ 1, ≤ 255: groups are stored as bytes).
+    pub n_agents: u16,
+    /// Observation length per agent.
+    pub obs_dim: u16,
+    /// Moves, `1..=MAX_ACTIONS`.
+    pub n_actions: u16,
+    /// Length H of a thought.
+    pub thought: u32,
+    /// Steps (≥ 1).
+    pub len: u32,
+    /// `[len+1, n, obs_dim]`: the observation before each step, then the one after the last.
+    pub obs: Vec<f32>,
+    /// `[len+1, n]` 0/1: alive there.
+    #[serde(with = "crate::wire::bytes")]
+    pub alive: Vec<u8>,
+    /// `[len+1, n·n]`: the groups in force there, as ranks (`comix::baseline::atoc_groups`).
+    #[serde(with = "crate::wire::bytes")]
+    pub ranks: Vec<u8>,
+    /// `[len+1, n]`: the initiators' order there.
+    #[serde(with = "crate::wire::bytes")]
+    pub order: Vec<u8>,
+    /// `[len, n]` moves taken, each `< n_actions`.
+    #[serde(with = "crate::wire::bytes")]
+    pub actions: Vec<u8>,
+    /// `[len, n]` each agent's reward.
+    pub rewards: Vec<f32>,
+    /// `[len]` 0/1: a true terminal at the step.
+    #[serde(with = "crate::wire::bytes")]
+    pub terminated: Vec<u8>,
+    /// `[len]` 0/1: the time limit at the step.
+    #[serde(with = "crate::wire::bytes")]
+    pub truncated: Vec<u8>,
+    /// `[n, thought]`: the thought state before the first step.
+    pub start: Vec<f32>,
+    /// `[k, thought]`: labelled thoughts of the episode this chunk ends (k ≥ 0).
+    pub label_thoughts: Vec<f32>,
+    /// `[k]`: their labels, in [0, 1].
+    pub labels: Vec<f32>,
+}
+
+impl sealed::Sealed for GroupedChunk {}
+impl Message for GroupedChunk {
+    const KIND: u8 = 8;
+    const NAME: &'static str = "GroupedChunk";
+    const MAX_BYTES: usize = 16 * MIB;
+
+    fn validate(&self) -> Result<(), ProtoError> {
+        let c = Check(Self::NAME);
+        c.at_least("n_agents", self.n_agents.into(), 1)?;
+        c.at_least("n_actions", self.n_actions.into(), 1)?;
+        c.at_least("len", self.len as usize, 1)?;
+        if self.n_agents > 255 {
+            return Err(c.invalid(format!("n_agents is {}, over 255", self.n_agents)));
+        }
+        if self.n_actions > MAX_ACTIONS {
+            return Err(c.invalid(format!(
+                "n_actions is {}, over MAX_ACTIONS = {MAX_ACTIONS}",
+                self.n_actions
+            )));
+        }
+        let (t, n) = (self.len as usize, usize::from(self.n_agents));
+        let (d, h) = (usize::from(self.obs_dim), self.thought as usize);
+        c.len("obs", self.obs.len(), &[t + 1, n, d], "[len+1, n, obs_dim]")?;
+        c.len("alive", self.alive.len(), &[t + 1, n], "[len+1, n]")?;
+        c.len("ranks", self.ranks.len(), &[t + 1, n, n], "[len+1, n·n]")?;
+        c.len("order", self.order.len(), &[t + 1, n], "[len+1, n]")?;
+        c.len("actions", self.actions.len(), &[t, n], "[len, n]")?;
+        c.len("rewards", self.rewards.len(), &[t, n], "[len, n]")?;
+        c.len("terminated", self.terminated.len(), &[t], "[len]")?;
+        c.len("truncated", self.truncated.len(), &[t], "[len]")?;
+        c.len("start", self.start.len(), &[n, h], "[n, thought]")?;
+        let k = self.labels.len();
+        c.len(
+            "label_thoughts",
+            self.label_thoughts.len(),
+            &[k, h],
+            "[k, thought]",
+        )?;
+        c.below("actions", &self.actions, self.n_actions)?;
+        c.flags("alive", &self.alive)?;
+        c.flags("terminated", &self.terminated)?;
+        c.flags("truncated", &self.truncated)?;
+        c.finite("obs", &self.obs)?;
+        c.finite("rewards", &self.rewards)?;
+        c.finite("start", &self.start)?;
+        c.finite("label_thoughts", &self.label_thoughts)?;
+        if let Some((i, y)) = self
+            .labels
+            .iter()
+            .enumerate()
+            .find(|(_, y)| !(0.0..=1.0).contains(*y))
+        {
+            return Err(c.invalid(format!("labels[{i}] is {y}, not in [0, 1]")));
+        }
+        Ok(())
+    }
+}
+
 /// One version of the policy weights, as opaque record bytes.
 ///
 /// Topics: [`keys::weights`](crate::keys::weights) (learner → actors, every K updates) and the
@@ -684,6 +801,7 @@ mod tests {
             Status::KIND,
             Control::KIND,
             EpisodeBatch::KIND,
+            GroupedChunk::KIND,
         ];
         kinds.sort_unstable();
         assert!(kinds.windows(2).all(|w| w[0] != w[1]), "{kinds:?}");

@@ -236,6 +236,94 @@ impl Acting<'_> {
     }
 }
 
+/// Floats of one agent's announcement for one row: `[h (H) ; p ; cell row ; cell column]`
+/// (docs/design.md "ATOC through the cluster"). p is the attention unit's where the row
+/// decides at that state (t mod T = 0; a forced initiator's just above the threshold), 0
+/// elsewhere.
+pub fn announcement_len(thought: usize) -> usize {
+    thought + 3
+}
+
+impl Acting<'_> {
+    /// The announcements `[R, n, H + 3]` of R rows: thoughts `h [R, n, H]` at steps `t [R]`,
+    /// cells `[R][n]`, `forced [R·n]` as in [`Self::regroup`].
+    pub fn announce(
+        &self,
+        h: &[f32],
+        t: &[usize],
+        cells: &[Vec<(usize, usize)>],
+        forced: Option<&[bool]>,
+    ) -> Vec<f32> {
+        let (n, hw) = (self.dims.n_agents, self.dims.thought);
+        let rows = t.len();
+        let decided: Vec<bool> = t.iter().map(|&s| s % self.rule.every == 0).collect();
+        let p = decided.iter().any(|&d| d).then(|| {
+            let mut p = host(self.net.attention(self.tensor(h.to_vec(), [rows, n, hw])));
+            let above = self.rule.grouping.threshold.next_up();
+            for (p, _) in p.iter_mut().zip(forced.unwrap_or(&[])).filter(|(_, f)| **f) {
+                *p = p.max(above);
+            }
+            p
+        });
+        let len = announcement_len(hw);
+        let mut out = vec![0.0f32; rows * n * len];
+        for r in 0..rows {
+            for (j, &(row, col)) in cells[r].iter().enumerate().take(n) {
+                let (k, o) = (r * n + j, (r * n + j) * len);
+                out[o..o + hw].copy_from_slice(&h[k * hw..(k + 1) * hw]);
+                if let Some(p) = p.as_ref().filter(|_| decided[r]) {
+                    out[o + hw] = p[k];
+                }
+                (out[o + hw + 1], out[o + hw + 2]) = (row as f32, col as f32);
+            }
+        }
+        out
+    }
+}
+
+/// One row's groups from the announcements heard (`heard [n, H + 3]`, [`Acting::announce`]'s
+/// layout): `present [n]` alive and heard, `alive [n]`. Where the row `decides`, the groups
+/// form among the present agents from their announced p and cells; elsewhere the attention
+/// window's groups `kept` stay, less the agents done. Returns the window's groups and those
+/// in force at this step: the window's less the agents not heard now (in no group, so their
+/// h̃ is their own h). With every announcement heard both equal [`Acting::regroup`]'s.
+pub fn heard_groups(
+    rule: &GroupRule,
+    heard: &[f32],
+    thought: usize,
+    alive: &[bool],
+    present: &[bool],
+    decides: bool,
+    kept: &[Group],
+) -> (Vec<Group>, Vec<Group>) {
+    let len = announcement_len(thought);
+    let n = alive.len();
+    if decides {
+        let at = |j: usize, k: usize| heard[j * len + thought + k];
+        // An absent agent is not alive to the rule: it neither initiates nor is picked.
+        let p: Vec<f32> = (0..n)
+            .map(|j| if present[j] { at(j, 0) } else { 0.0 })
+            .collect();
+        let cells: Vec<(usize, usize)> = (0..n).map(|j| (cell(at(j, 1)), cell(at(j, 2)))).collect();
+        let window = rule.form(&p, present, &cells);
+        (window.clone(), window)
+    } else {
+        let window = keep_alive(kept, alive);
+        let now = keep_alive(&window, present);
+        (window, now)
+    }
+}
+
+/// A cell coordinate as announced (a float; anything not a small whole number is 0 or
+/// saturates, so a peer's garbage only moves distances).
+fn cell(x: f32) -> usize {
+    if x.is_finite() && x >= 0.0 {
+        x.min(65_535.0) as usize
+    } else {
+        0
+    }
+}
+
 /// ΔQ of each group of one row at a decision step: (a), the label, mean_j max_a Q([h_j ; h̃_j])
 /// − mean_j max_a Q([h_j ; h_j]) (docs/design.md "Baselines"); (b), a diagnostic closer to the
 /// paper's one critic with two actions, mean_j Q([h_j ; h̃_j])(a_j) − Q([h_j ; h̃_j])(ā_j) with

@@ -13,6 +13,9 @@ use rand::Rng;
 
 use super::atoc_groups::{Group, from_stored, to_stored};
 
+/// A labelled thought for the attention unit: an initiator's h `[H]` and its label in [0, 1].
+pub type Labelled = (Vec<f32>, f32);
+
 /// Consecutive steps of one env slot, all agents.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AtocChunk {
@@ -125,6 +128,11 @@ impl AtocChunkBuilder {
             chunk_len: chunk_len.max(1),
             current: AtocChunk::empty(n_agents, obs_dim, thought),
         }
+    }
+
+    /// C.
+    pub fn chunk_len(&self) -> usize {
+        self.chunk_len
     }
 
     /// Add one step; the chunk it closed (C steps, or the episode's end).

@@ -18,7 +18,8 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::atoc::{AtocDims, AtocNet};
 use super::atoc_act::{
-    Acting, GroupRule, Regrouped, agent_cells, delta_q, listening, shared_group,
+    Acting, GroupRule, Regrouped, agent_cells, announcement_len, delta_q, heard_groups, listening,
+    shared_group,
 };
 use super::atoc_channel::{attention_labels, group_slots};
 use super::atoc_groups::Group;
@@ -153,23 +154,64 @@ impl AtocActStats {
 /// An episode acting finished, with who heard whom over it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct AtocEpisode {
+    /// The env row it ran in.
+    pub env_slot: usize,
     /// Its totals.
     pub summary: EpisodeSummary,
     /// Ordered pairs of alive agents in a common group, summed over its steps.
     pub listened_pairs: u64,
     /// Ordered pairs of distinct alive agents, summed over its steps.
     pub alive_pairs: u64,
+    /// Its queue as labelled thoughts `(h [H], ΔQ̂)`.
+    pub labelled: Vec<(Vec<f32>, f32)>,
 }
 
 /// One acting step of all E envs.
 #[derive(Clone, Debug, Default)]
 pub struct AtocActReport {
-    /// Chunks closed at this step.
-    pub chunks: Vec<AtocChunk>,
+    /// Chunks closed at this step, with their env rows.
+    pub chunks: Vec<(usize, AtocChunk)>,
     /// Episodes that ended.
     pub episodes: Vec<AtocEpisode>,
-    /// The ended episodes' queues as labelled thoughts `(h [H], ΔQ̂)`.
-    pub labelled: Vec<(Vec<f32>, f32)>,
+}
+
+impl AtocActReport {
+    /// The ended episodes' labelled thoughts.
+    pub fn labelled(&self) -> impl Iterator<Item = &(Vec<f32>, f32)> {
+        self.episodes.iter().flat_map(|e| &e.labelled)
+    }
+}
+
+/// What the agents of E rows announce at a step's exchange (docs/design.md "ATOC through the
+/// cluster"): two parts per agent and row, each [`announcement_len`] long.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AtocOutgoing {
+    /// `[E, n, 2·(H + 3)]`: part A, the announcement at the state after the step; part B,
+    /// where the row's episode ended, the one at the new episode's first state (zeros
+    /// elsewhere, and part A zeros at the exchange that opens acting).
+    pub rows: Vec<f32>,
+    /// `[E·n]`: the agent announces for the row (alive after the step, or a new episode).
+    pub sends: Vec<bool>,
+}
+
+impl AtocOutgoing {
+    /// Everything arrives (one process).
+    pub fn all_arrive(&self) -> AtocHeard {
+        AtocHeard {
+            rows: self.rows.clone(),
+            arrived: self.sends.clone(),
+        }
+    }
+}
+
+/// What arrived of an exchange.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AtocHeard {
+    /// `[E, n, 2·(H + 3)]`: the senders' rows, as [`AtocOutgoing::rows`] (read only where
+    /// arrived).
+    pub rows: Vec<f32>,
+    /// `[E·n]`: sender j's row e arrived.
+    pub arrived: Vec<bool>,
 }
 
 /// E envs acted in step by step for training.
@@ -182,8 +224,14 @@ pub struct AtocActing {
     before: Vec<f32>,
     /// h_t on the current observations `[E, n, H]`.
     h: Vec<f32>,
+    /// The thoughts the channel reads at the current step `[E, n, H]`: each agent's as it
+    /// arrived (its own where nothing did; it is then in no group).
+    h_in: Vec<f32>,
     /// The groups in force at the current step, and the rows that decided there.
     now: Regrouped,
+    /// Per row, the attention window's groups (the decision's, less the agents done since);
+    /// `now` is them less the agents not heard at this step.
+    window: Vec<Vec<Group>>,
     /// Steps taken in each slot's episode.
     t: Vec<usize>,
     builders: Vec<AtocChunkBuilder>,
@@ -195,11 +243,24 @@ pub struct AtocActing {
     /// [`AtocSettings::force_initiate`].
     force: f32,
     stats: AtocActStats,
+    /// The first thoughts and groups have been exchanged.
+    opened: bool,
+}
+
+/// A new episode's first state in some rows: thoughts, announcements, alive flags.
+struct Fresh {
+    rows: Vec<usize>,
+    /// `[R, n, H]`.
+    h: Vec<f32>,
+    /// `[R, n, H + 3]`.
+    part: Vec<f32>,
+    /// `[R·n]`.
+    alive: Vec<bool>,
 }
 
 impl AtocActing {
     /// `n_envs` envs of `env` (slot e seeded as [`crate::env::VecEnv`] seeds it), their first
-    /// thoughts and groups from `net`.
+    /// thoughts and groups from `net` (exchanged in the process).
     pub fn new(
         env: &EnvConfig,
         settings: &AtocSettings,
@@ -207,19 +268,32 @@ impl AtocActing {
         seed: u64,
         net: &AtocNet,
     ) -> Self {
+        let mut acting = Self::unopened(env, settings, n_envs, seed);
+        let opened = acting.open(net, |out| {
+            Ok::<_, std::convert::Infallible>(out.all_arrive())
+        });
+        let Ok(()) = opened;
+        acting
+    }
+
+    /// The same envs before their first thoughts are exchanged: the first
+    /// [`Self::step_with`] opens them through its exchange.
+    pub fn unopened(env: &EnvConfig, settings: &AtocSettings, n_envs: usize, seed: u64) -> Self {
         let dims = AtocDims::of(&env.info(), settings.thought);
         let (n, d, h) = (dims.n_agents, dims.obs_dim, dims.thought);
-        let mut acting = Self {
+        Self {
             envs: make_envs(env, n_envs, seed),
             dims,
             rule: GroupRule::new(settings, env),
             device: default_device(),
             before: vec![0.0; n_envs * n * h],
             h: vec![0.0; n_envs * n * h],
+            h_in: vec![0.0; n_envs * n * h],
             now: Regrouped {
                 groups: vec![Vec::new(); n_envs],
                 decided: vec![false; n_envs],
             },
+            window: vec![Vec::new(); n_envs],
             t: vec![0; n_envs],
             builders: (0..n_envs)
                 .map(|_| AtocChunkBuilder::new(settings.chunk_len, n, d, h))
@@ -229,9 +303,8 @@ impl AtocActing {
             rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0xA70C_AC75),
             force: settings.force_initiate,
             stats: AtocActStats::default(),
-        };
-        acting.start_episodes(net, &(0..n_envs).collect::<Vec<_>>());
-        acting
+            opened: false,
+        }
     }
 
     /// E.
@@ -239,13 +312,53 @@ impl AtocActing {
         self.envs.len()
     }
 
+    /// The network's sizes.
+    pub fn dims(&self) -> AtocDims {
+        self.dims
+    }
+
+    /// The length of one agent's message for one row: two announcements.
+    pub fn msg_dim(&self) -> usize {
+        2 * announcement_len(self.dims.thought)
+    }
+
     /// The attention figures since the last call.
     pub fn take_stats(&mut self) -> AtocActStats {
         std::mem::take(&mut self.stats)
     }
 
-    /// One step of every env with `net`'s moves chosen by `how` (ε-greedy on Q).
+    /// Close no open chunk (a rejoin: the next chunk of each row starts at its next step).
+    pub fn discard_open_chunks(&mut self) {
+        let (n, d, h) = (self.dims.n_agents, self.dims.obs_dim, self.dims.thought);
+        let c = self.builders.first().map_or(1, AtocChunkBuilder::chunk_len);
+        self.builders = (0..self.envs.len())
+            .map(|_| AtocChunkBuilder::new(c, n, d, h))
+            .collect();
+    }
+
+    /// One step of every env with `net`'s moves chosen by `how` (ε-greedy on Q), every
+    /// announcement heard.
     pub fn step(&mut self, net: &AtocNet, how: ActionSelection) -> AtocActReport {
+        let stepped = self.step_with(net, how, |out| {
+            Ok::<_, std::convert::Infallible>(out.all_arrive())
+        });
+        let Ok(report) = stepped;
+        report
+    }
+
+    /// One step of every env, the agents' announcements through `exchange` (the bus in an
+    /// actor): Q over the groups in force on the thoughts that arrived, ε-greedy moves, the
+    /// envs, the next thoughts (and a new episode's first where one ended) announced, the
+    /// next groups from what arrived.
+    pub fn step_with<X>(
+        &mut self,
+        net: &AtocNet,
+        how: ActionSelection,
+        mut exchange: impl FnMut(&AtocOutgoing) -> Result<AtocHeard, X>,
+    ) -> Result<AtocActReport, X> {
+        if !self.opened {
+            self.open(net, &mut exchange)?;
+        }
         let AtocDims {
             n_agents: n,
             obs_dim: d,
@@ -262,7 +375,7 @@ impl AtocActing {
         };
         // 1. Q over the groups in force; at the rows that decided, ΔQ into the queue.
         let decided = self.now.decided.iter().any(|&x| x);
-        let v = act.values(&self.h, &self.now.groups, decided);
+        let v = act.values(&self.h_in, &self.now.groups, decided);
         let (obs, alive) = self.observe();
         if let Some(alone) = &v.q_alone {
             self.queue_delta_q(&v.q, alone, &alive);
@@ -283,20 +396,46 @@ impl AtocActing {
             (terminated[e], truncated[e]) = (out.terminated, out.truncated);
         }
         let (next_obs, next_alive) = self.observe();
-        // 3. The next thought and the groups acting will use there (stored for s').
+        // 3. The next thoughts and what each agent announces of them (part A).
         let h_next = act.think(&next_obs, &self.h);
         let t_next: Vec<usize> = self.t.iter().map(|&t| t + 1).collect();
         let cells: Vec<_> = self.envs.iter().map(agent_cells).collect();
         let forced = self.draw_forced(&t_next);
-        let next = act.regroup(
-            &h_next,
-            &next_alive,
-            &cells,
-            &t_next,
-            &self.now.groups,
-            forced.as_deref(),
-        );
-        // 4. Each slot's step into its chunk.
+        let part_a = act.announce(&h_next, &t_next, &cells, forced.as_deref());
+        // 4. Ended rows: their totals, then a new episode and its first announcement (part B).
+        let ended: Vec<usize> = (0..e_count)
+            .filter(|&e| terminated[e] || truncated[e])
+            .collect();
+        let summaries: Vec<EpisodeSummary> = ended
+            .iter()
+            .map(|&e| self.envs[e].episode_summary())
+            .collect();
+        for &e in &ended {
+            self.envs[e].reset(None);
+        }
+        let fresh = self.first_thoughts(&act, &ended);
+        // 5. The exchange.
+        let heard = exchange(&self.outgoing(Some((&part_a, &next_alive)), &fresh))?;
+        // 6. The groups at the next state from what arrived of part A.
+        let len = announcement_len(hw);
+        let mut h_in = h_next.clone();
+        let (mut window, mut now) = (Vec::with_capacity(e_count), Vec::with_capacity(e_count));
+        let decided_next: Vec<bool> = t_next.iter().map(|&t| t % self.rule.every == 0).collect();
+        for e in 0..e_count {
+            let rows = e * n..(e + 1) * n;
+            let (w, g) = self.heard_row(&heard, e, 0, &next_alive[rows], decided_next[e]);
+            self.take_thoughts(
+                &heard,
+                e,
+                0,
+                &next_alive[e * n..(e + 1) * n],
+                &mut h_in[e * n * hw..(e + 1) * n * hw],
+            );
+            window.push(w);
+            now.push(g);
+        }
+        debug_assert_eq!(part_a.len(), e_count * n * len);
+        // 7. Each slot's step into its chunk.
         let mut report = AtocActReport::default();
         for e in 0..e_count {
             let (sd, sn, sh) = (e * n * d..(e + 1) * n * d, e * n..(e + 1) * n, e * n * hw);
@@ -309,38 +448,59 @@ impl AtocActing {
                 rewards: &rewards[sn.clone()],
                 next_obs: &next_obs[sd],
                 next_alive: &next_alive[sn],
-                next_groups: &next.groups[e],
+                next_groups: &now[e],
                 terminated: terminated[e],
                 truncated: truncated[e],
             };
-            report.chunks.extend(self.builders[e].push(&step));
+            report
+                .chunks
+                .extend(self.builders[e].push(&step).map(|c| (e, c)));
         }
-        // 5. Advance; an ended episode turns its queue into labels and its env starts again.
+        // 8. Advance; an ended episode turns its queue into labels and starts again.
         self.before = std::mem::replace(&mut self.h, h_next);
-        self.now = next;
+        self.h_in = h_in;
+        self.now = Regrouped {
+            groups: now,
+            decided: decided_next,
+        };
+        self.window = window;
         self.t = t_next;
-        let ended: Vec<usize> = (0..e_count)
-            .filter(|&e| terminated[e] || truncated[e])
-            .collect();
-        for &e in &ended {
+        for (&e, summary) in ended.iter().zip(summaries) {
             let (listened_pairs, alive_pairs) = std::mem::take(&mut self.pairs[e]);
-            report.episodes.push(AtocEpisode {
-                summary: self.envs[e].episode_summary(),
-                listened_pairs,
-                alive_pairs,
-            });
             let queue = std::mem::take(&mut self.queues[e]);
             let dq: Vec<f32> = queue.iter().map(|(_, q)| *q).collect();
             let labels = attention_labels(&dq);
-            report
-                .labelled
-                .extend(queue.into_iter().map(|(h, _)| h).zip(labels));
-            self.envs[e].reset(None);
+            report.episodes.push(AtocEpisode {
+                env_slot: e,
+                summary,
+                listened_pairs,
+                alive_pairs,
+                labelled: queue.into_iter().map(|(h, _)| h).zip(labels).collect(),
+            });
         }
-        if !ended.is_empty() {
-            self.start_episodes(net, &ended);
-        }
-        report
+        self.start_rows(&fresh, &heard);
+        Ok(report)
+    }
+
+    /// The exchange that opens acting: every row's first thoughts and groups.
+    fn open<X>(
+        &mut self,
+        net: &AtocNet,
+        mut exchange: impl FnMut(&AtocOutgoing) -> Result<AtocHeard, X>,
+    ) -> Result<(), X> {
+        let device = self.device.clone();
+        let act = Acting {
+            net,
+            dims: self.dims,
+            rule: self.rule,
+            device: &device,
+        };
+        let all: Vec<usize> = (0..self.envs.len()).collect();
+        let fresh = self.first_thoughts(&act, &all);
+        let heard = exchange(&self.outgoing(None, &fresh))?;
+        self.start_rows(&fresh, &heard);
+        self.opened = true;
+        Ok(())
     }
 
     /// Observations `[E, n, d]` and alive flags `[E·n]` of every env now.
@@ -354,32 +514,130 @@ impl AtocActing {
         (obs, alive)
     }
 
-    /// The first thought (from zeros) and groups (a decision, t = 0) of slots `rows`.
-    fn start_episodes(&mut self, net: &AtocNet, rows: &[usize]) {
+    /// The first thought (from zeros) and announcement (a decision, t = 0) of rows `rows`,
+    /// whose envs were just reset.
+    fn first_thoughts(&mut self, act: &Acting<'_>, rows: &[usize]) -> Fresh {
         let (n, d, hw) = (self.dims.n_agents, self.dims.obs_dim, self.dims.thought);
-        let device = self.device.clone();
-        let act = Acting {
-            net,
-            dims: self.dims,
-            rule: self.rule,
-            device: &device,
-        };
         let mut obs = Vec::with_capacity(rows.len() * n * d);
         let mut alive = Vec::with_capacity(rows.len() * n);
         for &e in rows {
             obs.extend_from_slice(self.envs[e].obs());
             alive.extend(self.envs[e].done().iter().map(|&x| !x));
         }
+        if rows.is_empty() {
+            return Fresh {
+                rows: Vec::new(),
+                h: Vec::new(),
+                part: Vec::new(),
+                alive,
+            };
+        }
         let h = act.think(&obs, &vec![0.0; rows.len() * n * hw]);
         let cells: Vec<_> = rows.iter().map(|&e| agent_cells(&self.envs[e])).collect();
-        let (none, t0) = (vec![Vec::new(); rows.len()], vec![0; rows.len()]);
+        let t0 = vec![0; rows.len()];
         let forced = self.draw_forced(&t0);
-        let g = act.regroup(&h, &alive, &cells, &t0, &none, forced.as_deref());
-        for (k, &e) in rows.iter().enumerate() {
-            let (src, dst) = (k * n * hw..(k + 1) * n * hw, e * n * hw..(e + 1) * n * hw);
-            self.h[dst.clone()].copy_from_slice(&h[src]);
+        let part = act.announce(&h, &t0, &cells, forced.as_deref());
+        Fresh {
+            rows: rows.to_vec(),
+            h,
+            part,
+            alive,
+        }
+    }
+
+    /// The exchange's rows: part A (`(announcements [E, n, H + 3], alive after the step
+    /// [E·n])`, none when opening) and part B of the rows in `fresh`.
+    fn outgoing(&self, part_a: Option<(&[f32], &[bool])>, fresh: &Fresh) -> AtocOutgoing {
+        let (e_count, n) = (self.envs.len(), self.dims.n_agents);
+        let len = announcement_len(self.dims.thought);
+        let mut rows = vec![0.0f32; e_count * n * 2 * len];
+        let mut sends = vec![false; e_count * n];
+        if let Some((part, alive)) = part_a {
+            for k in 0..e_count * n {
+                rows[k * 2 * len..k * 2 * len + len].copy_from_slice(&part[k * len..(k + 1) * len]);
+                sends[k] = alive[k];
+            }
+        }
+        for (r, &e) in fresh.rows.iter().enumerate() {
+            for j in 0..n {
+                let (k, f) = (e * n + j, r * n + j);
+                rows[k * 2 * len + len..(k + 1) * 2 * len]
+                    .copy_from_slice(&fresh.part[f * len..(f + 1) * len]);
+                sends[k] |= fresh.alive[f];
+            }
+        }
+        AtocOutgoing { rows, sends }
+    }
+
+    /// Part `part` (0: A, 1: B) of row `e` as heard, `[n, H + 3]`, gathered per agent.
+    fn heard_part(&self, heard: &AtocHeard, e: usize, part: usize) -> Vec<f32> {
+        let (n, len) = (self.dims.n_agents, announcement_len(self.dims.thought));
+        (0..n)
+            .flat_map(|j| {
+                let o = (e * n + j) * 2 * len + part * len;
+                heard.rows[o..o + len].iter().copied()
+            })
+            .collect()
+    }
+
+    /// Row `e`'s window and groups in force from part `part` as heard ([`heard_groups`]).
+    fn heard_row(
+        &self,
+        heard: &AtocHeard,
+        e: usize,
+        part: usize,
+        alive: &[bool],
+        decides: bool,
+    ) -> (Vec<Group>, Vec<Group>) {
+        let n = self.dims.n_agents;
+        let present: Vec<bool> = (0..n)
+            .map(|j| alive[j] && heard.arrived[e * n + j])
+            .collect();
+        let kept: &[Group] = if part == 0 { &self.window[e] } else { &[] };
+        heard_groups(
+            &self.rule,
+            &self.heard_part(heard, e, part),
+            self.dims.thought,
+            alive,
+            &present,
+            decides,
+            kept,
+        )
+    }
+
+    /// Into `h_in [n, H]` (holding row e's own thoughts): the thoughts of part `part` that
+    /// arrived from alive agents.
+    fn take_thoughts(
+        &self,
+        heard: &AtocHeard,
+        e: usize,
+        part: usize,
+        alive: &[bool],
+        h_in: &mut [f32],
+    ) {
+        let (n, hw) = (self.dims.n_agents, self.dims.thought);
+        let len = announcement_len(hw);
+        for j in (0..n).filter(|&j| alive[j] && heard.arrived[e * n + j]) {
+            let o = (e * n + j) * 2 * len + part * len;
+            h_in[j * hw..(j + 1) * hw].copy_from_slice(&heard.rows[o..o + hw]);
+        }
+    }
+
+    /// The rows of `fresh` start their episodes: first thoughts, and groups from part B as heard.
+    fn start_rows(&mut self, fresh: &Fresh, heard: &AtocHeard) {
+        let (n, hw) = (self.dims.n_agents, self.dims.thought);
+        for (r, &e) in fresh.rows.iter().enumerate() {
+            let alive = &fresh.alive[r * n..(r + 1) * n];
+            let (w, g) = self.heard_row(heard, e, 1, alive, true);
+            let (src, dst) = (r * n * hw..(r + 1) * n * hw, e * n * hw..(e + 1) * n * hw);
+            self.h[dst.clone()].copy_from_slice(&fresh.h[src.clone()]);
+            self.h_in[dst.clone()].copy_from_slice(&fresh.h[src]);
+            let mut h_in = std::mem::take(&mut self.h_in);
+            self.take_thoughts(heard, e, 1, alive, &mut h_in[dst.clone()]);
+            self.h_in = h_in;
             self.before[dst].iter_mut().for_each(|x| *x = 0.0);
-            self.now.groups[e] = g.groups[k].clone();
+            self.window[e] = w;
+            self.now.groups[e] = g;
             self.now.decided[e] = true;
             self.t[e] = 0;
         }
@@ -884,7 +1142,7 @@ mod tests {
             }
             let report = acting.step(learner.policy(), ActionSelection::EpsilonGreedy(1.0));
             assert!(report.episodes.is_empty(), "the horizon is 20");
-            chunks.extend(report.chunks);
+            chunks.extend(report.chunks.into_iter().map(|(_, c)| c));
         }
         // Chunks close at steps 3 and 7, slot 0 before slot 1: slot 0's are 0 and 2.
         assert_eq!(chunks.len(), 4);
@@ -911,6 +1169,78 @@ mod tests {
         }
     }
 
+    /// Acting through an exchange (an actor's bus): with every announcement heard it plays
+    /// as acting in one process, opened through the exchange too; an agent not heard is in no
+    /// group at that step (and stored so), back in its window's group at the next; the
+    /// channel reads the thoughts that arrived.
+    #[test]
+    fn an_agent_not_heard_is_in_no_group_and_the_channel_reads_what_arrived() {
+        let env = smoke();
+        let s = settings();
+        let net = AtocNet::new(AtocDims::of(&env.info(), s.thought), 2, &default_device());
+        let mut local = AtocActing::new(&env, &s, 2, 9, &net);
+        let mut bus = AtocActing::unopened(&env, &s, 2, 9);
+        let random = ActionSelection::EpsilonGreedy(1.0);
+        let all = |out: &AtocOutgoing| Ok::<_, ()>(out.all_arrive());
+        assert_eq!(bus.msg_dim(), 2 * (8 + 3));
+        for _ in 0..4 {
+            let a = local.step(&net, random);
+            let b = bus.step_with(&net, random, all).unwrap();
+            assert_eq!(a.chunks, b.chunks);
+            assert_eq!((&local.now, &local.h), (&bus.now, &bus.h));
+        }
+        assert!(bus.observe().1.iter().all(|&x| x), "everyone still acts");
+        let both = vec![
+            Group {
+                members: vec![0, 1],
+            },
+            Group {
+                members: vec![1, 0],
+            },
+        ];
+        assert_eq!(bus.now.groups, vec![both.clone(), both.clone()]);
+        // Step 4 (t = 5 next, not a decision): row 0's agent 1 is not heard; row 1's agent 0
+        // arrives altered.
+        let (hw, len) = (8, announcement_len(8));
+        let mut sent = None;
+        bus.step_with(&net, random, |out| {
+            let mut heard = out.all_arrive();
+            heard.arrived[1] = false;
+            heard.rows[2 * 2 * len] += 1.0; // row 1, agent 0, part A, h[0]
+            sent = Some(out.clone());
+            Ok::<_, ()>(heard)
+        })
+        .unwrap();
+        let sent = sent.unwrap();
+        assert_eq!(bus.now.groups[0], vec![Group { members: vec![0] }]);
+        assert_eq!(bus.now.groups[1], both, "row 1 heard everyone");
+        assert_eq!(
+            bus.window[0], both,
+            "the window keeps the decision's groups"
+        );
+        assert_eq!(&bus.h_in[hw..2 * hw], &bus.h[hw..2 * hw], "its own thought");
+        assert_eq!(
+            bus.h_in[2 * hw],
+            sent.rows[2 * 2 * len] + 1.0,
+            "what arrived"
+        );
+        assert_ne!(bus.h_in[2 * hw], bus.h[2 * hw]);
+        // Steps 5–7, all heard: agent 1 is back at once; the chunk stored the step without it.
+        let mut chunks = Vec::new();
+        for _ in 0..3 {
+            let r = bus.step_with(&net, random, all).unwrap();
+            if bus.t[0] == 6 {
+                assert_eq!(bus.now.groups[0], both);
+            }
+            chunks.extend(r.chunks.into_iter().filter(|(e, _)| *e == 0));
+        }
+        let (_, chunk) = &chunks[0];
+        assert_eq!(chunk.len, 4);
+        assert_eq!(chunk.groups(0), both);
+        assert_eq!(chunk.groups(1), vec![Group { members: vec![0] }]);
+        assert_eq!(chunk.groups(2), both);
+    }
+
     /// An ended episode's initiators become labelled thoughts, min–max normalised over its
     /// queue, and its listening is counted over its steps.
     #[test]
@@ -924,21 +1254,18 @@ mod tests {
         while report.episodes.len() < 2 {
             let r = acting.step(&net, ActionSelection::EpsilonGreedy(1.0));
             report.episodes.extend(r.episodes);
-            report.labelled.extend(r.labelled);
         }
         let stats = acting.take_stats();
         // Threshold 0: every alive agent initiates at t = 0, 3, …, 18.
         assert_eq!(stats.initiator_rate(), 1.0);
-        assert!(stats.initiators >= 2 * 2 && report.labelled.len() as u64 == stats.initiators);
+        assert!(stats.initiators >= 2 * 2 && report.labelled().count() as u64 == stats.initiators);
         assert!(
             report
-                .labelled
-                .iter()
+                .labelled()
                 .all(|(h, y)| h.len() == 8 && (0.0..=1.0).contains(y))
         );
         let (lo, hi) = report
-            .labelled
-            .iter()
+            .labelled()
             .fold((1.0f32, 0.0f32), |(lo, hi), (_, y)| {
                 (lo.min(*y), hi.max(*y))
             });
@@ -968,7 +1295,9 @@ mod tests {
             chunks.extend(
                 acting
                     .step(learner.policy(), ActionSelection::EpsilonGreedy(1.0))
-                    .chunks,
+                    .chunks
+                    .into_iter()
+                    .map(|(_, c)| c),
             );
         }
         let h: Vec<f32> = (0..8).map(|k| (k as f32 - 3.5) / 4.0).collect();
@@ -1009,7 +1338,9 @@ mod tests {
             chunks.extend(
                 acting
                     .step(learner.policy(), ActionSelection::EpsilonGreedy(1.0))
-                    .chunks,
+                    .chunks
+                    .into_iter()
+                    .map(|(_, c)| c),
             );
         }
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
@@ -1056,7 +1387,9 @@ mod tests {
             chunks.extend(
                 acting
                     .step(original.policy(), ActionSelection::EpsilonGreedy(1.0))
-                    .chunks,
+                    .chunks
+                    .into_iter()
+                    .map(|(_, c)| c),
             );
         }
         let refs: Vec<&AtocChunk> = chunks.iter().take(4).collect();

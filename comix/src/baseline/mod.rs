@@ -6,8 +6,8 @@
 //! unit's labels; [`atoc`]: the network around them (thought, attention unit, Q head);
 //! [`atoc_act`]: its acting step (training's and evaluation's); [`atoc_replay`]: its chunks
 //! with the groups they were acted with; [`atoc_train`]: its off-policy loop (E envs acted in,
-//! double-Q updates, the attention unit's labels). Not yet: the baselines' place in the
-//! cluster (issue 31).
+//! double-Q updates, the attention unit's labels, and the exchange that lets an actor's agents
+//! announce their thoughts over the bus, docs/design.md "ATOC through the cluster").
 
 pub mod atoc;
 pub mod atoc_act;

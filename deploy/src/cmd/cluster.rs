@@ -130,10 +130,6 @@ pub(crate) fn run_actor(args: ActorArgs) -> anyhow::Result<()> {
 fn cluster_algo(cfg: &comix::config::Config) -> anyhow::Result<()> {
     use comix::config::Algo;
     anyhow::ensure!(
-        cfg.agent.algo != Algo::Atoc,
-        "agent.algo = atoc: ATOC trains in one process only so far (`comix train --local`); the cluster runs CoMix and IC3Net"
-    );
-    anyhow::ensure!(
         cfg.agent.algo != Algo::Ic3net || cfg.ic3net.comm_passes == 1,
         "ic3net.comm_passes = {}: through the cluster IC3Net sends one message per env step (comm_passes = 1); more passes train with `comix train --local`",
         cfg.ic3net.comm_passes
