@@ -221,6 +221,57 @@ fn ic3net_goes_on_with_one_actor_killed_and_takes_the_restarted_one_back() {
     }
 }
 
+/// The ATOC baseline through the cluster (docs/design.md "ATOC through the cluster"): off-policy
+/// as CoMix, so with one actor killed the other streams on and the learner keeps updating; the
+/// restarted actor rejoins with a new epoch and streams again, and nothing it sent is refused.
+#[test]
+fn atoc_goes_on_with_one_actor_killed_and_takes_the_restarted_one_back() {
+    let _serial = serial();
+    let cfg = TINY.replace("[agent]\n", "[agent]\nalgo = \"atoc\"\n")
+        + "[atoc]\nthought = 8\ngroup_every = 3\nbatch_size = 4\nchunk_len = 4\n\
+           warmup_steps = 100\nratio = 0.05\nattention_batch = 8\n";
+    let mut h = Harness::new(std::path::Path::new(EXE), &cfg);
+    let updates = |h: &Harness| {
+        h.last_system()
+            .and_then(|m| m["updates"].as_f64())
+            .unwrap_or(0.0)
+    };
+    h.start_learner(false);
+    h.start_actor(0);
+    h.start_actor(1);
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 0, 0.0)
+            && streaming(h, 1, 0.0)
+            && updates(h) > 3.0),
+        "{:?}",
+        h.last_system()
+    );
+    h.kill_actor(1);
+    let (steps0, done) = (h.system("system/actor_0_env_steps"), updates(&h));
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 0, steps0 + 100.0)
+            && updates(h) > done + 3.0),
+        "the learner stalled with one actor: {:?}",
+        h.last_system()
+    );
+    let steps1 = h.system("system/actor_1_env_steps");
+    h.start_actor(1);
+    assert!(
+        h.wait_until(WAIT, |h| streaming(h, 1, steps1 + 40.0)),
+        "the restarted actor never streamed: {:?}",
+        h.last_system()
+    );
+    stop(&h);
+    let (learner_log, _) = h.wait_all(Duration::from_secs(60));
+    let ingest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(h.run_dir().join("ingest.json")).unwrap())
+            .unwrap();
+    for k in ["decode_errors", "shape_errors", "future_version"] {
+        assert_eq!(ingest[k].as_u64(), Some(0), "{k}: {ingest}\n{learner_log}");
+    }
+    assert!(ingest["chunks_used"].as_u64().unwrap() > 0, "{ingest}");
+}
+
 #[test]
 fn garbage_on_every_topic_is_counted_and_ignored() {
     let _serial = serial();
