@@ -41,12 +41,13 @@ impl Pacer {
     /// Pacing for an actor with `n_envs` env instances under `cfg`.
     pub fn new(cfg: &Config, n_envs: usize) -> Self {
         let c = &cfg.cluster;
+        let (ratio, chunk_len) = cfg.replay_pace();
         let window = c
             .pace
-            .then(|| c.pace_slack * c.weights_every as f64 / cfg.train.replay.ratio);
+            .then(|| c.pace_slack * c.weights_every as f64 / ratio);
         Self {
             window,
-            open: (n_envs * cfg.train.replay.chunk_len) as u64,
+            open: (n_envs * chunk_len) as u64,
             sent: 0,
             ingested: 0,
             base_sent: 0,
@@ -138,6 +139,16 @@ mod tests {
             Some(1080),
             "unknown actor count = this one alone"
         );
+    }
+
+    #[test]
+    fn an_atoc_actor_keeps_to_the_ratio_and_chunks_of_its_own_learner() {
+        // ATOC's learner updates at `atoc.ratio` on `atoc.chunk_len` chunks, not CoMix's.
+        let mut c = cfg(true, 10, 0.02, 2.0);
+        c.agent.algo = comix::config::Algo::Atoc;
+        c.atoc.ratio = 0.05;
+        c.atoc.chunk_len = 10;
+        assert_eq!(Pacer::new(&c, 4).share(1), Some(400 + 40));
     }
 
     #[test]

@@ -693,6 +693,16 @@ impl Default for ClusterConfig {
 }
 
 impl Config {
+    /// The replay ratio and chunk length of the run's off-policy learner: CoMix's
+    /// `train.replay.{ratio, chunk_len}`, ATOC's `atoc.{ratio, chunk_len}` (IC3Net is
+    /// on-policy and has none; CoMix's are returned).
+    pub fn replay_pace(&self) -> (f64, usize) {
+        match self.agent.algo {
+            Algo::Atoc => (f64::from(self.atoc.ratio), self.atoc.chunk_len),
+            _ => (self.train.replay.ratio, self.train.replay.chunk_len),
+        }
+    }
+
     /// Load `path`, apply `--set key=value` overrides, validate. Every problem is reported
     /// together in one [`Error`], naming the file and the key.
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self, Error> {
