@@ -353,6 +353,17 @@ struct Slot {
     missing_pairs: u64,
 }
 
+impl Slot {
+    /// One step more in every env row's episode, with the alive pairs whose message did not
+    /// arrive (`missing [E]`).
+    fn count_step(slots: &mut [Slot], missing: &[u64]) {
+        for (slot, m) in slots.iter_mut().zip(missing) {
+            slot.missing_pairs += m;
+            slot.steps += 1;
+        }
+    }
+}
+
 /// What acts: CoMix's policy and runner, the IC3Net baseline's on-policy side, or ATOC's.
 // One per actor process, built once and never moved in a loop: the variants' sizes do not matter.
 #[allow(clippy::large_enum_variant)]
@@ -805,10 +816,7 @@ impl<'a> ActorNode<'a> {
                     &mut self.inbox,
                     deadline,
                 )?;
-                for (slot, m) in self.slots.iter_mut().zip(&report.missing) {
-                    slot.missing_pairs += m;
-                    slot.steps += 1;
-                }
+                Slot::count_step(&mut self.slots, &report.missing);
                 self.step += 1;
                 self.summary.env_steps += report.env_steps;
                 return Ok(Stepped::Ic3(Box::new(report)));
@@ -827,10 +835,7 @@ impl<'a> ActorNode<'a> {
                     &mut self.inbox,
                     deadline,
                 )?;
-                for (slot, m) in self.slots.iter_mut().zip(&report.missing) {
-                    slot.missing_pairs += m;
-                    slot.steps += 1;
-                }
+                Slot::count_step(&mut self.slots, &report.missing);
                 let e_count = side.n_envs() as u64;
                 self.step += 1;
                 self.summary.env_steps += e_count;
@@ -860,10 +865,7 @@ impl<'a> ActorNode<'a> {
             &mut self.table,
             &mut self.present,
         );
-        for (slot, m) in self.slots.iter_mut().zip(missing) {
-            slot.missing_pairs += m;
-            slot.steps += 1;
-        }
+        Slot::count_step(&mut self.slots, &missing);
         let how = ActionSelection::training(
             &self.cfg.agent,
             self.learner_env_steps,

@@ -367,12 +367,7 @@ impl AtocActing {
         } = self.dims;
         let e_count = self.envs.len();
         let device = self.device.clone();
-        let act = Acting {
-            net,
-            dims: self.dims,
-            rule: self.rule,
-            device: &device,
-        };
+        let act = self.acting(net, &device);
         // 1. Q over the groups in force; at the rows that decided, ΔQ into the queue.
         let decided = self.now.decided.iter().any(|&x| x);
         let v = act.values(&self.h_in, &self.now.groups, decided);
@@ -482,6 +477,16 @@ impl AtocActing {
         Ok(report)
     }
 
+    /// The acting network's phases with this acting's sizes and group rule.
+    fn acting<'n>(&self, net: &'n AtocNet, device: &'n Device) -> Acting<'n> {
+        Acting {
+            net,
+            dims: self.dims,
+            rule: self.rule,
+            device,
+        }
+    }
+
     /// The exchange that opens acting: every row's first thoughts and groups.
     fn open<X>(
         &mut self,
@@ -489,12 +494,7 @@ impl AtocActing {
         mut exchange: impl FnMut(&AtocOutgoing) -> Result<AtocHeard, X>,
     ) -> Result<(), X> {
         let device = self.device.clone();
-        let act = Acting {
-            net,
-            dims: self.dims,
-            rule: self.rule,
-            device: &device,
-        };
+        let act = self.acting(net, &device);
         let all: Vec<usize> = (0..self.envs.len()).collect();
         let fresh = self.first_thoughts(&act, &all);
         let heard = exchange(&self.outgoing(None, &fresh))?;
