@@ -989,11 +989,13 @@ fn ic3net_trains_through_the_cluster_on_policy() {
     );
 }
 
-/// ATOC through the cluster (docs/design.md "ATOC through the cluster"): two actors, their
-/// agents' thoughts, attention and cells over the bus, chunks with their groups and the
-/// episodes' labelled thoughts to the learner, which updates off-policy and publishes weights
-/// both actors apply; every chunk fits, the attention unit is trained, the run ends with its
-/// final evaluation and `--resume` continues it.
+/// ATOC through the cluster from the launcher (docs/design.md "ATOC through the cluster"): the
+/// actor's agents announce thoughts, attention and cells over the bus, chunks with their groups
+/// and the episodes' labelled thoughts go to the learner, which updates off-policy and publishes
+/// weights the actor applies; every chunk fits, the attention unit is trained, the run ends with
+/// its final evaluation and `--resume` continues it. One actor: a run this short ends before a
+/// second one has joined on a fast build; two actors, one killed and restarted, are
+/// tests/tests/cluster.rs's.
 #[test]
 fn atoc_trains_through_the_cluster_with_its_groups_and_labels() {
     let dir = tempfile::tempdir().unwrap();
@@ -1010,7 +1012,7 @@ fn atoc_trains_through_the_cluster_with_its_groups_and_labels() {
         &[
             "train",
             "--actors",
-            "2",
+            "1",
             "--config",
             "tiny.toml",
             "--listen",
@@ -1044,11 +1046,9 @@ fn atoc_trains_through_the_cluster_with_its_groups_and_labels() {
     ] {
         assert_eq!(ingest[k].as_u64(), Some(0), "{k}: {ingest}");
     }
-    for k in 0..2 {
-        let log = std::fs::read_to_string(run_dir.join(format!("actor-{k}.log"))).unwrap();
-        let (_, applied, rejected) = actor_weights(&log);
-        assert!(applied >= 1 && rejected == 0, "actor {k}: {log}");
-    }
+    let log = std::fs::read_to_string(run_dir.join("actor-0.log")).unwrap();
+    let (_, applied, rejected) = actor_weights(&log);
+    assert!(applied >= 1 && rejected == 0, "{log}");
     let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
     assert!(
         metrics.contains("losses/attention_bce") && metrics.contains("\"eval\""),
@@ -1072,7 +1072,7 @@ fn atoc_trains_through_the_cluster_with_its_groups_and_labels() {
         &[
             "train",
             "--actors",
-            "2",
+            "1",
             "--resume",
             "runs/tiny-atoc-cluster",
             "--listen",
