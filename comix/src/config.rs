@@ -241,6 +241,21 @@ pub enum TdLoss {
     Huber,
 }
 
+/// Which communication the target network's Q'_i(τ_{t+1}, ·) is evaluated under in the TD
+/// target (`train.td.target_masks`; docs/design.md "Target masks").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetMasks {
+    /// The target network's own unroll: fresh messages from its features and the argmax
+    /// Coordinator's decisions at every step (thesis §3.2; the release's target pass).
+    #[default]
+    Own,
+    /// The communication the online agents used: the stored messages and masks at the steps
+    /// the chunk stored, and at the bootstrap step C the online net's fresh messages and
+    /// argmax decisions, those double Q chose a* under. No Coordinator in the target pass.
+    Stored,
+}
+
 /// How target networks follow the online networks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -369,6 +384,11 @@ pub struct TdConfig {
     pub n_step_cut: bool,
     /// Double Q (thesis "as in standard DDQN"); `false` = target's own max (release).
     pub double_q: bool,
+    /// The communication Q'_tot(s_{t+1}, a*) is evaluated under: `own` (default, the thesis:
+    /// the target network's own messages and argmax Coordinator) or `stored` (the messages and
+    /// masks the online agents used; needs `double_q`; no Coordinator in the target pass, a
+    /// saving on Predator-Prey with many agents — docs/design.md "Target masks").
+    pub target_masks: TargetMasks,
     /// Bootstrap from the final observation at a time-limit end (docs/design.md "The update", default). `false`
     /// treats it as terminal, as the release does — the right target when the observation
     /// holds t/T (Switch): the time-augmented state at t = T is then a true terminal, and
@@ -407,6 +427,7 @@ impl Default for TdConfig {
             n_step: 1,
             n_step_cut: false,
             double_q: true,
+            target_masks: TargetMasks::Own,
             bootstrap_truncation: true,
             advantage_alpha: 0.0,
             optimistic_weight: 1.0,
@@ -1282,6 +1303,11 @@ impl TdConfig {
         r.check(
             !self.n_step_cut || self.double_q,
             "train.td.n_step_cut: needs train.td.double_q = true (the cut compares with its argmax)"
+                .into(),
+        );
+        r.check(
+            self.target_masks == TargetMasks::Own || self.double_q,
+            "train.td.target_masks = \"stored\": needs train.td.double_q = true (step C's masks are the double-Q step's)"
                 .into(),
         );
         reals!(

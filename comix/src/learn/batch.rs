@@ -46,8 +46,11 @@ pub(crate) struct Inputs {
     pub table: Tensor<3>,
     /// `[n, R, P]` each receiver's own stored plan
     pub own: Tensor<3>,
-    /// `[n, R, n]` stored masks
+    /// `[n, R, n]` the masks the online unroll reads: the stored ones, or with
+    /// `train.coord.mask_flip` their counterfactual flips (`Learner::update`)
     pub listen: Tensor<3>,
+    /// `[n, R, n]` the masks as stored (never flipped: `train.td.target_masks = "stored"`)
+    pub stored_listen: Tensor<3>,
     /// `[n, B, h]` GRU state at chunk start
     pub h0: Tensor<3>,
     /// `[n, B, 2hc]` Coordinator state at chunk start (`None` without comm)
@@ -97,6 +100,7 @@ impl Inputs {
             own,
             listen,
         } = steps;
+        let listen = f3(listen, [n, rows, n]);
         Ok(Self {
             b,
             c,
@@ -116,7 +120,8 @@ impl Inputs {
             present: f3(present, [n, rows1, n]),
             table: f3(table, [rows, n, p]),
             own: f3(own, [n, rows, p]),
-            listen: f3(listen, [n, rows, n]),
+            stored_listen: listen.clone(),
+            listen,
             h0: f3(h0, [n, b, h]),
             hc0: dims.comm.then(|| f3(hc0, [n, b, 2 * hc])),
         })

@@ -18,7 +18,9 @@ use super::optim::{
 };
 use super::profile::{Part, update_costs};
 use crate::Error;
-use crate::config::{Config, CoordLoss, CoordObjective, EmaFor, TargetUpdate, TdLoss, TrainConfig};
+use crate::config::{
+    Config, CoordLoss, CoordObjective, EmaFor, TargetMasks, TargetUpdate, TdLoss, TrainConfig,
+};
 use crate::env::EnvInfo;
 use crate::fast::serial;
 use crate::model::{
@@ -358,24 +360,28 @@ impl Learner {
 
     /// Step 3: TD targets y_t = Σ_{k<m} γ^k r_{t+k} + γ^m (1 − terminated) Q'_tot(s_{t+m})
     /// (`[R]`), the mean number of rewards they sum, and the per-agent targets' parts.
-    /// `hc_end` is the Coordinator's state after step C−1 (double Q), `target_q_all` the
-    /// target network's own unroll.
+    /// `hc_end` is the Coordinator's state after step C−1 (double Q), `target` the side
+    /// passes' target network values (finished here with step C's masks when they are the
+    /// stored ones, `train.td.target_masks`).
     pub(super) fn td_targets(
         &self,
         inp: &Inputs,
         un: &OnlineUnroll,
         online_plain: &CoMixNet,
         hc_end: Option<Tensor<3>>,
-        target_q_all: Tensor<3>,
+        target: TargetPass,
     ) -> Result<(Tensor<1>, f32, IndividualTargets), Error> {
         let (n, b, c) = (self.dims.n_agents, inp.b, inp.c);
         let rows = c * b;
         let alive_next = inp.alive.clone().narrow(1, b, rows); // [n, R, 1]
-        let online_next_action = self
-            .train
-            .td
-            .double_q
-            .then(|| self.online_next_action(inp, un, online_plain, hc_end));
+        let (online_next_action, heard_c) = match self.train.td.double_q {
+            true => {
+                let (a_star, heard_c) = self.online_next_action(inp, un, online_plain, hc_end);
+                (Some(a_star), heard_c)
+            }
+            false => (None, None),
+        };
+        let target_q_all = target.finish(&self.target_q, inp, heard_c)?; // [n, kept, A]
         // With advantage learning the target unroll also kept step 0: split off steps 0..C−1.
         let (target_q_now, target_q_next) = if self.train.td.advantage_alpha > 0.0 {
             (
@@ -446,20 +452,21 @@ impl Learner {
 
     /// Double Q: the action the online net prefers at t+1. Steps 1..C−1 come from the unroll
     /// (stored masks); step C needs one more online step with a fresh argmax Coordinator from
-    /// its state `hc_end`. // [n, R, 1]
+    /// its state `hc_end`. Returns `[n, R, 1]` and step C's messages and decisions
+    /// (`[B, n, P]`, `[n, B, n]`; `None` without comm).
     fn online_next_action(
         &self,
         inp: &Inputs,
         un: &OnlineUnroll,
         online_plain: &CoMixNet,
         hc_end: Option<Tensor<3>>,
-    ) -> Tensor<3, Int> {
+    ) -> (Tensor<3, Int>, Option<Heard>) {
         let (b, c) = (inp.b, inp.c);
         let rows = c * b;
         let alive_next = inp.alive.clone().narrow(1, b, rows);
         let present_next = inp.present.clone().narrow(1, b, rows);
         let x_c = un.x_all.clone().narrow(1, c * b, b).without_autodiff();
-        let q_c = greedy_unroll(
+        let Greedy { q: q_c, heard } = greedy_unroll(
             &online_plain.q,
             online_plain.coord.as_ref(),
             x_c,
@@ -481,7 +488,7 @@ impl Learner {
         } else {
             q_c
         }; // [n, R, A]
-        q_online_next.argmax(2)
+        (q_online_next.argmax(2), heard)
     }
 
     /// Advantage learning (Baird 1999; Bellemare et al. 2016, "Increasing the action gap"):
@@ -910,6 +917,11 @@ impl Learner {
         let (alive, present) = (inp.alive.clone(), inp.present.clone());
         let (send, rest) = std::sync::mpsc::sync_channel(1);
         let advantage = self.train.td.advantage_alpha > 0.0;
+        // With stored masks the target reads the stored messages: steps keep_from..C−1.
+        let stored = (self.train.td.target_masks == TargetMasks::Stored
+            && coord.is_some()
+            && target_q.intents.is_some())
+        .then(|| inp.table.clone());
         let job = move || {
             let rest_end = match (&coord, rest_inputs) {
                 (Some(coord), Some((own, table, present, hc0))) => {
@@ -922,17 +934,25 @@ impl Learner {
             let x = target_q.features(obs);
             // Steps 1..=C; from step 0 on with advantage learning (it needs Q'(s_t, ·)).
             let keep_from = usize::from(!advantage);
-            greedy_unroll(
-                &target_q,
-                coord.as_ref(),
-                x,
-                h0,
-                hc0,
-                alive,
-                present,
-                b,
-                keep_from,
-            )
+            match stored {
+                Some(table) => {
+                    TargetPass::Stored(StoredTarget::unroll(&target_q, x, h0, table, b, keep_from))
+                }
+                None => TargetPass::Done(
+                    greedy_unroll(
+                        &target_q,
+                        coord.as_ref(),
+                        x,
+                        h0,
+                        hc0,
+                        alive,
+                        present,
+                        b,
+                        keep_from,
+                    )
+                    .q,
+                ),
+            }
         };
         let (thread, job): (_, Option<SideJob>) = match self.side_place {
             SidePlace::OwnThread => (Some(std::thread::spawn(move || serial(job))), None),
@@ -1210,14 +1230,14 @@ pub(super) fn decision_factor(
 pub(super) struct SidePasses {
     /// The Coordinator's state after step C − 1 for chunks `k..B` (`None`: not needed).
     rest: std::sync::mpsc::Receiver<Option<Tensor<3>>>,
-    thread: Option<std::thread::JoinHandle<Tensor<3>>>,
+    thread: Option<std::thread::JoinHandle<TargetPass>>,
     job: Option<SideJob>,
     /// The target pass's result once the caller ran the job.
-    done: Option<Tensor<3>>,
+    done: Option<TargetPass>,
 }
 
 /// The side passes as a job for the caller's thread.
-type SideJob = Box<dyn FnOnce() -> Tensor<3> + Send>;
+type SideJob = Box<dyn FnOnce() -> TargetPass + Send>;
 
 impl SidePasses {
     /// Run the passes now if they wait for the caller's thread (no-op otherwise).
@@ -1233,8 +1253,9 @@ impl SidePasses {
         self.rest.recv().map_err(|_| side_failed())
     }
 
-    /// The target network's Q values at steps `1..=C`.
-    pub(super) fn target(mut self) -> Result<Tensor<3>, Error> {
+    /// The target network's Q values at steps `1..=C` (with stored masks, all but step C's
+    /// combination: [`TargetPass::finish`]).
+    pub(super) fn target(mut self) -> Result<TargetPass, Error> {
         self.run_here();
         match (self.done, self.thread) {
             (Some(q), _) => Ok(q),
@@ -1522,6 +1543,7 @@ pub(crate) fn greedy_unroll_for_tests(
         b,
         0,
     )
+    .q
 }
 
 /// A side pass that panicked (a bug: its inputs are the update's own, already checked).
@@ -1539,7 +1561,7 @@ pub(super) fn side_failed() -> Error {
 /// * `alive [n, T·B, 1]`, `present [n, T·B, n]`
 ///
 /// Returns `Q [n, (T − keep_from)·B, A]` for steps `keep_from..T` (earlier steps only warm the
-/// recurrent states).
+/// recurrent states), and with comm the messages and decisions of those steps.
 #[allow(clippy::too_many_arguments)]
 fn greedy_unroll(
     qnet: &QNet,
@@ -1551,14 +1573,18 @@ fn greedy_unroll(
     present: Tensor<3>,
     b: usize,
     keep_from: usize,
-) -> Tensor<3> {
+) -> Greedy {
     let [n, tb, _] = x.dims();
     let steps = tb / b;
     let kept = (steps - keep_from) * b;
     let (h_seq, _) = qnet.unroll(x.clone(), h0, b); // [n, T·B, h]
     let q_self = qnet.q_self(h_seq.clone()); // [n, T·B, A]
+    let alone = |q_self: Tensor<3>| Greedy {
+        q: q_self.narrow(1, keep_from * b, kept),
+        heard: None,
+    };
     let (Some(coord), Some(hc)) = (coord, hc0) else {
-        return q_self.narrow(1, keep_from * b, kept);
+        return alone(q_self);
     };
     // m_i = [onehot(i), x_i, onehot(argmax Q_self_i)], zero for the dead. // [n, T·B, P]
     let own = plans(x, q_self.clone(), alive);
@@ -1574,16 +1600,132 @@ fn greedy_unroll(
         .reshape([n, kept, n])
         * present.narrow(1, keep_from * b, kept);
     let Some(e) = &qnet.intents else {
-        return q_self.narrow(1, keep_from * b, kept);
+        return alone(q_self);
     };
-    let (mean, any) = e.listened(e.hidden(table.narrow(0, keep_from * b, kept)), listen);
-    qnet.combine(
-        q_self.narrow(1, keep_from * b, kept),
-        h_seq.narrow(1, keep_from * b, kept),
-        mean,
-        any,
-    )
-    .q
+    let table = table.narrow(0, keep_from * b, kept); // [kept, n, P]
+    let (mean, any) = e.listened(e.hidden(table.clone()), listen.clone());
+    let q = qnet
+        .combine(
+            q_self.narrow(1, keep_from * b, kept),
+            h_seq.narrow(1, keep_from * b, kept),
+            mean,
+            any,
+        )
+        .q;
+    Greedy {
+        q,
+        heard: Some(Heard { table, listen }),
+    }
+}
+
+/// [`greedy_unroll`]'s result.
+struct Greedy {
+    /// `[n, kept, A]`
+    q: Tensor<3>,
+    /// The messages sent and the decisions taken at the kept steps (`None` without comm).
+    heard: Option<Heard>,
+}
+
+/// Messages and listening decisions of some steps: `table [rows, n, P]`, `listen [n, rows, n]`.
+pub(super) struct Heard {
+    table: Tensor<3>,
+    listen: Tensor<3>,
+}
+
+/// The side passes' target network values for step 3 (`train.td.target_masks`). Tensors
+/// are handles; one value per update moves between two threads.
+#[allow(clippy::large_enum_variant)]
+pub(super) enum TargetPass {
+    /// The target network's own unroll (fresh messages, argmax Coordinator): `[n, kept, A]`.
+    Done(Tensor<3>),
+    /// Stored masks: all but the combination, which needs step C's decisions from the
+    /// double-Q step.
+    Stored(StoredTarget),
+}
+
+/// The target network's unroll under the online agents' communication, before step C's
+/// decisions are known (docs/design.md "Target masks"). Rows: steps `keep_from..=C`.
+pub(super) struct StoredTarget {
+    /// `[n, kept, A]`
+    q_self: Tensor<3>,
+    /// `[n, kept, h]`
+    h: Tensor<3>,
+    /// `[g, kept − B, n, h]` E's first layer on the stored messages of steps `keep_from..C`
+    /// (`None`: no such step, C = 1 without advantage learning)
+    u_stored: Option<Tensor<4>>,
+    keep_from: usize,
+    b: usize,
+}
+
+impl StoredTarget {
+    /// The target's recurrence and Q_self over every step from the stored chunk-start state,
+    /// and its intents' first layer on the stored messages (`table [C·B, n, P]`).
+    fn unroll(
+        qnet: &QNet,
+        x: Tensor<3>,
+        h0: Tensor<3>,
+        table: Tensor<3>,
+        b: usize,
+        keep_from: usize,
+    ) -> Self {
+        let [_, tb, _] = x.dims();
+        let kept = tb - keep_from * b;
+        let (h_seq, _) = qnet.unroll(x, h0, b); // [n, T·B, h]
+        let h = h_seq.narrow(1, keep_from * b, kept);
+        let q_self = qnet.q_self(h.clone()); // [n, kept, A]
+        let stored_rows = kept - b;
+        let u_stored = match (&qnet.intents, stored_rows) {
+            (Some(e), r) if r > 0 => Some(e.hidden(table.narrow(0, keep_from * b, r))),
+            _ => None,
+        };
+        Self {
+            q_self,
+            h,
+            u_stored,
+            keep_from,
+            b,
+        }
+    }
+}
+
+impl TargetPass {
+    /// Q' at the kept steps `[n, kept, A]`. With stored masks: the stored masks (never
+    /// flipped) at steps `keep_from..C`, and at step C the messages and decisions of the
+    /// double-Q step (`heard_c`), combined by `qnet` (the target network).
+    pub(super) fn finish(
+        self,
+        qnet: &QNet,
+        inp: &Inputs,
+        heard_c: Option<Heard>,
+    ) -> Result<Tensor<3>, Error> {
+        let st = match self {
+            TargetPass::Done(q) => return Ok(q),
+            TargetPass::Stored(st) => st,
+        };
+        let (Some(e), Some(heard_c)) = (&qnet.intents, heard_c) else {
+            return Err(Error::Shape {
+                what: "train.td.target_masks = \"stored\"".into(),
+                message: "step C's decisions are missing (needs double Q and comm)".into(),
+            });
+        };
+        let u_c = e.hidden(heard_c.table); // [g, B, n, h]
+        let (u, listen) = match st.u_stored {
+            Some(u_stored) => {
+                let rows = u_stored.dims()[1];
+                let stored = inp
+                    .stored_listen
+                    .clone()
+                    .narrow(1, st.keep_from * st.b, rows); // [n, kept − B, n]
+                (
+                    Tensor::cat(vec![u_stored, u_c], 1),
+                    Tensor::cat(vec![stored, heard_c.listen], 1),
+                )
+            }
+            None => (u_c, heard_c.listen),
+        };
+        let (mean, any) = e.listened(u, listen);
+        Ok(qnet.combine(st.q_self, st.h, mean, any).q)
+    }
 }
 
 /// Chunks `from..from + k` of a `[n, C·B, X]` tensor whose rows are `t·B + b` → `[n, C·k, X]`.

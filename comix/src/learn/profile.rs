@@ -146,7 +146,12 @@ pub fn update_costs(dims: &NetDims, train: &TrainConfig) -> Vec<(Part, f64)> {
     let rows = b * c;
     let steps_total = b * (c + 1.0);
     let flips = if dims.comm { n - 1.0 } else { 0.0 };
-    let target = steps_total * n * fe + q_side(steps_total) + steps_total * coord;
+    // With stored masks the target pass runs no Coordinator (`train.td.target_masks`).
+    let target_coord = match train.td.target_masks {
+        crate::config::TargetMasks::Own => steps_total * coord,
+        crate::config::TargetMasks::Stored => 0.0,
+    };
+    let target = steps_total * n * fe + q_side(steps_total) + target_coord;
     // Only the end state of the chunks outside L_C: no heads (`Coordinator::end_state_seq`).
     let rest = if train.td.double_q && k < b {
         (b - k) * c * (coord - coord_heads)
@@ -223,13 +228,13 @@ impl Learner {
         let rows = inp.c * inp.b;
         let online_plain = self.online.valid();
         let present_now = inp.present.clone().narrow(1, 0, rows);
-        let (rest, target_q_all) = timed(times, Part::TargetPass, || {
+        let (rest, target) = timed(times, Part::TargetPass, || {
             let mut side = self.side_passes(inp, &online_plain, &present_now, k);
             let rest = side.rest();
             let target = side.target();
             (rest, target)
         });
-        let (rest, target_q_all) = (rest?, target_q_all?);
+        let (rest, target) = (rest?, target?);
         let replayed = match (&self.online.coord, &inp.hc0) {
             (Some(coord), Some(hc0)) => Some(timed(times, Part::CoordReplay, || {
                 self.coord_replay(coord, hc0, inp, &present_now, k)
@@ -250,7 +255,7 @@ impl Learner {
             None => r.hc_end.clone(),
         });
         let (y, n_step_len, individual) = timed(times, Part::TdTargets, || {
-            self.td_targets(inp, &un, &online_plain, hc_end, target_q_all)
+            self.td_targets(inp, &un, &online_plain, hc_end, target)
         })?;
         let (stats, q, individual_loss) = timed(times, Part::QBackward, || {
             let td_loss = self.td_loss(inp, q_tot.clone(), y.clone());

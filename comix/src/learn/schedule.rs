@@ -66,9 +66,9 @@ impl Learner {
                     None => None,
                 };
                 // ---- 3. TD targets, from the target network's unroll on the side thread.
-                let target_q_all = side.target()?;
+                let target = side.target()?;
                 let (y, n_step_len, individual) =
-                    self.td_targets(inp, &un, online_plain, hc_end, target_q_all)?;
+                    self.td_targets(inp, &un, online_plain, hc_end, target)?;
                 // ---- 4. TD loss (and the per-agent one), the Q branch's statistics and
                 // backward; the Coordinator's.
                 let td_loss = self.td_loss(inp, q_tot.clone(), y.clone());

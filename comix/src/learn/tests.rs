@@ -12,7 +12,8 @@ use super::learner::decision_factor;
 use super::*;
 use crate::Error;
 use crate::config::{
-    AgentConfig, Combine, Config, CoordLoss, CoordObjective, Share, TargetUpdate, TdLoss,
+    AgentConfig, Combine, Config, CoordLoss, CoordObjective, Share, TargetMasks, TargetUpdate,
+    TdLoss,
 };
 use crate::env::EnvInfo;
 use crate::model::{Mixer, Policy, RecurrentState, default_device, mean_intent};
@@ -45,6 +46,17 @@ fn config(comm: bool, combine: Combine) -> Config {
 /// `b` chunks of `c` steps acted by the initial policy on random observations (Gumbel noise
 /// on, every agent alive, no episode end), as the runner would store them.
 fn acted_batch(cfg: &Config, info: &EnvInfo, b: usize, c: usize, seed: u64) -> Batch {
+    acted_batch_with(cfg, info, (b, c), seed, true)
+}
+
+/// [`acted_batch`], its listening decisions sampled with Gumbel noise or the argmax ones.
+fn acted_batch_with(
+    cfg: &Config,
+    info: &EnvInfo,
+    (b, c): (usize, usize),
+    seed: u64,
+    sampled: bool,
+) -> Batch {
     let policy = Policy::new(&cfg.agent, info, cfg.seed);
     let (n, d, p, len) = (
         info.n_agents,
@@ -87,8 +99,8 @@ fn acted_batch(cfg: &Config, info: &EnvInfo, b: usize, c: usize, seed: u64) -> B
                     -(-u.ln()).ln()
                 })
                 .collect();
-            let acted =
-                policy.coordinate(&own, own.messages(), &present, &mut state, Some(&gumbel));
+            let gumbel = sampled.then_some(gumbel.as_slice());
+            let acted = policy.coordinate(&own, own.messages(), &present, &mut state, gumbel);
             if (2..c + 2).contains(&t) {
                 batch
                     .actions
@@ -1238,6 +1250,56 @@ fn advantage_learning_lowers_the_targets_of_non_greedy_actions_only() {
     assert!((g_al - g_plain).abs() < 1e-5, "{g_al} vs {g_plain}");
     let (a_al, a_plain) = (ind(0.5, &batch), ind(0.0, &batch));
     assert!((a_al - a_plain).abs() > 1e-4, "{a_al} vs {a_plain}");
+}
+
+#[test]
+fn stored_target_masks_equal_the_targets_own_where_they_agree_and_differ_where_they_do_not() {
+    // At initialisation the target network is the online one. On chunks acted with the argmax
+    // Coordinator by that network, the stored messages and masks are the ones the target's
+    // own unroll forms again, and step C's are the double-Q step's: the two modes give the same
+    // TD targets (`train.td.target_masks`, docs/design.md "Target masks"). Gumbel-sampled
+    // masks are not the argmax ones, and the stored mode reads them (seen through the additive
+    // combination: the gated one's gate keeps Q_coord near 0 at initialisation).
+    for (combine, share, alpha, n_step) in [
+        (Combine::Additive, Share::None, 0.0, 1),
+        (Combine::Additive, Share::All, 0.5, 2),
+        (Combine::Gated, Share::All, 0.0, 1),
+    ] {
+        let mut cfg = config(true, combine);
+        cfg.agent.share = share;
+        cfg.train.td.advantage_alpha = alpha;
+        cfg.train.td.n_step = n_step;
+        let mut stored_cfg = cfg.clone();
+        stored_cfg.train.td.target_masks = TargetMasks::Stored;
+        let stats =
+            |cfg: &Config, batch: &Batch| Learner::new(cfg, &info(3)).update(batch).unwrap();
+        let argmax = acted_batch_with(&cfg, &info(3), (4, 3), 9, false);
+        let (own, stored) = (stats(&cfg, &argmax), stats(&stored_cfg, &argmax));
+        let case = format!("{combine:?} {share:?} α = {alpha}");
+        assert!(
+            (own.target_mean - stored.target_mean).abs() < 1e-5
+                && (own.td_loss - stored.td_loss).abs() < 1e-5,
+            "{case}: {own:?} vs {stored:?}"
+        );
+        if combine == Combine::Gated {
+            continue;
+        }
+        let sampled = acted_batch_with(&cfg, &info(3), (4, 3), 9, true);
+        let (own, stored) = (stats(&cfg, &sampled), stats(&stored_cfg, &sampled));
+        assert!(
+            (own.target_mean - stored.target_mean).abs() > 1e-4,
+            "{case}: sampled masks change the stored mode's targets: {own:?} vs {stored:?}"
+        );
+    }
+    // Stored masks need double Q (step C's decisions are its step's).
+    let mut cfg = config(true, Combine::Additive);
+    cfg.train.td.target_masks = TargetMasks::Stored;
+    cfg.train.td.double_q = false;
+    let problems = cfg.validate();
+    assert!(
+        problems.iter().any(|p| p.contains("train.td.target_masks")),
+        "{problems:?}"
+    );
 }
 
 /// `batch` with every stored action replaced by the (fresh) target network's greedy action,
