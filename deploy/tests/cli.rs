@@ -119,9 +119,10 @@ fn the_switch_preset_is_the_thesis_preset_with_the_recorded_overrides() {
 
 /// configs/predator_prey_N.toml is the thesis's network shape (configs/predator_prey_N-thesis.toml)
 /// with the options docs/results.md "Predator-Prey" compares against it (shared weights, own
-/// heads, a 64-wide Coordinator, L_C on 4 chunks) and the training values with which PP-4
-/// captures (tag 0.01, ELU mixer, Huber, 4-step cut targets, Adam 2.5e-4 without decay): the
-/// same environment otherwise, nothing else; the thesis files keep the thesis's values.
+/// heads, a 64-wide Coordinator, L_C on 4 chunks, targets under the stored masks) and the
+/// training values with which PP-4 captures (tag 0.01, ELU mixer, Huber, 4-step cut targets,
+/// Adam 2.5e-4 without decay): the same environment otherwise, nothing else; the thesis files
+/// keep the thesis's values.
 #[test]
 fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
     let show = |args: &[&str]| -> toml::Table {
@@ -147,6 +148,7 @@ fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
             "train.td.loss=huber",
             "train.td.n_step=4",
             "train.td.n_step_cut=true",
+            "train.td.target_masks=stored",
             "train.optim.lr=2.5e-4",
             "train.optim.weight_decay=0",
             &name,
@@ -158,6 +160,11 @@ fn each_predator_prey_preset_is_its_thesis_shape_with_the_recorded_options() {
         let thesis = show(&["config", "show", "--config", &thesis]);
         assert_eq!(thesis["agent"]["share"].as_str(), Some("none"), "{n}");
         assert_eq!(thesis["train"]["td"]["loss"].as_str(), Some("l1"), "{n}");
+        assert_eq!(
+            thesis["train"]["td"]["target_masks"].as_str(),
+            Some("own"),
+            "{n}"
+        );
         assert_eq!(thesis["train"]["optim"]["lr"].as_float(), Some(7e-4), "{n}");
         assert_eq!(
             thesis["agent"]["coord_hidden"].as_integer(),
