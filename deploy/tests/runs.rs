@@ -922,8 +922,10 @@ fn ic3net_trains_through_the_cluster_on_policy() {
     ] {
         assert_eq!(ingest[k].as_u64(), Some(0), "{k}: {ingest}");
     }
+    // Every update's episodes reach the learner; the reports of the batches behind its last
+    // update may still be in flight when the run ends (one of them was, once, in CI).
     assert!(
-        ingest["episodes_received"].as_u64().unwrap() >= 2 * updates,
+        ingest["episodes_received"].as_u64().unwrap() >= 2 * (updates - 1),
         "{ingest}"
     );
     for k in 0..2 {
